@@ -1,0 +1,424 @@
+"""Open the servo bus: one call hides the transport, like ``can.Bus(...)``.
+
+Spec grammar (``--bus``)::
+
+    auto                      vcan0 if usable, else create it (root), else host-local udp_multicast
+    socketcan:vcan0           python-can socketcan on that network device
+    udp_multicast[:GROUP[:PORT]]   host-local multicast (IPv4 group, TTL 0, loopback only)
+    INTERFACE:CHANNEL         any other python-can interface, passed to ``can.Bus``
+
+``auto`` honours python-can's own configuration (``can.util.load_config``: the
+``CAN_*`` environment variables and config files) only when the user set
+``CAN_INTERFACE`` (or an ``interface`` in ``CAN_CONFIG``): a config file alone,
+typically written for a desk adapter, never silently puts the loop on a
+physical bus.
+
+The udp_multicast transport is :class:`HostLocalMulticastBus`, wire-compatible
+with python-can's ``udp_multicast`` (same msgpack datagrams, same default
+group and port) but stricter: IPv4 only, TTL 0, group joined on the loopback
+device and sent through it, so neither a frame nor an IGMP membership report
+reaches any wire; it receives only datagrams that arrived on loopback, and it
+drops its own frames by their source address.
+"""
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from time import monotonic, time
+from typing import Any, Protocol
+
+import can
+import msgpack
+from can.interfaces.udp_multicast.utils import pack_message
+
+from hdd_hil.errors import UserError
+
+from . import codec
+
+DEFAULT_GROUP = "239.74.163.2"
+DEFAULT_PORT = 43113  # python-can's udp_multicast default
+DEFAULT_VCAN = "vcan0"
+_ARPHRD_CAN = 280
+_IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # Linux; Python does not export it
+_LOOPBACK = socket.inet_aton("127.0.0.1")
+_NETDEV = re.compile(r"[A-Za-z0-9_.-]{1,15}")
+_FORMS = "expected auto, socketcan:vcan0, udp_multicast[:GROUP[:PORT]] or INTERFACE:CHANNEL"
+
+#: What each node listens to when ``open_bus`` is not told (``None``: everything).
+DEFAULT_RECEIVE_IDS: dict[str, frozenset[int] | None] = {
+    "plant": frozenset({codec.ID_RUN_CONTROL, codec.ID_CURRENT_COMMAND}),
+    "controller": frozenset({codec.ID_RUN_CONTROL, codec.ID_POSITION_SAMPLE}),
+}
+_NODE_DEFAULT: Any = object()
+
+
+# --- spec -----------------------------------------------------------------
+@dataclass(frozen=True)
+class BusSpec:
+    """A parsed ``--bus`` value. ``channel`` is ``GROUP:PORT`` for udp_multicast."""
+
+    interface: str
+    channel: str | None = None
+
+
+def _bad(text: str, reason: str) -> UserError:
+    return UserError(f"bus spec {text!r}: {reason}")
+
+
+def parse_group(text: str, value: str | None) -> tuple[str, int]:
+    """``GROUP[:PORT]`` to ``(group, port)``; refuses IPv6, names and non-multicast."""
+    if not value:
+        return DEFAULT_GROUP, DEFAULT_PORT
+    if value.startswith("[") or value.count(":") > 1:
+        raise _bad(text, "IPv6 groups are refused: the fallback bus is IPv4 with TTL 0 so no frame leaves this host")
+    host, _, port_text = value.partition(":")
+    try:
+        addr = ipaddress.ip_address(host)
+    except ValueError:
+        raise _bad(text, f"{host!r} is not an IPv4 multicast address (names are not resolved)") from None
+    if addr.version != 4 or not addr.is_multicast:
+        raise _bad(text, f"{host} is not an IPv4 multicast address (224.0.0.0/4)")
+    port = DEFAULT_PORT
+    if port_text:
+        if not port_text.isdigit() or not 0 < int(port_text) < 65536:
+            raise _bad(text, f"port {port_text!r} is not 1..65535")
+        port = int(port_text)
+    return str(addr), port
+
+
+def parse_bus_spec(text: str) -> BusSpec:
+    """Parse a bus spec (grammar in the module docstring); :class:`UserError` if malformed."""
+    spec = text.strip()
+    if not spec:
+        raise _bad(text, f"empty; {_FORMS}")
+    if spec == "auto":
+        return BusSpec("auto")
+    interface, sep, channel = spec.partition(":")
+    if interface == "udp_multicast":
+        group, port = parse_group(text, channel)
+        return BusSpec(interface, f"{group}:{port}")
+    if interface not in can.VALID_INTERFACES:
+        raise _bad(text, f"unknown interface {interface!r}; {_FORMS}")
+    if not channel:
+        raise _bad(text, f"{interface} needs a channel, e.g. {interface}:CHANNEL")
+    if interface == "socketcan" and not _NETDEV.fullmatch(channel):
+        raise _bad(text, f"{channel!r} is not a network device name")
+    return BusSpec(interface, channel)
+
+
+# --- probing the host ---------------------------------------------------------
+class Probe(Protocol):
+    """What ``auto`` asks the host; replace it in tests."""
+
+    def python_can_config(self) -> dict[str, Any] | None:
+        """python-can's configuration if the user asked for it (CAN_INTERFACE), else None."""
+
+    def netdev_state(self, name: str) -> str:
+        """``"up"``, ``"down"``, ``"absent"`` or ``"not-can"``."""
+
+    def create_vcan(self, name: str) -> str | None:
+        """Create (or bring up) vcan ``name``: None on success, else why not."""
+
+
+class SystemProbe:
+    """The real host: /sys/class/net, ``ip``/``modprobe``, the CAN_* environment."""
+
+    def python_can_config(self) -> dict[str, Any] | None:
+        try:
+            asked = bool(os.environ.get("CAN_INTERFACE")) or "interface" in json.loads(
+                os.environ.get("CAN_CONFIG") or "{}"
+            )
+        except (ValueError, TypeError) as exc:
+            raise UserError(f"environment CAN_CONFIG: not a JSON object ({exc})") from None
+        if not asked:
+            return None
+        try:
+            return dict(can.util.load_config())
+        except (can.CanError, ValueError, TypeError) as exc:
+            raise UserError(f"python-can configuration (CAN_INTERFACE/CAN_CONFIG): {exc}") from None
+
+    def netdev_state(self, name: str) -> str:
+        dev = Path("/sys/class/net") / name
+        try:
+            if int((dev / "type").read_text()) != _ARPHRD_CAN:
+                return "not-can"
+            return "up" if int((dev / "flags").read_text(), 16) & 1 else "down"
+        except (OSError, ValueError):
+            return "absent"
+
+    def create_vcan(self, name: str) -> str | None:
+        if os.geteuid() != 0:
+            return "not root, cannot create it"
+
+        def run(*cmd: str) -> subprocess.CompletedProcess[str]:
+            return subprocess.run(cmd, capture_output=True, text=True, timeout=10, check=False)
+
+        try:
+            if self.netdev_state(name) == "absent":
+                run("modprobe", "vcan")  # may be built in, or absent: ip link add decides
+                r = run("ip", "link", "add", "dev", name, "type", "vcan")
+                if r.returncode:
+                    return f"`ip link add dev {name} type vcan` failed: {r.stderr.strip() or r.returncode}"
+            r = run("ip", "link", "set", "up", name)
+        except (OSError, subprocess.SubprocessError) as exc:
+            return f"cannot run ip/modprobe: {exc}"
+        if r.returncode:
+            return f"`ip link set up {name}` failed: {r.stderr.strip() or r.returncode}"
+        return None
+
+
+# --- choice -----------------------------------------------------------------------
+@dataclass(frozen=True)
+class BusChoice:
+    """The bus chosen: ``interface``, ``channel`` and one line ``reason``.
+
+    ``spec`` reopens exactly this bus (hand it to child processes instead of ``auto``).
+    ``options`` are extra ``can.Bus`` keywords taken from python-can's configuration.
+    """
+
+    interface: str
+    channel: str | None
+    reason: str
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def spec(self) -> str:
+        return f"{self.interface}:{self.channel}" if self.channel else self.interface
+
+
+def _multicast_choice(group: str, port: int, why: str) -> BusChoice:
+    return BusChoice(
+        "udp_multicast", f"{group}:{port}", f"udp_multicast {group}:{port} (IPv4, TTL 0, loopback only): {why}"
+    )
+
+
+def choose_bus(spec: str | BusSpec = "auto", *, probe: Probe | None = None) -> BusChoice:
+    """Decide which bus ``spec`` means on this host, without opening it."""
+    if isinstance(spec, str):
+        spec = parse_bus_spec(spec)
+    if spec.interface == "udp_multicast":
+        group, _, port = (spec.channel or "").rpartition(":")
+        return _multicast_choice(group, int(port), "given by the bus spec")
+    if spec.interface != "auto":
+        return BusChoice(spec.interface, spec.channel, f"{spec.interface}:{spec.channel}: given by the bus spec")
+    probe = probe or SystemProbe()
+    config = probe.python_can_config()
+    if config:
+        options = dict(config)
+        interface = str(options.pop("interface"))
+        channel = options.pop("channel", None)
+        why = f"python-can configuration (CAN_INTERFACE={interface})"
+        if interface == "udp_multicast":
+            options.pop("hop_limit", 0) and _refuse_hop_limit(options.get("hop_limit", 1))
+            group, port = parse_group(f"udp_multicast:{channel}", str(channel) if channel else None)
+            port = int(options.pop("port", port))
+            choice = _multicast_choice(group, port, why)
+            return BusChoice(choice.interface, choice.channel, choice.reason, options)
+        channel = None if channel is None else str(channel)
+        return BusChoice(interface, channel, f"{interface}:{channel}: {why}", options)
+    state = probe.netdev_state(DEFAULT_VCAN)
+    if state == "up":
+        return BusChoice("socketcan", DEFAULT_VCAN, f"socketcan:{DEFAULT_VCAN}: it exists and is up")
+    if state == "not-can":
+        return _multicast_choice(DEFAULT_GROUP, DEFAULT_PORT, f"{DEFAULT_VCAN} exists but is not a CAN device")
+    why = probe.create_vcan(DEFAULT_VCAN)
+    if why is None:
+        done = "created it" if state == "absent" else "brought it up"
+        return BusChoice("socketcan", DEFAULT_VCAN, f"socketcan:{DEFAULT_VCAN}: {done} (root)")
+    return _multicast_choice(DEFAULT_GROUP, DEFAULT_PORT, f"no {DEFAULT_VCAN} ({state}; {why})")
+
+
+def _refuse_hop_limit(hop_limit: object) -> None:
+    raise UserError(
+        f"udp_multicast hop_limit={hop_limit} refused: the servo bus is host-local (hop_limit 0), "
+        "no frame may leave this host"
+    )
+
+
+# --- opening ----------------------------------------------------------------------
+def open_bus(
+    spec: str | BusSpec = "auto",
+    *,
+    node: str,
+    receive_ids: Iterable[int] | None = _NODE_DEFAULT,
+    probe: Probe | None = None,
+    **options: Any,
+) -> tuple[can.BusABC, BusChoice]:
+    """Open the servo bus for ``node`` and say which one and why.
+
+    ``receive_ids``: the 11-bit ids to deliver (kernel filters on socketcan, an
+    id set on udp_multicast); ``None`` delivers every id; by default the ids
+    :data:`DEFAULT_RECEIVE_IDS` lists for ``node`` (every id for other nodes).
+    A node never receives its own frames.  ``options`` go to the bus
+    constructor.  Raises :class:`UserError` when the bus cannot be opened.
+    """
+    if receive_ids is _NODE_DEFAULT:
+        receive_ids = DEFAULT_RECEIVE_IDS.get(node)
+    filters = None
+    if receive_ids is not None:
+        ids = sorted(set(receive_ids))
+        if not ids:
+            raise ValueError("receive_ids is empty; pass None to receive every id")
+        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+    choice = choose_bus(spec, probe=probe)
+    try:
+        return _open(choice, node, filters, options), choice
+    except (can.CanError, OSError, ValueError, TypeError) as exc:
+        failure = f"{choice.spec} could not be opened ({_one_line(exc)})"
+        auto = isinstance(spec, BusSpec) and spec.interface == "auto" or spec == "auto"
+        if not (auto and choice.interface == "socketcan" and choice.reason.startswith("socketcan:")):
+            raise UserError(f"bus {failure}") from None
+    fallback = _multicast_choice(DEFAULT_GROUP, DEFAULT_PORT, failure)
+    try:
+        return _open(fallback, node, filters, options), fallback
+    except (can.CanError, OSError, ValueError, TypeError) as exc:
+        raise UserError(f"bus {fallback.spec} could not be opened ({_one_line(exc)})") from None
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    cause = exc.__cause__
+    return f"{text}: {' '.join(str(cause).split())}" if cause else text
+
+
+def _open(choice: BusChoice, node: str, filters: list[Any] | None, options: dict[str, Any]) -> can.BusABC:
+    kwargs = {**choice.options, **options}
+    if choice.interface == "udp_multicast":
+        group, _, port = (choice.channel or "").rpartition(":")
+        return HostLocalMulticastBus(group, int(port), can_filters=filters, node=node, **kwargs)
+    if choice.interface == "socketcan":
+        kwargs.setdefault("receive_own_messages", False)
+    return can.Bus(interface=choice.interface, channel=choice.channel, can_filters=filters, **kwargs)
+
+
+# --- the host-local multicast bus --------------------------------------------------
+class HostLocalMulticastBus(can.BusABC):
+    """python-can ``udp_multicast`` datagrams, confined to this host.
+
+    Receive socket: bound to ``(group, port)``, group joined on loopback,
+    ``IP_MULTICAST_ALL`` off, so it takes only datagrams for this group that
+    arrived on loopback (no unicast, nothing from the network).  Send socket:
+    its own ephemeral port on 127.0.0.1, TTL 0, multicast interface loopback;
+    every member on the host, this bus included, gets each frame, and this
+    bus drops the ones whose source is its own send socket.
+
+    Exact 11-bit id filters are applied as one set lookup per frame; other
+    filters fall back to python-can's software filtering.
+    """
+
+    def __init__(
+        self,
+        channel: str = DEFAULT_GROUP,
+        port: int = DEFAULT_PORT,
+        hop_limit: int = 0,
+        receive_own_messages: bool = False,
+        fd: bool = False,
+        can_filters: can.typechecking.CanFilters | None = None,
+        node: str = "",
+        **kwargs: Any,
+    ) -> None:
+        if hop_limit != 0:
+            _refuse_hop_limit(hop_limit)
+        group, port = parse_group(f"udp_multicast:{channel}", f"{channel}:{port}")
+        self._dest = (group, port)
+        self._keep_own = bool(receive_own_messages)
+        self._fd = bool(fd)
+        self._ids: frozenset[int] | None = None
+        self._timeout: float | None = -1.0  # forces the first settimeout
+        #: Datagrams on the group that were not python-can frames (dropped).
+        self.malformed = 0
+        self._rx = self._tx = None
+        try:
+            rx = self._rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            if sys.platform == "linux":
+                rx.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
+            rx.bind((group, port))
+            rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + _LOOPBACK)
+            tx = self._tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+            tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, _LOOPBACK)
+            tx.bind(("127.0.0.1", 0))
+            self._own = tx.getsockname()
+        except OSError as exc:
+            self._close()
+            raise can.CanInitializationError(f"udp_multicast {group}:{port} on loopback: {exc}") from exc
+        self.channel_info = f"udp_multicast {group}:{port} (loopback, TTL 0){' ' + node if node else ''}"
+        super().__init__(channel=f"{group}:{port}", can_filters=can_filters, **kwargs)
+
+    @property
+    def hop_limit(self) -> int:
+        """The TTL actually set on the send socket (always 0)."""
+        assert self._tx is not None
+        return self._tx.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL)
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        exact = filters and all(
+            f.get("can_mask") == 0x7FF and not f.get("extended", False) and f["can_id"] <= 0x7FF for f in filters
+        )
+        self._ids = frozenset(f["can_id"] for f in filters) if exact and filters else None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        sock = self._rx
+        assert sock is not None
+        if timeout != self._timeout:
+            sock.settimeout(timeout)
+            self._timeout = timeout
+        start = monotonic() if timeout else 0.0
+        ids = self._ids
+        already_filtered = ids is not None or not self._filters
+        while True:
+            try:
+                data, addr = sock.recvfrom(4096)
+            except (BlockingIOError, TimeoutError):
+                return None, False
+            except OSError as exc:
+                raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
+            if addr != self._own or self._keep_own:
+                try:
+                    d = msgpack.unpackb(data, raw=False)
+                    if (ids is None or (d["arbitration_id"] in ids and not d["is_extended_id"])) and (
+                        self._fd or not d["is_fd"]
+                    ):
+                        d["timestamp"] = time()
+                        return can.Message(check=False, **d), already_filtered
+                except (ValueError, TypeError, KeyError, msgpack.UnpackException):
+                    self.malformed += 1
+            if timeout:  # dropped one: wait on, but only for what is left of the timeout
+                left = timeout - (monotonic() - start)
+                if left <= 0:
+                    return None, False
+                sock.settimeout(left)
+                self._timeout = left
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send ``msg`` to every member on this host (never blocks: loopback)."""
+        if msg.is_fd and not self._fd:
+            raise can.CanOperationError("CAN FD frame on a classic (fd=False) bus")
+        assert self._tx is not None
+        try:
+            self._tx.sendto(pack_message(msg), self._dest)
+        except OSError as exc:
+            raise can.CanOperationError(f"udp_multicast send failed: {exc}") from exc
+
+    def fileno(self) -> int:
+        return self._rx.fileno() if self._rx is not None else -1
+
+    def _close(self) -> None:
+        for sock in (self._rx, self._tx):
+            if sock is not None:
+                sock.close()
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._close()

@@ -1,0 +1,1 @@
+"""hdd-hil: command line, shared configuration loading and process helpers."""

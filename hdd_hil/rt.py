@@ -1,0 +1,333 @@
+"""Process-level real-time helpers for the plant and controller process mains.
+
+The style is cyclictest's: the loop itself does the minimum (read the clock,
+store an int in a preallocated buffer), every statistic is computed afterwards.
+
+The project's clock
+-------------------
+Every timestamp of the project is ``CLOCK_MONOTONIC`` in integer nanoseconds,
+read with :data:`clock_ns` (= :func:`time.monotonic_ns`).  On Linux
+``time.perf_counter_ns`` reads the same clock, but only ``monotonic_ns`` is
+*documented* to be ``CLOCK_MONOTONIC``, and cyclictest's default clock is also
+``CLOCK_MONOTONIC``, so figures from both are comparable.  One read costs about
+50 ns from Python on the development machine.
+
+Scheduling policy (see docs/platform-facts.md)
+----------------------------------------------
+``sched_rt_runtime_us`` is 950000 here: a SCHED_FIFO task that spins is
+throttled for 50 ms of every second.  So, when real time is asked for
+(``--rt``), SCHED_FIFO is used **only while sleeping**; the spinning phase
+always runs at SCHED_OTHER.  :class:`Waiter` implements that: it switches to
+SCHED_FIFO, sleeps until ``deadline - spin_ns``, switches back to SCHED_OTHER
+and spins on the clock until the deadline.  The two ``sched_setscheduler``
+calls cost about 0.6 us + 0.8 us (pair: median 1.4 us, p99 1.6-1.9 us,
+p99.9 4-21 us, max up to ~80 us) on the development machine;
+``hdd_hil.floor.measure_fifo_switch`` measures it.  The tail is the switch
+back to SCHED_OTHER letting a waiting SCHED_OTHER task run, right before the
+spin phase.  The alternative,
+when that matters more than the throttling risk, is ``spin_ns=0`` with
+``rt=True``: the waiter then sleeps under SCHED_FIFO right to the deadline and
+never spins (cyclictest's mode; lateness is then the kernel's wake-up latency,
+about 20 us median and 140 us p99 here).
+
+Timer slack: a SCHED_OTHER thread's sleeps are rounded up by its timer slack
+(50 us by default on Linux).  :class:`Waiter` sets the calling thread's slack
+to 1 ns by default (``prctl(PR_SET_TIMERSLACK)``; SCHED_FIFO threads have no
+slack anyway).
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import gc
+import math
+import os
+import time
+from typing import Iterator
+
+import numpy as np
+
+from .errors import UserError
+
+#: The project's clock: CLOCK_MONOTONIC, integer nanoseconds.
+clock_ns = time.monotonic_ns
+
+_libc = None
+
+
+def _get_libc():
+    global _libc
+    if _libc is None:
+        _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    return _libc
+
+
+# ---------------------------------------------------------------- affinity
+
+
+def pin_to_core(core: int | None) -> str:
+    """Pin the calling process to one CPU core; return a short description.
+
+    ``None`` leaves the affinity alone.  With only one core online nothing is
+    done (pinning both processes to the same core would only hurt) and the
+    returned text says so.  A core that does not exist, or that this process
+    may not use (cgroup cpuset), raises :class:`UserError` naming the cores
+    that are allowed.
+    """
+    if core is None:
+        return "not pinned (no core given)"
+    ncpu = os.cpu_count() or 1
+    allowed = sorted(os.sched_getaffinity(0))
+    if not isinstance(core, int) or isinstance(core, bool):
+        raise UserError(f"core {core!r}: expected an integer core number")
+    if ncpu <= 1:
+        return f"not pinned: only one core online (asked for core {core})"
+    if core < 0 or core >= ncpu:
+        raise UserError(
+            f"core {core}: no such core; this machine has cores 0-{ncpu - 1}"
+            f" (this process may run on {_cpu_list(allowed)})")
+    try:
+        os.sched_setaffinity(0, {core})
+    except OSError as exc:
+        raise UserError(
+            f"core {core}: cannot pin to it ({exc.strerror}); this process may run"
+            f" on {_cpu_list(allowed)}") from None
+    return f"pinned to core {core} of {ncpu}"
+
+
+def _cpu_list(cores: list[int]) -> str:
+    return ",".join(str(c) for c in cores) if cores else "no core"
+
+
+# ---------------------------------------------------------------- scheduling
+
+
+def try_sched_fifo(priority: int = 80) -> tuple[bool, str]:
+    """Switch the calling thread to SCHED_FIFO at ``priority``.
+
+    Returns ``(True, message)`` on success, ``(False, reason)`` when the
+    system refuses (no privilege, no RT budget in this cgroup, ...).  A
+    priority outside the system's range raises :class:`UserError`.
+    Never busy-wait after this returns True: go back with :func:`sched_other`.
+    """
+    lo, hi = os.sched_get_priority_min(os.SCHED_FIFO), os.sched_get_priority_max(os.SCHED_FIFO)
+    if not isinstance(priority, int) or not lo <= priority <= hi:
+        raise UserError(f"SCHED_FIFO priority {priority!r}: expected an integer in {lo}..{hi}")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        return False, f"SCHED_FIFO {priority} refused: {exc.strerror} (running at SCHED_OTHER)"
+    return True, f"SCHED_FIFO {priority}" + _rt_runtime_note()
+
+
+def sched_other() -> None:
+    """Return the calling thread to SCHED_OTHER (always allowed)."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def _rt_runtime_note() -> str:
+    try:
+        with open("/proc/sys/kernel/sched_rt_runtime_us") as f:
+            runtime = int(f.read().strip())
+    except (OSError, ValueError):
+        return ""
+    if runtime < 0:
+        return " (no RT throttling)"
+    return f" (RT throttling: {runtime} us of every second; never spin under FIFO)"
+
+
+def set_timer_slack_ns(ns: int) -> bool:
+    """Set the calling thread's timer slack (``prctl(PR_SET_TIMERSLACK)``).
+
+    ``ns=0`` restores the thread's default.  Returns False where prctl is
+    unavailable.
+    """
+    PR_SET_TIMERSLACK = 29
+    try:
+        return _get_libc().prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(int(ns)), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def get_timer_slack_ns() -> int | None:
+    PR_GET_TIMERSLACK = 30
+    try:
+        r = _get_libc().prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    except (OSError, AttributeError):
+        return None
+    return r if r >= 0 else None
+
+
+# ---------------------------------------------------------------- waiting
+
+
+class Waiter:
+    """Wait until an absolute CLOCK_MONOTONIC deadline in ns: sleep, then spin.
+
+    ``wait_until(deadline_ns)`` sleeps until ``deadline_ns - spin_ns`` and
+    then spins on :data:`clock_ns` until the deadline.  It never returns
+    before the deadline and returns the clock value it read last (so
+    ``returned - deadline`` is the lateness).  A deadline already within the
+    spin window is spun for; one already past returns at once (counted in
+    :attr:`late_on_entry`).
+
+    ``rt=True`` sleeps under SCHED_FIFO ``priority`` and spins at
+    SCHED_OTHER (two syscalls per wait, about 1.6 us together here).  When
+    the system refuses SCHED_FIFO the waiter runs without it: check
+    :attr:`rt` and :attr:`rt_message`.  With ``spin_ns=0`` it never spins.
+
+    Make the waiter in the thread that waits (timer slack is per thread).
+    The per-call path allocates nothing but ints and one float.
+    """
+
+    __slots__ = ("spin_ns", "rt", "rt_message", "priority", "late_on_entry",
+                 "_fifo", "_other")
+
+    def __init__(self, spin_ns: int = 200_000, rt: bool = False, priority: int = 80,
+                 timer_slack_ns: int | None = 1):
+        if spin_ns < 0:
+            raise UserError(f"spin_ns {spin_ns}: must be >= 0")
+        self.spin_ns = int(spin_ns)
+        self.priority = priority
+        self.late_on_entry = 0
+        self._fifo = os.sched_param(priority)
+        self._other = os.sched_param(0)
+        if timer_slack_ns is not None:
+            set_timer_slack_ns(timer_slack_ns)
+        self.rt = False
+        self.rt_message = "SCHED_OTHER (rt not asked)"
+        if rt:
+            ok, msg = try_sched_fifo(priority)
+            if ok:
+                sched_other()
+            self.rt, self.rt_message = ok, msg
+
+    def wait_until(self, deadline_ns: int) -> int:
+        clock = clock_ns
+        now = clock()
+        if now >= deadline_ns:
+            self.late_on_entry += 1
+            return now
+        wake = deadline_ns - self.spin_ns
+        if now < wake:
+            if self.rt:
+                os.sched_setscheduler(0, os.SCHED_FIFO, self._fifo)
+                try:
+                    # time.sleep uses clock_nanosleep(CLOCK_MONOTONIC) on 3.11+
+                    left = wake - clock()
+                    if left > 0:
+                        time.sleep(left * 1e-9)
+                finally:
+                    os.sched_setscheduler(0, os.SCHED_OTHER, self._other)
+            else:
+                time.sleep((wake - now) * 1e-9)
+            now = clock()
+        while now < deadline_ns:
+            now = clock()
+        return now
+
+
+# ---------------------------------------------------------------- gc, memory
+
+
+@contextlib.contextmanager
+def gc_frozen() -> Iterator[None]:
+    """Collect, freeze the surviving objects and disable the collector.
+
+    On exit the collector is enabled again if it was, and the objects are
+    unfrozen if this context froze them (when an outer freeze was already in
+    place it is left for its owner to undo).
+    """
+    was_enabled = gc.isenabled()
+    was_frozen = gc.get_freeze_count() > 0
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if not was_frozen:
+            gc.unfreeze()
+        if was_enabled:
+            gc.enable()
+
+
+def lock_memory() -> str:
+    """Best effort ``mlockall(MCL_CURRENT | MCL_FUTURE)``; returns what happened."""
+    MCL_CURRENT, MCL_FUTURE = 1, 2
+    try:
+        libc = _get_libc()
+    except OSError as exc:
+        return f"memory not locked: no libc ({exc})"
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+        return "memory locked (mlockall current+future)"
+    err = ctypes.get_errno()
+    return f"memory not locked: mlockall failed ({os.strerror(err)})"
+
+
+def unlock_memory() -> str:
+    try:
+        ok = _get_libc().munlockall() == 0
+    except OSError as exc:
+        return f"munlockall unavailable ({exc})"
+    return "memory unlocked" if ok else f"munlockall failed ({os.strerror(ctypes.get_errno())})"
+
+
+# ---------------------------------------------------------------- statistics
+
+_UNIT_TO_US = {"ns": 1e-3, "us": 1.0, "ms": 1e3, "s": 1e6}
+
+
+def summarize_us(values, unit: str = "ns") -> dict[str, float]:
+    """``{"p50", "p99", "p999", "max", "n"}`` of ``values`` in microseconds.
+
+    ``unit`` is the unit of ``values`` ("ns" by default: the project's clock
+    unit; "us", "ms", "s" accepted).  NaN entries are ignored (``n`` counts
+    the others).  Percentiles use numpy's default "linear" interpolation
+    (Hyndman & Fan type 7: the value at rank ``q*(n-1)``, interpolated
+    between neighbours).  With no finite value every figure is NaN and n 0.
+    """
+    try:
+        scale = _UNIT_TO_US[unit]
+    except KeyError:
+        raise UserError(f"unit {unit!r}: expected one of {', '.join(_UNIT_TO_US)}") from None
+    a = np.asarray(values, dtype=np.float64).ravel()
+    a = a[~np.isnan(a)]
+    if a.size == 0:
+        nan = math.nan
+        return {"p50": nan, "p99": nan, "p999": nan, "max": nan, "n": 0}
+    p50, p99, p999 = np.percentile(a, [50.0, 99.0, 99.9])
+    return {"p50": float(p50) * scale, "p99": float(p99) * scale,
+            "p999": float(p999) * scale, "max": float(a.max()) * scale, "n": int(a.size)}
+
+
+class Percentiles:
+    """A preallocated int64 recorder of nanosecond values, summarized afterwards.
+
+    ``record(v)`` stores one value (no allocation; beyond capacity values are
+    counted in :attr:`dropped`, not stored).  ``summarize_us()`` returns
+    :func:`summarize_us` of what was stored.
+    """
+
+    __slots__ = ("buf", "n", "dropped", "_cap")
+
+    def __init__(self, capacity: int):
+        self.buf = np.zeros(int(capacity), dtype=np.int64)
+        self._cap = int(capacity)
+        self.n = 0
+        self.dropped = 0
+
+    def record(self, value_ns: int) -> None:
+        n = self.n
+        if n < self._cap:
+            self.buf[n] = value_ns
+            self.n = n + 1
+        else:
+            self.dropped += 1
+
+    def values(self) -> np.ndarray:
+        return self.buf[: self.n]
+
+    def summarize_us(self) -> dict[str, float]:
+        return summarize_us(self.values(), unit="ns")

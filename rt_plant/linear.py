@@ -1,0 +1,130 @@
+"""Exact zero-order-hold discretisation of the block form, and the split-period update.
+
+Each block of :class:`rt_plant.spec.PlantSpec` is a second-order section in companion
+form, driven by the input w (current-equivalent, A):
+
+    x1' = x2
+    x2' = -alpha0 x1 - alpha1 x2 + w,          y_b = n0 x1 + n1 x2.
+
+With Phi(s) = e^{A s} and Gamma(s) = int_0^s e^{A r} b dr, an input held at w over one
+period T gives the exact ZOH update x[k+1] = Phi(T) x[k] + Gamma(T) w.
+
+Split period. If the command switches from u_old to u_new at tau*T after the tick,
+
+    x(T) = Phi(T) x + Phi((1-tau)T) Gamma(tau T) u_old + Gamma((1-tau)T) u_new
+         = Phi(T) x + Gamma(T) u_old + Gamma((1-tau)T) (u_new - u_old),
+
+using Phi((1-tau)T) Gamma(tau T) = Gamma(T) - Gamma((1-tau)T). So one extra vector
+H(tau) = Gamma((1-tau)T) per block makes the update exact for an input that switches at
+tau; tau = 0 gives H = Gamma(T) and the plain update with u_new.
+
+Phi(T), Gamma(T) (and H for a fixed tau) are computed with the matrix exponential of the
+augmented matrix [[A, b], [0, 0]] (Van Loan), vectorised over blocks and plants. For a
+tau that changes every period (the real-time plant applies each command at its measured
+arrival time), :class:`SplitGamma` evaluates Gamma(s) in closed form from the block's
+poles lambda_1, lambda_2 (a few exp/cos/sin, no allocation):
+
+    g2(s) = h(s) = (e^{l1 s} - e^{l2 s}) / (l1 - l2)      (impulse response of x1)
+    g1(s) = (E(l1) - E(l2)) / (l1 - l2),  E(l) = (e^{l s} - 1)/l   (E(0) = s)
+    double pole l:  h(s) = s e^{l s},  g1(s) = (e^{l s}(l s - 1) + 1)/l^2  (s^2/2 at l = 0).
+"""
+from __future__ import annotations
+
+import cmath
+import math
+
+import numpy as np
+from scipy.linalg import expm
+
+
+def _augmented(alpha0: np.ndarray, alpha1: np.ndarray, s) -> np.ndarray:
+    """Stack of 3x3 matrices [[A, b], [0, 0]] * s for broadcast alpha0, alpha1, s."""
+    alpha0, alpha1, s = np.broadcast_arrays(np.asarray(alpha0, float), np.asarray(alpha1, float),
+                                            np.asarray(s, float))
+    M = np.zeros(alpha0.shape + (3, 3))
+    M[..., 0, 1] = s
+    M[..., 1, 0] = -alpha0 * s
+    M[..., 1, 1] = -alpha1 * s
+    M[..., 1, 2] = s
+    return M
+
+
+def zoh(alpha0, alpha1, s):
+    """Exact ZOH of blocks over a hold time ``s``.
+
+    Returns ``(P11, P12, P21, P22, G1, G2)``, arrays broadcast over the inputs, where
+    Phi(s) = [[P11, P12], [P21, P22]] and Gamma(s) = [G1, G2].
+    """
+    E = expm(_augmented(alpha0, alpha1, s))
+    return (E[..., 0, 0], E[..., 0, 1], E[..., 1, 0], E[..., 1, 1], E[..., 0, 2], E[..., 1, 2])
+
+
+def gamma(alpha0, alpha1, s):
+    """Gamma(s) = int_0^s e^{A r} b dr, as ``(G1, G2)``."""
+    out = zoh(alpha0, alpha1, s)
+    return out[4], out[5]
+
+
+class SplitGamma:
+    """Closed-form Gamma(s) of a set of blocks, for plain floats (one plant).
+
+    ``eval(s, g1, g2)`` writes Gamma_b(s) of every block b into the preallocated lists
+    ``g1`` and ``g2``, without allocating beyond floats.
+
+    * resonant block, poles l = sigma +/- j omega: with q = e^{l s},
+      Gamma(s) = (Re q - 1) A^{-1} b + Im q A^{-1}(A - sigma I) b / omega, i.e.
+      g1 = (1 - Re q + Im q sigma/omega) / alpha0,  g2 = Im q / omega
+      (the step and impulse responses of 1/(s^2 + alpha1 s + alpha0));
+    * rigid body 1/(s (s + a)): g2 = (1 - e^{-a s})/a, g1 = (s - g2)/a
+      (s and s^2/2 for the double integrator a = 0).
+
+    Blocks with two distinct real poles away from the origin are not supported (the plant
+    loader rejects them).
+    """
+
+    def __init__(self, alpha0: list[float], alpha1: list[float]):
+        self.cases = []
+        for a0, a1 in zip(alpha0, alpha1):
+            disc = a1 * a1 - 4.0 * a0
+            if a0 == 0.0:
+                self.cases.append((False, complex(-a1), a1, 0.0, 0.0))
+            elif disc < 0:
+                sigma, omega = -a1 / 2.0, math.sqrt(-disc) / 2.0
+                self.cases.append((True, complex(sigma, omega), 1.0 / a0, sigma / omega, 1.0 / omega))
+            else:
+                raise ValueError("SplitGamma: a block with real poles away from the origin "
+                                 f"(alpha0={a0}, alpha1={a1}) is not supported")
+
+    def eval(self, s: float, g1: list, g2: list) -> None:
+        cexp, expm1 = cmath.exp, math.expm1
+        i = 0
+        for resonant, lam, c1, c2, c3 in self.cases:
+            if resonant:
+                q = cexp(lam * s)
+                qi = q.imag
+                g1[i] = (1.0 - q.real + qi * c2) * c1
+                g2[i] = qi * c3
+            elif c1 > 0.0:            # rigid body with viscous pole at -a, c1 = a
+                h = -expm1(-c1 * s) / c1
+                g2[i] = h
+                g1[i] = (s - h) / c1
+            else:                     # double integrator
+                g2[i] = s
+                g1[i] = 0.5 * s * s
+            i += 1
+
+
+def discrete_response(P, G, n0, n1, f_hz, T) -> np.ndarray:
+    """Frequency response of the discretised blocks at z = e^{j 2 pi f T}.
+
+    ``P`` = (P11, P12, P21, P22), ``G`` = (G1, G2), each an array over blocks.
+    G_d(z) = sum_b [n0 n1] (z I - Phi_b)^{-1} Gamma_b.
+    """
+    z = np.exp(2j * np.pi * np.asarray(f_hz, float) * T)[:, None]
+    P11, P12, P21, P22 = (np.asarray(x)[None, :] for x in P)
+    G1, G2 = (np.asarray(x)[None, :] for x in G)
+    a, b, c, d = z - P11, -P12, -P21, z - P22
+    det = a * d - b * c
+    x1 = (d * G1 - b * G2) / det
+    x2 = (-c * G1 + a * G2) / det
+    return (np.asarray(n0)[None, :] * x1 + np.asarray(n1)[None, :] * x2).sum(axis=1)

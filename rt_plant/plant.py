@@ -1,0 +1,311 @@
+"""The plant stepping object, shared by the offline simulation and the real-time emulator.
+
+Mathematics (eq. (1) of the paper, the linear part replaced by the identified model):
+
+    w(t)   = u(t) + F_d(t) - F_hys(t) - B_v y'(t) - F_c(t)        [A, current-equivalent]
+    y      = G(s) w,      G(s) = sum_b (n1_b s + n0_b)/(s^2 + alpha1_b s + alpha0_b)
+    y_m    = y + RRO + NRRO + n                                      [m]
+
+* the linear part is stepped with the exact ZOH update of :mod:`rt_plant.linear`, with
+  the split-period term H(tau) (u_new - u_old) for a command arriving tau*T after the
+  tick (exact for an input that switches at tau);
+* the forces F_d, F_hys, B_v y', F_c are evaluated at the tick and held over the period
+  (first-order hold of the nonlinear terms, error O(T) in the force, documented);
+* Coulomb friction F_c = A_f Sign(y') with a Karnopp stick band: while the rigid-body
+  velocity is inside +/- ``stick_velocity`` and the period-averaged applied force
+  |u_avg + F_d - F_hys| <= A_f, the pivot sticks: the input is zero over the period and
+  the rigid-body velocity state is reset to zero. This is why friction does not chatter
+  at rest (a plain Sign(y') would flip every sample around y' = 0). Outside the band
+  F_c = A_f sign(y'), inside it but breaking away F_c = A_f sign(applied force);
+* pivot hysteresis: Dahl model of order 1, dF/dx = sigma (1 - F/f_c sgn(dx)), integrated
+  exactly over each period's (monotone) rigid-body displacement dx:
+  F <- s f_c + (F - s f_c) exp(-sigma |dx| / f_c), s = sgn(dx);
+* the amplifier saturates the command at +/- ``current_limit`` (counted by the caller).
+
+Generic over its numeric state. The same :meth:`Plant.step` runs on plain floats (one
+plant, for the real-time loop) and on numpy arrays of shape (n_runs,) (a batch of
+perturbed plants stepped together, for the robust verification): the numeric
+operations come from ``self._ops`` (:data:`FLOAT_OPS` or :data:`ARRAY_OPS`); there is no
+second, batched copy of the math.
+"""
+from __future__ import annotations
+
+import math
+from array import array
+from dataclasses import dataclass
+
+import numpy as np
+
+from .disturbance import Disturbance, force_at, nrro_filters
+from .linear import SplitGamma, gamma, zoh
+from .spec import PlantSpec
+
+
+def _clip_float(x, lo, hi):
+    return lo if x < lo else hi if x > hi else x
+
+
+class _FloatOps:
+    """Scalar operations on Python floats (fast path for one plant)."""
+
+    clip = staticmethod(_clip_float)
+    copysign = staticmethod(math.copysign)
+    exp = staticmethod(math.exp)
+
+
+class _ArrayOps:
+    """The same operations on numpy arrays (a batch of plants)."""
+
+    clip = staticmethod(np.clip)
+    copysign = staticmethod(np.copysign)
+    exp = staticmethod(np.exp)
+
+
+FLOAT_OPS = _FloatOps()
+ARRAY_OPS = _ArrayOps()
+
+
+@dataclass
+class PlantParams:
+    """Numeric parameters of one plant (floats) or of a batch (arrays of shape (n,)).
+
+    Per block b: alpha0[b], alpha1[b], n0[b], n1[b]; friction, hysteresis and the
+    amplifier limit. ``rigid`` is the index of the rigid-body block (pole at 0).
+    """
+
+    alpha0: list
+    alpha1: list
+    n0: list
+    n1: list
+    rigid: int
+    viscous: object
+    coulomb: object
+    stick_velocity: object
+    hyst_fc: object
+    hyst_sigma: object
+    current_limit: object
+    n_runs: int | None = None
+
+    @classmethod
+    def nominal(cls, spec: PlantSpec) -> "PlantParams":
+        rigid = [i for i, b in enumerate(spec.blocks) if b.alpha0 == 0.0]
+        if len(rigid) != 1:
+            raise ValueError(f"{spec.path}: a VCM plant needs exactly one rigid-body section "
+                             f"(a pole at the origin), found {len(rigid)}")
+        h = spec.hysteresis
+        return cls(alpha0=[b.alpha0 for b in spec.blocks], alpha1=[b.alpha1 for b in spec.blocks],
+                   n0=[b.n0 for b in spec.blocks], n1=[b.n1 for b in spec.blocks], rigid=rigid[0],
+                   viscous=spec.friction.viscous, coulomb=spec.friction.coulomb,
+                   stick_velocity=spec.friction.stick_velocity,
+                   hyst_fc=h.f_c if h.model == "dahl" else 0.0,
+                   hyst_sigma=h.sigma if h.model == "dahl" else 0.0,
+                   current_limit=spec.current_limit)
+
+    def select(self, j: int) -> "PlantParams":
+        """Run ``j`` of a batch as a single plant of plain floats."""
+        if self.n_runs is None:
+            return self
+        f = lambda v: float(np.asarray(v)[j]) if np.ndim(v) else float(v)  # noqa: E731
+        return PlantParams(alpha0=[f(v) for v in self.alpha0], alpha1=[f(v) for v in self.alpha1],
+                           n0=[f(v) for v in self.n0], n1=[f(v) for v in self.n1], rigid=self.rigid,
+                           viscous=f(self.viscous), coulomb=f(self.coulomb),
+                           stick_velocity=f(self.stick_velocity), hyst_fc=f(self.hyst_fc),
+                           hyst_sigma=f(self.hyst_sigma), current_limit=f(self.current_limit),
+                           n_runs=None)
+
+
+class Plant:
+    """One plant (floats) or a batch of plants (arrays), stepped at period ``dt``.
+
+    ``reset(seed)`` -> the sample at k = 0; ``step(u, tau)`` advances one period with the
+    command ``u`` arriving ``tau * dt`` after the tick (``tau=None``: the fixed
+    ``delay_fraction`` given at construction) and returns the sample at k + 1:
+    ``(y, y_m, rro, nrro, f_d, noise)`` — true head position, measured position and the
+    parts of the measurement (m), and the force disturbance (A).
+    """
+
+    def __init__(self, spec: PlantSpec, dt: float, disturbance: Disturbance | None = None, *,
+                 params: PlantParams | None = None, delay_fraction: float = 0.0,
+                 horizon: int = 1 << 20):
+        if not 0.0 <= delay_fraction < 1.0:
+            raise ValueError(f"delay_fraction must be in [0, 1), got {delay_fraction}")
+        self.spec, self.dt = spec, float(dt)
+        self.dist = disturbance or Disturbance()
+        self.params = params or PlantParams.nominal(spec)
+        self.n_runs = self.params.n_runs
+        self._ops = FLOAT_OPS if self.n_runs is None else ARRAY_OPS
+        self.horizon = int(horizon)
+        self.delay_fraction = float(delay_fraction)
+        p = self.params
+        nb = len(p.alpha0)
+        self.nb = nb
+        a0 = np.array([np.broadcast_to(v, self._shape()) for v in p.alpha0], float)
+        a1 = np.array([np.broadcast_to(v, self._shape()) for v in p.alpha1], float)
+        P11, P12, P21, P22, G1, G2 = zoh(a0, a1, self.dt)
+        H1, H2 = gamma(a0, a1, (1.0 - self.delay_fraction) * self.dt)
+        conv = self._convert
+        self._coef = [tuple(conv(M[b]) for M in (P11, P12, P21, P22, G1, G2)) for b in range(nb)]
+        self._P = (P11, P12, P21, P22)
+        self._G = (G1, G2)
+        self.h1 = [conv(H1[b]) for b in range(nb)]
+        self.h2 = [conv(H2[b]) for b in range(nb)]
+        self._h1_fixed, self._h2_fixed = list(self.h1), list(self.h2)
+        self._c = [(conv(np.broadcast_to(p.n0[b], self._shape())),
+                    conv(np.broadcast_to(p.n1[b], self._shape()))) for b in range(nb)]
+        rb = p.rigid
+        n0r, n1r = self._c[rb]
+        # rigid-body velocity y_r' = n0 x2 + n1 x2', x2' = -alpha1 x2 (+ w, not counted)
+        self._rv = n0r - n1r * conv(np.broadcast_to(p.alpha1[rb], self._shape()))
+        self._split = SplitGamma([float(v) for v in p.alpha0], [float(v) for v in p.alpha1]) \
+            if self.n_runs is None else None
+        self._nrro = nrro_filters(self.dist.nrro, self.dt)
+        self._hyst = bool(np.any(np.asarray(p.hyst_fc) > 0))
+        if self._hyst and not np.all(np.asarray(p.hyst_fc) > 0):
+            raise ValueError("hysteresis f_c must be > 0 for every plant of a batch, or 0 for all")
+        self._w_s = 2.0 * math.pi * spec.spindle_hz
+        self._rro = [(float(h.harmonic), h.amplitude_m, math.radians(h.phase_deg)) for h in self.dist.rro]
+        self.reset(0)
+
+    # ------------------------------------------------------------------ helpers
+    def _shape(self):
+        return () if self.n_runs is None else (self.n_runs,)
+
+    def _convert(self, v):
+        return float(v) if self.n_runs is None else np.array(v, dtype=float)
+
+    def _zeros(self):
+        return 0.0 if self.n_runs is None else np.zeros(self.n_runs)
+
+    def _normals(self, seeds) -> object:
+        """Unit normals for k = 0 .. horizon-1: an ``array('d')`` or a (horizon, n) array."""
+        if self.n_runs is None:
+            return array("d", np.random.default_rng(seeds).standard_normal(self.horizon))
+        cols = [np.random.default_rng(s).standard_normal(self.horizon) for s in seeds]
+        return np.stack(cols, axis=1)
+
+    # ------------------------------------------------------------------ public
+    def reset(self, seed=0):
+        """Zero state, fresh noise streams from ``seed`` (one seed, or one per run).
+
+        The noise of stream i (0: sensor, 1..: NRRO filters) comes from
+        ``numpy.random.SeedSequence([seed, i])``, so run j of a batch seeded with
+        ``seeds[j]`` sees exactly the noise of a single plant seeded with ``seeds[j]``.
+        """
+        if self.n_runs is None:
+            seeds_of = lambda i: np.random.SeedSequence([int(seed), i])  # noqa: E731
+        else:
+            seeds = list(seed) if np.ndim(seed) else [int(seed) + j for j in range(self.n_runs)]
+            if len(seeds) != self.n_runs:
+                raise ValueError(f"{len(seeds)} seeds for {self.n_runs} runs")
+            seeds_of = lambda i: [np.random.SeedSequence([int(s), i]) for s in seeds]  # noqa: E731
+        self.noise_sensor = self._normals(seeds_of(0)) if self.dist.sensor_noise_m > 0 else None
+        self.noise_nrro = [self._normals(seeds_of(1 + i)) for i in range(len(self._nrro))]
+        z = self._zeros
+        self.x1 = [z() for _ in range(self.nb)]
+        self.x2 = [z() for _ in range(self.nb)]
+        self.z1 = [z() for _ in self._nrro]
+        self.z2 = [z() for _ in self._nrro]
+        self.u_old = z()
+        self.F_hys = z()
+        self.y = z()
+        self.y_r = z()
+        self.stuck = False if self.n_runs is None else np.zeros(self.n_runs, bool)
+        self.k = 0
+        self.t = 0.0
+        return self._measure(z())
+
+    def _measure(self, f_d):
+        """The measurement at the current tick: (y, y_m, rro, nrro, f_d, noise)."""
+        t, k = self.t, self.k % self.horizon
+        rro = 0.0
+        for h, a, ph in self._rro:
+            rro += a * math.sin(h * self._w_s * t + ph)
+        nrro = 0.0
+        for (_, _, _, _, _, _, c1, c2), z1, z2 in zip(self._nrro, self.z1, self.z2):
+            nrro = nrro + c1 * z1 + c2 * z2
+        noise = self.dist.sensor_noise_m * self.noise_sensor[k] if self.noise_sensor is not None else 0.0
+        y = self.y
+        return y, y + rro + nrro + noise, rro, nrro, f_d, noise
+
+    def set_arrival(self, tau: float) -> None:
+        """Prepare H(tau) for a command arriving ``tau * dt`` after the tick (one plant)."""
+        if tau == self.delay_fraction:
+            self.h1[:], self.h2[:] = self._h1_fixed, self._h2_fixed
+        else:
+            self._split.eval((1.0 - tau) * self.dt, self.h1, self.h2)
+
+    def step(self, u, tau=None):
+        """Advance one period; ``u`` arrives at ``tau * dt`` after the tick. See class doc."""
+        ops = self._ops
+        p = self.params
+        dt = self.dt
+        if tau is None:
+            tau = self.delay_fraction
+        elif tau != self.delay_fraction:
+            if self._split is None:
+                raise ValueError("a per-step arrival fraction needs a single plant; "
+                                 "a batch uses its fixed delay_fraction")
+            self._split.eval((1.0 - tau) * dt, self.h1, self.h2)
+        ilim = p.current_limit
+        u_new = ops.clip(u, -ilim, ilim)
+        u_old = self.u_old
+        f_d = force_at(self.dist.force, self.t) if self.dist.force else 0.0
+        rb = p.rigid
+        x1, x2 = self.x1, self.x2
+        # forces at the tick, held over the period; v = rigid-body velocity
+        v = self._rv * x2[rb]
+        F_hys = self.F_hys
+        F_v = p.viscous * v
+        applied = u_old * tau + u_new * (1.0 - tau) + f_d - F_hys - F_v
+        A_f = p.coulomb
+        slow = abs(v) < p.stick_velocity
+        stuck = slow & (abs(applied) <= A_f)                        # Karnopp: pivot sticks
+        F_c = A_f * ops.copysign(1.0, slow * applied + (1.0 - slow) * v)   # A_f Sign(y'), eq. (1)
+        on = 1.0 - stuck
+        w = (u_old + f_d - F_hys - F_v - F_c) * on                  # eq. (1) input, A
+        du = (u_new - u_old) * on
+        x2[rb] = x2[rb] * on
+        self.stuck = stuck
+        # exact ZOH update of every block with the split-period term (linear.py)
+        y = 0.0
+        h1, h2 = self.h1, self.h2
+        b = 0
+        for P11, P12, P21, P22, G1, G2 in self._coef:
+            a, c = x1[b], x2[b]
+            a, c = P11 * a + P12 * c + G1 * w + h1[b] * du, P21 * a + P22 * c + G2 * w + h2[b] * du
+            x1[b] = a
+            x2[b] = c
+            n0, n1 = self._c[b]
+            y = y + n0 * a + n1 * c
+            b += 1
+        if self._hyst:   # Dahl model, exact over this period's rigid-body displacement dx
+            n0, n1 = self._c[rb]
+            y_r = n0 * x1[rb] + n1 * x2[rb]
+            fc = p.hyst_fc
+            dx = y_r - self.y_r
+            s = ops.copysign(1.0, dx)
+            self.F_hys = s * fc + (F_hys - s * fc) * ops.exp(-p.hyst_sigma * abs(dx) / fc)
+            self.y_r = y_r
+        self.y = y
+        # NRRO shaping filters, driven by this period's held noise sample
+        if self._nrro:
+            k = self.k % self.horizon
+            z1, z2 = self.z1, self.z2
+            i = 0
+            for P11, P12, P21, P22, G1, G2, _, _ in self._nrro:
+                n = self.noise_nrro[i][k]
+                a, c = z1[i], z2[i]
+                z1[i] = P11 * a + P12 * c + G1 * n
+                z2[i] = P21 * a + P22 * c + G2 * n
+                i += 1
+        self.u_old = u_new
+        self.k += 1
+        self.t = self.k * dt
+        return self._measure(f_d)
+
+    # ------------------------------------------------------------------ analysis
+    def discrete_response(self, f_hz) -> np.ndarray:
+        """Frequency response of the ZOH-discretised linear part (one plant)."""
+        from .linear import discrete_response
+        return discrete_response(self._P, self._G, [c[0] for c in self._c], [c[1] for c in self._c],
+                                 f_hz, self.dt)

@@ -1,0 +1,270 @@
+"""hdd_hil.rt and hdd_hil.floor: behaviour only, no timing-value assertions
+(the machine is a noisy shared VM)."""
+from __future__ import annotations
+
+import gc
+import math
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from hdd_hil import floor, rt
+from hdd_hil.errors import UserError
+
+
+@pytest.fixture
+def restore_affinity():
+    saved = os.sched_getaffinity(0)
+    yield
+    os.sched_setaffinity(0, saved)
+
+
+@pytest.fixture
+def restore_sched():
+    yield
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        rt.sched_other()
+
+
+# ---------------------------------------------------------------- Waiter
+
+
+@pytest.mark.parametrize("spin_ns", [0, 20_000, 200_000])
+def test_waiter_never_returns_before_deadline(spin_ns):
+    w = rt.Waiter(spin_ns=spin_ns)
+    now = rt.clock_ns()
+    deadlines = [now + 30_000 * (k + 1) for k in range(200)]
+    got = [w.wait_until(d) for d in deadlines]
+    for d, r in zip(deadlines, got):
+        assert r >= d
+    assert all(b >= a for a, b in zip(got, got[1:]))  # one monotonic clock
+
+
+def test_waiter_rt_never_returns_before_deadline(restore_sched):
+    w = rt.Waiter(spin_ns=10_000, rt=True)
+    assert isinstance(w.rt_message, str) and w.rt_message
+    base = rt.clock_ns()
+    for k in range(100):
+        d = base + 60_000 * (k + 1)
+        assert w.wait_until(d) >= d
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER  # never left at FIFO
+
+
+def test_waiter_past_deadline_returns_at_once_and_counts():
+    w = rt.Waiter(spin_ns=0)
+    d = rt.clock_ns() - 1_000_000
+    assert w.wait_until(d) >= d
+    assert w.late_on_entry == 1
+
+
+def test_waiter_rejects_negative_spin():
+    with pytest.raises(UserError):
+        rt.Waiter(spin_ns=-1)
+
+
+def test_clock_is_monotonic():
+    assert time.get_clock_info("monotonic").implementation.startswith("clock_gettime(CLOCK_MONOTONIC")
+    assert rt.clock_ns is time.monotonic_ns
+
+
+# ---------------------------------------------------------------- scheduling
+
+
+def test_try_sched_fifo_and_back(restore_sched):
+    ok, msg = rt.try_sched_fifo(10)
+    assert isinstance(msg, str) and msg
+    if ok:
+        assert os.sched_getscheduler(0) == os.SCHED_FIFO
+    rt.sched_other()
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+
+
+def test_try_sched_fifo_bad_priority():
+    with pytest.raises(UserError, match="priority"):
+        rt.try_sched_fifo(1000)
+
+
+def test_fifo_switch_measurement(restore_sched):
+    r = floor.measure_fifo_switch(n=50)
+    assert isinstance(r["ok"], bool)
+    if r["ok"]:
+        assert r["pair_us"]["n"] == 50
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+
+
+# ---------------------------------------------------------------- gc
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_gc_frozen_restores_state(enabled):
+    was = gc.isenabled()
+    try:
+        gc.enable() if enabled else gc.disable()
+        freeze0 = gc.get_freeze_count()
+        with rt.gc_frozen():
+            assert not gc.isenabled()
+            assert gc.get_freeze_count() > 0
+        assert gc.isenabled() == enabled
+        assert gc.get_freeze_count() == freeze0
+    finally:
+        gc.enable() if was else gc.disable()
+
+
+def test_gc_frozen_restores_on_exception():
+    assert gc.isenabled()
+    with pytest.raises(RuntimeError):
+        with rt.gc_frozen():
+            raise RuntimeError("boom")
+    assert gc.isenabled()
+    assert gc.get_freeze_count() == 0
+
+
+# ---------------------------------------------------------------- statistics
+
+
+def test_summarize_us_known_data():
+    vals_us = np.arange(1, 1001, dtype=float)  # 1..1000 us
+    s = rt.summarize_us(vals_us * 1000)  # given in ns
+    assert s["n"] == 1000
+    assert s["max"] == pytest.approx(1000.0)
+    assert s["p50"] == pytest.approx(500.5)        # linear interpolation
+    assert s["p99"] == pytest.approx(990.01)
+    assert s["p999"] == pytest.approx(999.001)
+    s2 = rt.summarize_us(vals_us, unit="us")
+    for k in ("p50", "p99", "p999", "max"):
+        assert s2[k] == pytest.approx(s[k])
+
+
+def test_summarize_us_ignores_nan_and_handles_empty():
+    s = rt.summarize_us([1000.0, float("nan"), 3000.0])
+    assert s["n"] == 2 and s["p50"] == pytest.approx(2.0) and s["max"] == pytest.approx(3.0)
+    e = rt.summarize_us([float("nan")])
+    assert e["n"] == 0 and math.isnan(e["p50"]) and math.isnan(e["max"])
+    with pytest.raises(UserError):
+        rt.summarize_us([1.0], unit="furlong")
+
+
+def test_percentiles_recorder():
+    p = rt.Percentiles(4)
+    for v in (1000, 2000, 3000, 4000, 5000):
+        p.record(v)
+    assert p.n == 4 and p.dropped == 1
+    s = p.summarize_us()
+    assert s["max"] == pytest.approx(4.0) and s["p50"] == pytest.approx(2.5)
+
+
+# ---------------------------------------------------------------- affinity
+
+
+def test_pin_to_valid_core(restore_affinity):
+    core = min(os.sched_getaffinity(0))
+    msg = rt.pin_to_core(core)
+    assert isinstance(msg, str)
+    if (os.cpu_count() or 1) > 1:
+        assert os.sched_getaffinity(0) == {core}
+        assert str(core) in msg
+
+
+def test_pin_to_none_is_noop(restore_affinity):
+    before = os.sched_getaffinity(0)
+    assert "not pinned" in rt.pin_to_core(None)
+    assert os.sched_getaffinity(0) == before
+
+
+def test_pin_to_invalid_core_is_clear_error(restore_affinity):
+    if (os.cpu_count() or 1) <= 1:
+        pytest.skip("one core: pinning is a no-op")
+    before = os.sched_getaffinity(0)
+    with pytest.raises(UserError, match=r"core 4096: no such core"):
+        rt.pin_to_core(4096)
+    with pytest.raises(UserError, match="core -1"):
+        rt.pin_to_core(-1)
+    assert os.sched_getaffinity(0) == before
+
+
+# ---------------------------------------------------------------- memory
+
+
+def test_lock_memory_in_subprocess():
+    # mlockall(MCL_FUTURE) would stay on the test process: do it elsewhere
+    code = "from hdd_hil import rt; m = rt.lock_memory(); print(m); print(rt.unlock_memory())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=30, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert out.returncode == 0, out.stderr
+    assert "memory" in out.stdout
+
+
+# ---------------------------------------------------------------- floor
+
+
+def test_busy_loop_counts_are_consistent():
+    r = floor.measure_busy_loop(0.3, thresholds_us=(1, 20, 50, 100, 1000), period_us=50)
+    counts = [r["gaps"][k] for k in ("1", "20", "50", "100", "1000")]
+    assert all(a >= b for a, b in zip(counts, counts[1:]))
+    assert all(c >= 0 for c in counts)
+    assert r["gaps_over_period"] == r["gaps"]["50"]
+    assert r["iterations"] > 0 and r["duration_s"] >= 0.3
+    assert r["max_gap_us"] >= r["iteration_us"]["p99"] >= r["iteration_us"]["p50"] > 0
+    if r["worst_gaps_us"]:
+        assert r["max_gap_us"] == pytest.approx(max(r["worst_gaps_us"]))
+    rates = list(r["gaps_per_s"].values())
+    assert all(a >= b for a, b in zip(rates, rates[1:]))
+
+
+def test_busy_loop_rejects_bad_args():
+    with pytest.raises(UserError):
+        floor.measure_busy_loop(0)
+    with pytest.raises(UserError):
+        floor.measure_busy_loop(0.1, thresholds_us=(0,))
+
+
+def test_sleep_wakeup_shape():
+    r = floor.measure_sleep_wakeup(0.2, 500, spin_us=50)
+    L = r["lateness_us"]
+    assert r["wakeups"] == L["n"] > 0
+    assert L["p50"] >= 0  # never early
+    assert 0 <= r["late_over_period"] <= r["wakeups"]
+    assert 0.0 <= r["skipped_fraction"] < 1.0
+
+
+HIST = """# Histogram
+000000 000000
+000001 000010
+000002 000080
+000003 000009
+# Total: 000000099
+# Min Latencies: 00001
+# Avg Latencies: 00002
+# Max Latencies: 00950
+# Histogram Overflows: 00001
+# Histogram Overflow at cycle number:
+# Thread 0: 00042
+"""
+
+
+def test_parse_cyclictest_histogram():
+    r = floor.parse_cyclictest_histogram(HIST)
+    assert r["cycles"] == 100 and r["overflows"] == 1
+    assert (r["min_us"], r["avg_us"], r["max_us"]) == (1.0, 2.0, 950.0)
+    assert r["p50_us"] == 2.0 and r["p99_us"] == 3.0
+    assert math.isinf(r["p999_us"])  # in the overflow
+
+
+def test_run_cyclictest_absent_or_parsed(monkeypatch):
+    monkeypatch.setattr(floor.shutil, "which", lambda name: None)
+    assert floor.run_cyclictest(1, 100) is None
+
+
+@pytest.mark.skipif(floor.cyclictest_path() is None, reason="cyclictest (rt-tests) not installed")
+def test_run_cyclictest_real():
+    r = floor.run_cyclictest(1, 1000, hist_max_us=10_000)
+    assert r is not None and isinstance(r["ok"], bool)
+    if r["ok"]:
+        assert r["cycles"] > 0 and r["overflows"] >= 0
+        assert r["min_us"] <= r["max_us"]
+    else:
+        assert r["error"]
