@@ -163,7 +163,10 @@ class SystemProbe:
 
         try:
             if self.netdev_state(name) == "absent":
-                run("modprobe", "vcan")  # may be built in, or absent: ip link add decides
+                try:
+                    run("modprobe", "vcan")  # may be built in, or missing: ip link add decides
+                except (OSError, subprocess.SubprocessError):
+                    pass
                 r = run("ip", "link", "add", "dev", name, "type", "vcan")
                 if r.returncode:
                     return f"`ip link add dev {name} type vcan` failed: {r.stderr.strip() or r.returncode}"
@@ -188,6 +191,8 @@ class BusChoice:
     channel: str | None
     reason: str
     options: Mapping[str, Any] = field(default_factory=dict)
+    #: ``auto`` found (or made) vcan0 itself: if it will not open, fall back to udp_multicast.
+    probed: bool = False
 
     @property
     def spec(self) -> str:
@@ -217,7 +222,9 @@ def choose_bus(spec: str | BusSpec = "auto", *, probe: Probe | None = None) -> B
         channel = options.pop("channel", None)
         why = f"python-can configuration (CAN_INTERFACE={interface})"
         if interface == "udp_multicast":
-            options.pop("hop_limit", 0) and _refuse_hop_limit(options.get("hop_limit", 1))
+            hop_limit = options.pop("hop_limit", 0)
+            if hop_limit != 0:
+                _refuse_hop_limit(hop_limit)
             group, port = parse_group(f"udp_multicast:{channel}", str(channel) if channel else None)
             port = int(options.pop("port", port))
             choice = _multicast_choice(group, port, why)
@@ -226,13 +233,13 @@ def choose_bus(spec: str | BusSpec = "auto", *, probe: Probe | None = None) -> B
         return BusChoice(interface, channel, f"{interface}:{channel}: {why}", options)
     state = probe.netdev_state(DEFAULT_VCAN)
     if state == "up":
-        return BusChoice("socketcan", DEFAULT_VCAN, f"socketcan:{DEFAULT_VCAN}: it exists and is up")
+        return BusChoice("socketcan", DEFAULT_VCAN, f"socketcan:{DEFAULT_VCAN}: it exists and is up", probed=True)
     if state == "not-can":
         return _multicast_choice(DEFAULT_GROUP, DEFAULT_PORT, f"{DEFAULT_VCAN} exists but is not a CAN device")
     why = probe.create_vcan(DEFAULT_VCAN)
     if why is None:
         done = "created it" if state == "absent" else "brought it up"
-        return BusChoice("socketcan", DEFAULT_VCAN, f"socketcan:{DEFAULT_VCAN}: {done} (root)")
+        return BusChoice("socketcan", DEFAULT_VCAN, f"socketcan:{DEFAULT_VCAN}: {done} (root)", probed=True)
     return _multicast_choice(DEFAULT_GROUP, DEFAULT_PORT, f"no {DEFAULT_VCAN} ({state}; {why})")
 
 
@@ -273,8 +280,7 @@ def open_bus(
         return _open(choice, node, filters, options), choice
     except (can.CanError, OSError, ValueError, TypeError) as exc:
         failure = f"{choice.spec} could not be opened ({_one_line(exc)})"
-        auto = isinstance(spec, BusSpec) and spec.interface == "auto" or spec == "auto"
-        if not (auto and choice.interface == "socketcan" and choice.reason.startswith("socketcan:")):
+        if not choice.probed:
             raise UserError(f"bus {failure}") from None
     fallback = _multicast_choice(DEFAULT_GROUP, DEFAULT_PORT, failure)
     try:
@@ -363,10 +369,10 @@ class HostLocalMulticastBus(can.BusABC):
         return self._tx.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL)
 
     def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
-        exact = filters and all(
-            f.get("can_mask") == 0x7FF and not f.get("extended", False) and f["can_id"] <= 0x7FF for f in filters
+        exact = bool(filters) and all(
+            f.get("can_mask") == 0x7FF and f.get("extended") is False and f["can_id"] <= 0x7FF for f in filters or ()
         )
-        self._ids = frozenset(f["can_id"] for f in filters) if exact and filters else None
+        self._ids = frozenset(f["can_id"] for f in filters or ()) if exact else None
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         sock = self._rx

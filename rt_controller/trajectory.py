@@ -190,6 +190,10 @@ class SmartSeek:
                 tau * tau * (self._v2 + tau * (self._v3 + tau * self._v4)),
                 tau * (self._a1 + tau * (self._a2 + tau * self._a3)))
 
+    def target_at(self, t: float) -> float:
+        """Target position [m] of the seek in progress at ``t`` (for a mode-switching servo)."""
+        return self.final_position_m if t > self.start_s else self.y0_m
+
     def sample(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Vectorised :meth:`at` over an array of times (same values, offline use)."""
         t = np.asarray(t, dtype=float)
@@ -233,6 +237,9 @@ class Hold:
 
     def at(self, t: float) -> tuple[float, float, float]:
         return self._out
+
+    def target_at(self, t: float) -> float:
+        return self.position_m
 
     def sample(self, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         t = np.asarray(t, dtype=float)
@@ -479,6 +486,10 @@ class Workload:
     def target_track(self, t: float) -> int:
         """Track the head is on (dwell) or heading to (seek) at time ``t``."""
         return self._to[self._index(t)]
+
+    def target_at(self, t: float) -> float:
+        """Target position [m] of the segment containing ``t``."""
+        return self.segments[self._index(t)].trajectory.final_position_m
 
     def is_following(self, t: float) -> bool:
         """True while in a track-following dwell."""

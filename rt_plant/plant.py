@@ -12,7 +12,8 @@ Mathematics (eq. (1) of the paper, the linear part replaced by the identified mo
 * the forces F_d, F_hys, B_v y', F_c are evaluated at the tick and held over the period
   (first-order hold of the nonlinear terms, error O(T) in the force, documented);
 * Coulomb friction F_c = A_f Sign(y') with a Karnopp stick band: while the rigid-body
-  velocity is inside +/- ``stick_velocity`` and the period-averaged applied force
+  velocity is inside +/- v_band = max(``stick_velocity``, |n0_r| A_f T) (the velocity
+  change friction itself makes in one period) and the period-averaged applied force
   |u_avg + F_d - F_hys| <= A_f, the pivot sticks: the input is zero over the period and
   the rigid-body velocity state is reset to zero. This is why friction does not chatter
   at rest (a plain Sign(y') would flip every sample around y' = 0). Outside the band
@@ -25,7 +26,7 @@ Mathematics (eq. (1) of the paper, the linear part replaced by the identified mo
 Generic over its numeric state. The same :meth:`Plant.step` runs on plain floats (one
 plant, for the real-time loop) and on numpy arrays of shape (n_runs,) (a batch of
 perturbed plants stepped together, for the robust verification): the numeric
-operations come from ``self._ops`` (:data:`FLOAT_OPS` or :data:`ARRAY_OPS`); there is no
+operations come from ``self._ops`` (:mod:`hdd_hil.ops`); there is no
 second, batched copy of the math.
 """
 from __future__ import annotations
@@ -36,33 +37,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hdd_hil.ops import ARRAY_OPS, FLOAT_OPS
+
 from .disturbance import Disturbance, force_at, nrro_filters
 from .linear import SplitGamma, gamma, zoh
 from .spec import PlantSpec
-
-
-def _clip_float(x, lo, hi):
-    return lo if x < lo else hi if x > hi else x
-
-
-class _FloatOps:
-    """Scalar operations on Python floats (fast path for one plant)."""
-
-    clip = staticmethod(_clip_float)
-    copysign = staticmethod(math.copysign)
-    exp = staticmethod(math.exp)
-
-
-class _ArrayOps:
-    """The same operations on numpy arrays (a batch of plants)."""
-
-    clip = staticmethod(np.clip)
-    copysign = staticmethod(np.copysign)
-    exp = staticmethod(np.exp)
-
-
-FLOAT_OPS = _FloatOps()
-ARRAY_OPS = _ArrayOps()
 
 
 @dataclass
@@ -150,12 +129,17 @@ class Plant:
         self.h1 = [conv(H1[b]) for b in range(nb)]
         self.h2 = [conv(H2[b]) for b in range(nb)]
         self._h1_fixed, self._h2_fixed = list(self.h1), list(self.h2)
+        self._h_stale = False   # True while h1, h2 hold a per-step tau's H, not the fixed one
         self._c = [(conv(np.broadcast_to(p.n0[b], self._shape())),
                     conv(np.broadcast_to(p.n1[b], self._shape()))) for b in range(nb)]
         rb = p.rigid
         n0r, n1r = self._c[rb]
         # rigid-body velocity y_r' = n0 x2 + n1 x2', x2' = -alpha1 x2 (+ w, not counted)
         self._rv = n0r - n1r * conv(np.broadcast_to(p.alpha1[rb], self._shape()))
+        # Karnopp stick band: at least the velocity change that A_f makes in one period
+        # (|n0_r| A_f T), else a plain Sign(v) would reverse v every sample (chatter).
+        self._v_band = np.maximum(p.stick_velocity, np.abs(n0r) * np.asarray(p.coulomb) * self.dt)
+        self._v_band = float(self._v_band) if self.n_runs is None else np.broadcast_to(self._v_band, self._shape()).copy()
         self._split = SplitGamma([float(v) for v in p.alpha0], [float(v) for v in p.alpha1]) \
             if self.n_runs is None else None
         self._nrro = nrro_filters(self.dist.nrro, self.dt)
@@ -241,11 +225,15 @@ class Plant:
         dt = self.dt
         if tau is None:
             tau = self.delay_fraction
-        elif tau != self.delay_fraction:
+        if tau != self.delay_fraction:
             if self._split is None:
                 raise ValueError("a per-step arrival fraction needs a single plant; "
                                  "a batch uses its fixed delay_fraction")
             self._split.eval((1.0 - tau) * dt, self.h1, self.h2)
+            self._h_stale = True
+        elif self._h_stale:   # an earlier per-step tau overwrote H: back to H(delay_fraction)
+            self.h1[:], self.h2[:] = self._h1_fixed, self._h2_fixed
+            self._h_stale = False
         ilim = p.current_limit
         u_new = ops.clip(u, -ilim, ilim)
         u_old = self.u_old
@@ -258,7 +246,7 @@ class Plant:
         F_v = p.viscous * v
         applied = u_old * tau + u_new * (1.0 - tau) + f_d - F_hys - F_v
         A_f = p.coulomb
-        slow = abs(v) < p.stick_velocity
+        slow = abs(v) < self._v_band
         stuck = slow & (abs(applied) <= A_f)                        # Karnopp: pivot sticks
         F_c = A_f * ops.copysign(1.0, slow * applied + (1.0 - slow) * v)   # A_f Sign(y'), eq. (1)
         on = 1.0 - stuck

@@ -1,0 +1,62 @@
+"""Numeric operations for math written once, generic over its numeric state.
+
+The plant and the controllers step either plain Python floats (one loop, fast, for the
+real-time processes) or numpy arrays of shape (n_runs,) (a batch of closed loops
+stepped together). Arithmetic operators work on both; the few functions that differ
+come from one of these two namespaces, chosen once at construction::
+
+    ops = FLOAT_OPS if n_runs is None else ARRAY_OPS
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def _clip_float(x, lo, hi):
+    return lo if x < lo else hi if x > hi else x
+
+
+def _sign_float(x):
+    return 1.0 if x > 0.0 else -1.0 if x < 0.0 else 0.0
+
+
+def _where_float(c, a, b):
+    return a if c else b
+
+
+def _not_float(c):
+    return not c
+
+
+class FloatOps:
+    """Scalar operations on Python floats (fast path for one loop)."""
+
+    clip = staticmethod(_clip_float)
+    copysign = staticmethod(math.copysign)
+    exp = staticmethod(math.exp)
+    sign = staticmethod(_sign_float)
+    where = staticmethod(_where_float)
+    isfinite = staticmethod(math.isfinite)
+    logical_not = staticmethod(_not_float)
+
+
+class ArrayOps:
+    """The same operations on numpy arrays (a batch)."""
+
+    clip = staticmethod(np.clip)
+    copysign = staticmethod(np.copysign)
+    exp = staticmethod(np.exp)
+    sign = staticmethod(np.sign)
+    where = staticmethod(np.where)
+    isfinite = staticmethod(np.isfinite)
+    logical_not = staticmethod(np.logical_not)
+
+
+FLOAT_OPS = FloatOps()
+ARRAY_OPS = ArrayOps()
+
+
+def ops_for(n_runs: int | None):
+    return FLOAT_OPS if n_runs is None else ARRAY_OPS

@@ -1,0 +1,128 @@
+"""Mode-switching control (MSC): PTOS seek, then linear track following (Sec. IV.B).
+
+The paper's printed PTOS profile is garbled (paper-notes.md item 4); this is the
+standard proximate time-optimal servo of Workman (Franklin, Powell & Workman, "Digital
+Control of Dynamic Systems", 3rd ed., Sec. 14.4). With the remaining distance
+e_r = target - y, the head velocity v and the acceleration limit a_max:
+
+    a_cmd = sat_{a_max}( k2 (f(e_r) - v) )
+    f(e)  = (k1/k2) e                                   |e| <= y_l = a_max / k1
+    f(e)  = sgn(e) (sqrt(2 alpha a_max |e|) - a_max/k2)  |e| >  y_l
+    k1 = w_n^2,   k2 = sqrt(2 k1 / alpha)                (f continuous and C^1 at y_l)
+
+with 0 < alpha < 1 the acceleration discount that makes the profile followable
+despite back-EMF and the un-modelled dynamics. The current is u = J a_cmd + B v (the
+simple model (3) with its nominal J, B).
+
+Switching rule (documented choice): from seek to track following once the head is
+within ``switch_tracks`` of the target and slower than ``switch_velocity``; latched
+until the target changes. Track following is the PI + lead of the ARC family's
+feedback at the same 500 Hz crossover,
+
+    u = k_s (k1 e_r - v) + I,     I[k+1] = I[k] + T k_s k1 k_i e_r,
+
+preset at the switch so that the command is continuous (bumpless transfer). The
+velocity is the same backward difference as the ARC family uses. Generic over floats
+and arrays (the batch); mode is per run.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hdd_hil.config import Table
+from hdd_hil.ops import ops_for
+
+from .arc import MODE_FOLLOW, MODE_SEEK
+
+
+@dataclass(frozen=True)
+class MscGains:
+    alpha: float
+    accel_fraction: float
+    w_n: float
+    k_s: float
+    k1: float
+    k_i: float
+    switch_tracks: float
+    switch_velocity: float
+
+
+def msc_gains(t: Table) -> MscGains:
+    m = t.table("msc")
+    alpha = m.float("alpha", positive=True)
+    if alpha >= 1:
+        raise m.error("alpha", f"PTOS needs 0 < alpha < 1, got {alpha:g}")
+    return MscGains(alpha=alpha, accel_fraction=m.float("accel_fraction", positive=True, max=1.0),
+                    w_n=m.float("w_n", positive=True), k_s=m.float("k_s", positive=True),
+                    k1=m.float("k1", positive=True), k_i=m.float("k_i", nonnegative=True),
+                    switch_tracks=m.float("switch_tracks", positive=True),
+                    switch_velocity=m.float("switch_velocity", positive=True))
+
+
+class MSC:
+    """PTOS seek + PI track following with a latched switch. ``step(y, k) -> u``."""
+
+    name = "MSC"
+
+    def __init__(self, gains: MscGains, design, trajectory, dt: float, i_max: float,
+                 track_pitch_m: float, n_runs: int | None = None):
+        self.g, self.design, self.traj, self.dt, self.i_max = gains, design, trajectory, dt, i_max
+        self.n_runs = n_runs
+        self._ops = ops_for(n_runs)
+        self.a_max = gains.accel_fraction * i_max / design.J
+        self.k1p = gains.w_n ** 2                              # PTOS linear-zone gains
+        self.k2p = math.sqrt(2.0 * self.k1p / gains.alpha)
+        self.y_l = self.a_max / self.k1p                       # linear-zone half width
+        self.switch_dist = gains.switch_tracks * track_pitch_m
+        self.theta_hat = (design.J, design.B, 0.0, 0.0)       # fixed nominal model (telemetry)
+        self.reset()
+
+    def reset(self) -> None:
+        z = 0.0 if self.n_runs is None else np.zeros(self.n_runs)
+        self.y_prev = z + self.traj.at(0.0)[0]
+        self.I = z
+        self.following = False if self.n_runs is None else np.zeros(self.n_runs, bool)
+        self.target = self.traj.target_at(0.0)
+        self.p = z
+        self.e = z
+        self.u = z
+        self.mode = MODE_SEEK
+        self.clamps = 0 if self.n_runs is None else np.zeros(self.n_runs, int)
+
+    def step(self, y, k: int):
+        ops, g, dt = self._ops, self.g, self.dt
+        t = k * dt
+        target = self.traj.target_at(t)
+        if target != self.target:                              # a new seek: back to PTOS
+            self.target = target
+            self.following = self.following & False
+        v = (y - self.y_prev) / dt                             # backward-difference velocity
+        self.y_prev = y
+        e_r = target - y                                       # remaining distance
+        # PTOS velocity profile f(e_r) and seek law
+        mag = abs(e_r)
+        lin = (self.k1p / self.k2p) * e_r
+        nonlin = ops.copysign(1.0, e_r) * ((2.0 * g.alpha * self.a_max * ops.where(mag > self.y_l, mag, self.y_l)) ** 0.5
+                                           - self.a_max / self.k2p)
+        f = ops.where(mag <= self.y_l, lin, nonlin)
+        a_cmd = ops.clip(self.k2p * (f - v), -self.a_max, self.a_max)
+        u_seek = self.design.J * a_cmd + self.design.B * v
+        # linear track following (PI + lead on e_r), bumpless at the switch
+        switch = (mag < self.switch_dist) & (abs(v) < g.switch_velocity) & ops.logical_not(self.following)
+        u_fb = g.k_s * (g.k1 * e_r - v)
+        self.I = ops.where(switch, self.u - u_fb, self.I)       # preset: continuous command
+        self.following = self.following | switch
+        u = ops.where(self.following, u_fb + self.I, u_seek)
+        self.I = ops.where(self.following, self.I + dt * g.k_s * g.k1 * g.k_i * e_r, self.I)
+        ilim = self.i_max
+        self.clamps = self.clamps + ((u > ilim) | (u < -ilim))
+        u = ops.clip(u, -ilim, ilim)
+        y_d = self.traj.at(t)[0]
+        self.e = y - y_d
+        self.p = -e_r
+        self.u = u
+        self.mode = ops.where(self.following, MODE_FOLLOW, MODE_SEEK)
+        return u

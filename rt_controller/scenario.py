@@ -1,0 +1,142 @@
+"""Scenarios as data: TOML files under ``rt_controller/scenarios/``.
+
+A scenario names its plant, trajectory, disturbances, duration, sample rate, command
+delay and seed. ``load_scenario`` validates the file (errors name file, key, reason)
+and returns a :class:`Scenario` that builds the plant spec, the disturbance and the
+trajectory for a given sample rate.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from hdd_hil.config import Table, load_toml
+from hdd_hil.errors import UserError
+from rt_plant.disturbance import Disturbance, ForceEvent
+from rt_plant.spec import Friction, PlantSpec, load_plant
+
+from .trajectory import Hold, SmartSeek, Workload, shortest_duration
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+PAPER_SCENARIOS = ("set1", "set2", "set3", "runout", "large-disturbance")
+
+
+def scenario_names() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    path: str
+    description: str
+    plant: PlantSpec
+    rate_hz: float
+    duration_s: float
+    delay_fraction: float
+    seed: int
+    trajectory_kind: str
+    trajectory_table: dict
+    disturbance: Disturbance
+    pes_skip_revs: int = 0
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration_s * self.rate_hz))
+
+    def trajectory(self):
+        """A fresh trajectory object for this scenario (seek, hold or workload)."""
+        t = self.trajectory_table
+        spec, d = self.plant, self.plant.design
+        pitch = spec.track_pitch_m
+        if self.trajectory_kind == "hold":
+            return Hold(t.get("tracks", 0) * pitch, self.duration_s)
+        if self.trajectory_kind == "seek":
+            dist = t["tracks"] * pitch
+            t_f = t.get("seek_time_s", 0.0) or shortest_duration(dist, d.J, d.B, spec.current_limit,
+                                                                 t.get("margin", 0.8))
+            return SmartSeek(dist, t_f, start_s=t.get("start_s", 0.0))
+        return Workload(self.seed, t["n_seeks"], t["max_tracks"], t["dwell_s"], pitch, d.J, d.B,
+                        spec.current_limit, margin=t.get("margin", 0.8))
+
+    def with_plant(self, plant: PlantSpec) -> "Scenario":
+        return replace(self, plant=plant)
+
+
+def resolve_scenario_path(name_or_path: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or "/" in name_or_path:
+        return p
+    cand = SCENARIO_DIR / f"{name_or_path}.toml"
+    if not cand.exists():
+        raise UserError(f"scenario {name_or_path!r}: no such file or shipped scenario "
+                        f"(shipped: {', '.join(scenario_names())})")
+    return cand
+
+
+def load_scenario(name_or_path: str, *, plant: str | None = None, rate_hz: float | None = None,
+                  duration_s: float | None = None) -> Scenario:
+    path = resolve_scenario_path(name_or_path)
+    t = load_toml(path)
+    return parse_scenario(t, plant=plant, rate_hz=rate_hz, duration_s=duration_s)
+
+
+def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Scenario:
+    spec = load_plant(plant or t.str("plant"))
+    ch = t.table("plant_changes", {})
+    gain_scale = ch.float("gain_scale", 1.0, positive=True)
+    if gain_scale != 1.0:
+        spec = spec.with_gain(gain_scale)
+    if ch.has("coulomb"):
+        spec = replace(spec, friction=replace(spec.friction, coulomb=ch.float("coulomb", nonnegative=True)))
+    rate = rate_hz or t.float("rate_hz", 0.0, nonnegative=True) or spec.default_rate_hz
+    if not 5_000 <= rate <= 50_000:
+        raise UserError(f"{t.path}: rate {rate:g} Hz: the servo rate must be within 5 kHz .. 50 kHz")
+    delay = t.float("delay_fraction", 0.0, min=0.0)
+    if delay >= 1.0:
+        raise t.error("delay_fraction", f"must be < 1 (a fraction of the period), got {delay:g}")
+
+    tr = t.table("trajectory")
+    kind = tr.str("kind", choices=("seek", "hold", "workload"))
+    tt: dict = {}
+    if kind in ("seek", "hold"):
+        tt["tracks"] = tr.float("tracks", 0.0)
+    if kind == "seek":
+        if tt["tracks"] == 0:
+            raise tr.error("tracks", "a seek needs a non-zero number of tracks")
+        tt["seek_time_s"] = tr.float("seek_time_s", 0.0, nonnegative=True)
+        tt["margin"] = tr.float("margin", 0.8, positive=True, max=1.0)
+        tt["start_s"] = tr.float("start_s", 0.0, nonnegative=True)
+    if kind == "workload":
+        tt["n_seeks"] = tr.int("n_seeks", min=1)
+        tt["max_tracks"] = tr.int("max_tracks", min=1)
+        tt["dwell_s"] = tr.float("dwell_s", nonnegative=True)
+        tt["margin"] = tr.float("margin", 0.8, positive=True, max=1.0)
+
+    d = t.table("disturbance", {})
+    events = []
+    for ev in (d.tables("force") if d.has("force") and d.raw("force") else []):
+        events.append(ForceEvent(t_on=ev.float("t_on_s", nonnegative=True),
+                                 amplitude_a=ev.float("amplitude_a"),
+                                 t_off=ev.float("t_off_s", math.inf) if ev.has("t_off_s") else math.inf))
+    dist = Disturbance.from_runout(spec.runout, rro=d.bool("rro", False), nrro=d.bool("nrro", False),
+                                   noise=d.bool("sensor_noise", True), force=tuple(events))
+    scn = Scenario(
+        name=t.str("name", t.path.stem), path=str(t.path), description=t.str("description", ""),
+        plant=spec, rate_hz=float(rate), duration_s=0.0, delay_fraction=delay,
+        seed=t.int("seed", 0, min=0), trajectory_kind=kind, trajectory_table=tt,
+        disturbance=dist, pes_skip_revs=t.int("pes_skip_revs", 0, min=0))
+    dur = duration_s or t.float("duration_s", nonnegative=True)
+    if dur == 0.0:
+        if kind != "workload":
+            raise t.error("duration_s", "must be > 0 (0 means 'the workload's own length', workloads only)")
+        dur = scn.trajectory().duration_s
+    return replace(scn, duration_s=float(dur))
+
+
+__all__ = ["Scenario", "load_scenario", "scenario_names", "PAPER_SCENARIOS", "Friction"]

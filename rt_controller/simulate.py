@@ -1,0 +1,200 @@
+"""Closed-loop simulation in one process: the plant and controller objects that the
+real-time processes step, wired in lockstep with the bus's quantization.
+
+One period, identical in ``simulate``, in the batched robust run and (over CAN) in the
+lockstep two-process run:
+
+    y_m[k] -> quantize_position -> controller.step(y_m, k) -> u[k]
+           -> quantize_current -> plant.step(u[k], delay_fraction) -> y_m[k+1]
+
+Errors for the indices are e = y_m - y_d (the position the servo sees minus the
+reference; for track following this is -PES). A run diverges when |e| exceeds
+``DIVERGE_M`` or anything becomes non-finite; it is then reported as unstable.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bridge.codec import CURRENT_LSB_A, INT32_MAX, INT32_MIN, POSITION_LSB_M, quantize_current, quantize_position
+from hdd_hil.errors import UserError
+from rt_plant.plant import Plant, PlantParams
+
+from .arc import ARC, DCARC, IDCARC, adaptive_gains, load_gains
+from .indices import pes_statistics, performance_indices, settle_time
+from .msc import MSC, msc_gains
+from .scenario import Scenario
+
+CONTROLLERS = ("arc", "dcarc", "idcarc", "msc")
+DIVERGE_M = 1e-3          # |e| beyond 1000 tracks of the reference: diverged
+
+
+def quantize_position_array(y):
+    return np.clip(np.round(y / POSITION_LSB_M), INT32_MIN, INT32_MAX) * POSITION_LSB_M
+
+
+def quantize_current_array(u):
+    return np.clip(np.round(u / CURRENT_LSB_A), INT32_MIN, INT32_MAX) * CURRENT_LSB_A
+
+
+def make_controller(name: str, scn: Scenario, trajectory, gains=None, n_runs: int | None = None,
+                    robust: str | None = None):
+    name = name.lower()
+    if name not in CONTROLLERS:
+        raise UserError(f"--controller {name!r}: choose one of {', '.join(CONTROLLERS)}")
+    table = gains if gains is not None else load_gains()
+    spec = scn.plant
+    if name == "msc":
+        return MSC(msc_gains(table), spec.design, trajectory, scn.dt, spec.current_limit,
+                   spec.track_pitch_m, n_runs=n_runs)
+    g = adaptive_gains(table, name)
+    if robust:
+        g = type(g)(**{**g.__dict__, "robust": robust})
+    cls = {"arc": ARC, "dcarc": DCARC, "idcarc": IDCARC}[name]
+    return cls(g, spec.design, trajectory, scn.dt, spec.current_limit, n_runs=n_runs,
+               lead_s=(0.5 + scn.delay_fraction) * scn.dt)
+
+
+@dataclass
+class Record:
+    """Per-sample record of a closed-loop run (columns over runs for a batch)."""
+
+    dt: float
+    t: np.ndarray
+    y: np.ndarray          # true head position [m]
+    y_m: np.ndarray        # measured (quantized) position [m]
+    y_d: np.ndarray        # reference [m]
+    target: np.ndarray     # target track position [m]
+    u: np.ndarray          # command as applied (clamped, quantized) [A]
+    theta: np.ndarray      # (n, 4[, runs]) estimates
+    p: np.ndarray
+    mode: np.ndarray
+    rro: np.ndarray
+    nrro: np.ndarray
+    f_d: np.ndarray
+    n_valid: int
+    diverged: object       # bool or (runs,) bool
+    clamps: object
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def e(self) -> np.ndarray:
+        return self.y_m - self.y_d
+
+
+def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, gains=None,
+                    robust: str | None = None, params: PlantParams | None = None,
+                    seeds=None, progress=None) -> Record:
+    """Simulate ``controller`` on ``scn``; a batch when ``params.n_runs`` is set."""
+    n_runs = params.n_runs if params is not None else None
+    traj = scn.trajectory()
+    plant = Plant(scn.plant, scn.dt, scn.disturbance, params=params, delay_fraction=scn.delay_fraction,
+                  horizon=scn.n_steps + 2)
+    ctrl = make_controller(controller, scn, traj, gains=gains, n_runs=n_runs, robust=robust)
+    seed = scn.seed if seed is None else seed
+    n = scn.n_steps
+    batch = n_runs is not None
+    shape = (n, n_runs) if batch else (n,)
+    rec = {k: np.zeros(shape) for k in ("y", "y_m", "u", "p", "mode", "rro", "nrro", "f_d")}
+    theta = np.zeros((n, 4, n_runs) if batch else (n, 4))
+    y_d = np.zeros(n)
+    target = np.zeros(n)
+    qp = quantize_position_array if batch else quantize_position
+    qc = quantize_current_array if batch else quantize_current
+    s = plant.reset(seeds if (batch and seeds is not None) else seed)
+    y, y_m = s[0], qp(s[1])
+    diverged = np.zeros(n_runs, bool) if batch else False
+    n_valid = n
+    at, target_at = traj.at, traj.target_at
+    step_c, step_p = ctrl.step, plant.step
+    dt = scn.dt
+    err = np.errstate(all="ignore") if batch else None
+    if err:
+        err.__enter__()
+    try:
+        for k in range(n):
+            u = qc(step_c(y_m, k))
+            yd = at(k * dt)[0]
+            y_d[k] = yd
+            target[k] = target_at(k * dt)
+            rec["y"][k] = y
+            rec["y_m"][k] = y_m
+            rec["u"][k] = u
+            rec["p"][k] = ctrl.p
+            rec["mode"][k] = ctrl.mode
+            rec["rro"][k] = s[2]
+            rec["nrro"][k] = s[3]
+            rec["f_d"][k] = s[4]
+            theta[k] = ctrl.theta_hat if not batch else np.array(np.broadcast_arrays(*ctrl.theta_hat))
+            if batch:
+                bad = ~np.isfinite(y_m) | (np.abs(y_m - yd) > DIVERGE_M)
+                diverged |= bad
+                if diverged.any():
+                    # freeze diverged runs at a finite value so they cannot overflow others' math
+                    u = np.where(diverged, 0.0, u)
+            elif not (abs(y_m - yd) <= DIVERGE_M):
+                diverged = True
+                n_valid = k + 1
+                break
+            s = step_p(u)
+            y, y_m = s[0], qp(s[1])
+            if batch and diverged.any():
+                y_m = np.where(diverged, yd, y_m)
+            if progress is not None and k % 256 == 0:
+                progress(k)
+    finally:
+        if err:
+            err.__exit__(None, None, None)
+    t = np.arange(n) * dt
+    sl = slice(0, n_valid)
+    return Record(dt=dt, t=t[sl], y=rec["y"][sl], y_m=rec["y_m"][sl], y_d=y_d[sl], target=target[sl],
+                  u=rec["u"][sl], theta=theta[sl], p=rec["p"][sl], mode=rec["mode"][sl],
+                  rro=rec["rro"][sl], nrro=rec["nrro"][sl], f_d=rec["f_d"][sl], n_valid=n_valid,
+                  diverged=diverged, clamps=ctrl.clamps,
+                  meta={"controller": ctrl.name, "scenario": scn.name, "seed": seed,
+                        "rate_hz": scn.rate_hz, "delay_fraction": scn.delay_fraction,
+                        "trajectory_end_s": traj.end_s})
+
+
+def pes_window(scn: Scenario, rec: Record) -> slice:
+    """Samples of track following used for the PES statistics."""
+    if scn.trajectory_kind == "hold":
+        skip = int(round(scn.pes_skip_revs * scn.rate_hz / scn.plant.spindle_hz))
+        return slice(skip, None)
+    start = int(math.ceil(rec.meta["trajectory_end_s"] / rec.dt))
+    if scn.trajectory_kind == "workload":
+        start = 0
+    return slice(start, None)
+
+
+def summarize(scn: Scenario, rec: Record) -> dict:
+    """The ``simulate --json`` document (docs/cli.md); also the ``run`` indices."""
+    stable = not bool(rec.diverged)
+    units = {"L2_e": "m", "e_M": "m", "e_F": "m", "L2_u": "A", "L2_du": "A", "c_u": "1",
+             "pes": "um and % of track pitch", "settle_time_s": "s (from seek start, within 10 % of track pitch)"}
+    doc = {"controller": rec.meta["controller"], "scenario": scn.name, "stable": stable,
+           "seed": rec.meta["seed"], "rate_hz": scn.rate_hz, "samples": int(rec.n_valid),
+           "clamps": int(rec.clamps)}
+    nan_idx = {k: math.nan for k in ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")}
+    nan_pes = {"mean_um": math.nan, "sigma_um": math.nan, "three_sigma_um": math.nan,
+               "three_sigma_pct_track": math.nan, "rro_three_sigma_um": math.nan,
+               "nrro_three_sigma_um": math.nan, "revolutions": 0}
+    if not stable:
+        doc.update(indices=nan_idx, pes=nan_pes, settle_time_s=math.nan, units=units,
+                   diverged_at_s=float(rec.n_valid * rec.dt))
+        return doc
+    idx = performance_indices(rec.e, rec.u, rec.dt)
+    w = pes_window(scn, rec)
+    pes = rec.target[w] - rec.y_m[w]
+    spr = scn.rate_hz / scn.plant.spindle_hz
+    ps = pes_statistics(pes, spr, scn.plant.track_pitch_m) if len(pes) > 1 else nan_pes
+    keep = ("mean_um", "sigma_um", "three_sigma_um", "three_sigma_pct_track", "rro_three_sigma_um",
+            "nrro_three_sigma_um", "revolutions")
+    st = math.nan
+    if scn.trajectory_kind == "seek":
+        st = float(settle_time(rec.y_m, rec.target[-1], rec.dt, 0.1 * scn.plant.track_pitch_m, t0=0.0))
+    doc.update(indices={k: float(idx[k]) for k in nan_idx}, pes={k: ps[k] for k in keep},
+               settle_time_s=st, units=units)
+    return doc
