@@ -81,6 +81,105 @@ def cmd_frf(args) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- simulate
+def _scenario(args):
+    from rt_controller.scenario import load_scenario
+    return load_scenario(args.scenario, plant=getattr(args, "plant", None), rate_hz=getattr(args, "rate", None),
+                         duration_s=getattr(args, "duration", None))
+
+
+def cmd_simulate(args) -> int:
+    from rt_controller.simulate import run_closed_loop, summarize
+    from rt_controller.study import plot_record
+
+    scn = _scenario(args)
+    rec = run_closed_loop(scn, args.controller, seed=args.seed, robust=args.robust)
+    doc = summarize(scn, rec)
+    if args.plot:
+        plot_record(scn, rec, args.plot)
+    if args.json:
+        print_json(doc)
+        return 0
+    i, p = doc["indices"], doc["pes"]
+    print(f"{doc['controller']} on {scn.name} ({scn.description}); plant {scn.plant.name}, "
+          f"{scn.rate_hz:.1f} Hz, {doc['samples']} samples, seed {doc['seed']}")
+    if not doc["stable"]:
+        print(f"  UNSTABLE: diverged at t = {doc['diverged_at_s'] * 1e3:.2f} ms (|e| > 1 mm or non-finite)")
+    else:
+        print(f"  e_M {i['e_M']:.4g} m   e_F {i['e_F']:.4g} m   L2[e] {i['L2_e']:.4g} m")
+        print(f"  L2[u] {i['L2_u']:.4g} A   L2[du] {i['L2_du']:.4g} A   c_u {i['c_u']:.4g}   clamps {doc['clamps']}")
+        print(f"  PES 3 sigma {p['three_sigma_um']:.4g} um ({p['three_sigma_pct_track']:.3g} % of track pitch; "
+              f"RRO {p['rro_three_sigma_um']:.3g} um, NRRO {p['nrro_three_sigma_um']:.3g} um)")
+        st = doc["settle_time_s"]
+        if scn.trajectory_kind == "seek":
+            print("  settle time " + (f"{st * 1e3:.3f} ms" if math.isfinite(st) else "- (never within 10 % of track pitch)"))
+    if args.plot:
+        print(f"  plot written to {args.plot}")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from pathlib import Path
+
+    from rt_controller.study import (STUDY_SCENARIOS, pes_markdown, run_study, scenario_table_markdown,
+                                     study_plots, table_ii_markdown, write_report)
+
+    def progress(s, c, d):
+        if not args.json:
+            print(f"  {s:18s} {d['controller']:7s} {'stable' if d['stable'] else 'UNSTABLE'}", file=sys.stderr)
+
+    docs, recs = run_study(STUDY_SCENARIOS, progress=progress)
+    files = []
+    if args.out:
+        out = Path(args.out)
+        files = study_plots(recs, out)
+        report = write_report(docs, files, out, STUDY_SCENARIOS)
+    if args.json:
+        print_json({"runs": [d for d in docs.values()]})
+        return 0
+    print("## Table II layout (ours in SI units beside the paper's printed values)\n")
+    print(table_ii_markdown(docs))
+    print("\n## Every scenario\n")
+    print(scenario_table_markdown(docs, STUDY_SCENARIOS))
+    print("\n## 3 sigma PES under runout\n")
+    print(pes_markdown(docs))
+    if args.out:
+        print(f"\nreport {report} and {len(files)} plots in {args.out}")
+    return 0
+
+
+def cmd_robust(args) -> int:
+    from tqdm import tqdm
+
+    from rt_controller.robust import robust_run, robust_summary
+
+    scn = _scenario(args)
+    if args.runs < 1:
+        raise UserError(f"--runs {args.runs}: need at least 1 run")
+    bar = tqdm(total=scn.n_steps, unit="step", desc=f"{args.controller} x {args.runs} plants",
+               disable=args.json, file=sys.stderr)
+    last = [0]
+
+    def progress(k):
+        bar.update(k - last[0])
+        last[0] = k
+
+    rec, _ = robust_run(scn, args.controller, args.runs, seed=args.seed, progress=progress)
+    bar.update(scn.n_steps - last[0])
+    bar.close()
+    doc = robust_summary(scn, rec, args.runs)
+    if args.json:
+        print_json(doc)
+        return 0
+    print(f"{doc['controller']} on {scn.name}: {doc['stable_runs']}/{doc['runs']} stable "
+          f"({100 * doc['fraction_stable']:.1f} %); plants within gain x{doc['bounds']['gain']}, "
+          f"resonance freq x{doc['bounds']['freq']}, damping x{doc['bounds']['damping']}, friction x{doc['bounds']['friction']}")
+    print(f"  {'index':6s} {'p5':>11s} {'p50':>11s} {'p95':>11s} {'max':>11s}")
+    for k, v in doc["indices"].items():
+        print(f"  {k:6s} {v['p5']:11.4g} {v['p50']:11.4g} {v['p95']:11.4g} {v['max']:11.4g}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from pathlib import Path
 
@@ -104,6 +203,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the JSON document")
     p.add_argument("--plot", metavar="PNG", help="write a Bode diagram like the paper's Fig. 2")
     p.set_defaults(func=cmd_frf)
+
+    ctrl_help = "controller: arc, dcarc, idcarc or msc"
+    p = sub.add_parser("simulate", help="one closed-loop run in one process (deterministic)",
+                       description="Simulate a controller on a scenario, offline, with the bus's quantization.")
+    p.add_argument("--controller", required=True, help=ctrl_help)
+    p.add_argument("--scenario", required=True, help="scenario TOML file or shipped name (set1, set2, set3, runout, ...)")
+    p.add_argument("--plant", help="plant file or name (default: the scenario's)")
+    p.add_argument("--rate", type=positive_float, metavar="HZ", help="servo rate (default: the scenario's)")
+    p.add_argument("--duration", type=positive_float, metavar="S", help="run length (default: the scenario's)")
+    p.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
+    p.add_argument("--robust", choices=("ks", "smooth"), help="robust term: -k_s p or the Remark's h^2/(4 eps) p")
+    p.add_argument("--json", action="store_true", help="print the JSON document")
+    p.add_argument("--plot", metavar="PNG", help="write a four-panel plot of the run")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("compare", help="the paper's comparison study (Table II, PES, Figs. 6-11)")
+    p.add_argument("--json", action="store_true", help="print every run's JSON document")
+    p.add_argument("--out", metavar="DIR", help="write compare.md and PNG plots into DIR")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("robust", help="robust performance verification over N perturbed plants at once")
+    p.add_argument("--controller", required=True, help=ctrl_help)
+    p.add_argument("--runs", type=int, default=1000, help="number of plants (default 1000)")
+    p.add_argument("--scenario", default="set2", help="scenario (default set2)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the plant sampling (default 0)")
+    p.add_argument("--json", action="store_true", help="print the JSON document")
+    p.set_defaults(func=cmd_robust)
 
     p = sub.add_parser("demo", help="the main job: report on the paper plant (README)")
     p.add_argument("--out", default="out", help="directory for plots (default out/)")

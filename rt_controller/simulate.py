@@ -28,7 +28,7 @@ from .msc import MSC, msc_gains
 from .scenario import Scenario
 
 CONTROLLERS = ("arc", "dcarc", "idcarc", "msc")
-DIVERGE_M = 1e-3          # |e| beyond 1000 tracks of the reference: diverged
+DIVERGE_M = 1e-2          # |e| beyond 10 mm (10 000 tracks, ~ the actuator stroke): diverged
 
 
 def quantize_position_array(y):
@@ -81,7 +81,8 @@ class Record:
 
     @property
     def e(self) -> np.ndarray:
-        return self.y_m - self.y_d
+        """e = y_m - y_d (columns over runs for a batch)."""
+        return self.y_m - (self.y_d[:, None] if self.y_m.ndim == 2 else self.y_d)
 
 
 def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, gains=None,
@@ -127,7 +128,11 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
             rec["rro"][k] = s[2]
             rec["nrro"][k] = s[3]
             rec["f_d"][k] = s[4]
-            theta[k] = ctrl.theta_hat if not batch else np.array(np.broadcast_arrays(*ctrl.theta_hat))
+            if batch:
+                for i in range(4):
+                    theta[k, i] = ctrl.theta_hat[i]
+            else:
+                theta[k] = ctrl.theta_hat
             if batch:
                 bad = ~np.isfinite(y_m) | (np.abs(y_m - yd) > DIVERGE_M)
                 diverged |= bad
@@ -194,7 +199,11 @@ def summarize(scn: Scenario, rec: Record) -> dict:
             "nrro_three_sigma_um", "revolutions")
     st = math.nan
     if scn.trajectory_kind == "seek":
-        st = float(settle_time(rec.y_m, rec.target[-1], rec.dt, 0.1 * scn.plant.track_pitch_m, t0=0.0))
+        # settle of the seek: from its start until the first force disturbance (if any)
+        t_end = min([ev.t_on for ev in scn.disturbance.force] + [math.inf])
+        n_end = len(rec.y_m) if not math.isfinite(t_end) else int(t_end / rec.dt)
+        st = float(settle_time(rec.y_m[:n_end], rec.target[-1], rec.dt, 0.1 * scn.plant.track_pitch_m,
+                               t0=rec.meta.get("seek_start_s", 0.0)))
     doc.update(indices={k: float(idx[k]) for k in nan_idx}, pes={k: ps[k] for k in keep},
                settle_time_s=st, units=units)
     return doc

@@ -19,7 +19,12 @@ def _db(g):
 
 
 def _deg(g):
-    return np.degrees(np.unwrap(np.angle(g)))
+    ph = np.degrees(np.unwrap(np.angle(g)))
+    # anchor the lowest frequency in (-270, 90] deg: a double integrator sits exactly on the
+    # +/-180 branch cut and would otherwise read +180, 360 deg away from 1/(J s^2 + B s)
+    if ph.size:
+        ph -= 360.0 * np.ceil((ph[0] - 90.0) / 360.0)
+    return ph
 
 
 def frf_table(spec: PlantSpec, rate_hz: float, freqs_hz=None) -> dict:

@@ -49,14 +49,42 @@ def _augmented(alpha0: np.ndarray, alpha1: np.ndarray, s) -> np.ndarray:
     return M
 
 
-def zoh(alpha0, alpha1, s):
+def zoh(alpha0, alpha1, s, method: str = "auto"):
     """Exact ZOH of blocks over a hold time ``s``.
 
     Returns ``(P11, P12, P21, P22, G1, G2)``, arrays broadcast over the inputs, where
     Phi(s) = [[P11, P12], [P21, P22]] and Gamma(s) = [G1, G2].
+
+    ``method="expm"``: matrix exponential of the augmented matrix (Van Loan);
+    ``"closed"``: the closed forms below, vectorised (a batch of 1000 plants in ~1 ms
+    instead of ~1 s); ``"auto"``: closed forms when every block is a rigid body or a
+    resonance, else expm. Closed forms, poles sigma +/- j omega:
+    Phi = e^{sigma s} [cos(omega s) I + sin(omega s) (A - sigma I)/omega], Gamma as in
+    :class:`SplitGamma`; rigid body 1/(s (s + a)): Phi = [[1, g], [0, e^{-a s}]],
+    g = (1 - e^{-a s})/a, Gamma = ((s - g)/a, g).
     """
-    E = expm(_augmented(alpha0, alpha1, s))
-    return (E[..., 0, 0], E[..., 0, 1], E[..., 1, 0], E[..., 1, 1], E[..., 0, 2], E[..., 1, 2])
+    a0, a1, s_ = np.broadcast_arrays(np.asarray(alpha0, float), np.asarray(alpha1, float),
+                                     np.asarray(s, float))
+    rigid = a0 == 0.0
+    resonant = a1 * a1 < 4.0 * a0
+    if method == "expm" or (method == "auto" and not np.all(rigid | resonant)):
+        E = expm(_augmented(alpha0, alpha1, s))
+        return (E[..., 0, 0], E[..., 0, 1], E[..., 1, 0], E[..., 1, 1], E[..., 0, 2], E[..., 1, 2])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # resonant sections
+        sigma = -a1 / 2.0
+        omega = np.sqrt(np.where(resonant, 4.0 * a0 - a1 * a1, 1.0)) / 2.0
+        es, c, sn = np.exp(sigma * s_), np.cos(omega * s_), np.sin(omega * s_)
+        k = es * sn / omega
+        R = (es * c - sigma * k, k, -a0 * k, es * c + (-a1 - sigma) * k,
+             # 1 - e^{sigma s} cos = -expm1(sigma s) cos + 2 sin^2(omega s / 2)
+             (-np.expm1(sigma * s_) * c + 2.0 * np.sin(omega * s_ / 2.0) ** 2 + sigma * k) / a0, k)
+        # rigid body, a = alpha1 (a = 0: double integrator)
+        a = a1
+        g = np.where(a > 0, -np.expm1(-a * s_) / np.where(a > 0, a, 1.0), s_)
+        G1r = np.where(a > 0, (s_ - g) / np.where(a > 0, a, 1.0), 0.5 * s_ * s_)
+        Q = (np.ones_like(s_), g, np.zeros_like(s_), np.where(a > 0, np.exp(-a * s_), 1.0), G1r, g)
+    return tuple(np.where(rigid, q, r) for q, r in zip(Q, R))
 
 
 def gamma(alpha0, alpha1, s):

@@ -136,12 +136,13 @@ def test_continuous_vs_discrete_gap(name):
     print(f"\n{name} @ {rate:.1f} Hz: ZOH vs continuous G(jw), up to 0.4 fs: max {gap_db:.3g} dB, "
           f"{gap_deg:.3g} deg (hold delay alone {hold.max():.3g} deg); with the delay removed "
           f"max {np.max(np.abs(resid)):.3g} deg")
-    assert gap_deg > 1.0                          # the naive comparison really fails
-    assert gap_deg < 180.0 + 1e-9
-    low = f <= 0.02 * rate
-    assert np.max(np.abs(db(ratio[low]))) < 0.1
-    assert np.max(np.abs(resid[low])) < 0.5       # = the half-sample delay below 0.02 fs
+    assert gap_deg > 1.0 and gap_db > 0.1         # the naive comparison really fails
+    low = f <= 0.1 * rate
     assert np.all(deg(ratio[low]) < 0)            # the hold lags
+    # below 0.1 fs the gap is the half-sample hold delay plus a little aliasing
+    assert np.max(np.abs(resid[low])) < 0.05
+    assert np.max(np.abs(db(ratio[low]))) < 0.25
+    assert np.max(np.abs(db(ratio[f <= 0.02 * rate]))) < 0.01
 
 
 def test_blocks_equal_direct_zpk_formula(paper):
@@ -293,3 +294,20 @@ def test_cli_frf_plot_writes_png(tmp_path):
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
     assert "modal_example" in r.stdout
+
+
+@pytest.mark.parametrize("name", ["idcarc_paper", "modal_example"])
+def test_frf_phases_on_one_branch(name):
+    """Comprehensive, simple and discrete phases start near each other (no 360 deg offset),
+    also for the modal plant whose pure 1/s^2 sits exactly on the +/-180 deg branch cut."""
+    spec = load_plant(name)
+    doc = frf_table(spec, spec.default_rate_hz)
+    p0 = doc["points"][0]
+    assert p0["freq_hz"] == 10.0
+    assert -190.0 < p0["phase_deg"] < -165.0
+    assert abs(p0["phase_deg"] - p0["simple_phase_deg"]) < 15.0
+    assert abs(p0["phase_deg"] - p0["discrete_phase_deg"]) < 1.0
+    # and the phase along the grid equals the principal angle of G up to whole turns
+    f = np.array([p["freq_hz"] for p in doc["points"]])
+    turns = (np.array([p["phase_deg"] for p in doc["points"]]) - deg(spec.response(f))) / 360.0
+    assert np.max(np.abs(turns - np.round(turns))) < 1e-9

@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
-from scipy.linalg import block_diag
+from scipy.linalg import block_diag, expm
 from scipy.signal import cont2discrete, dlsim
 
 from rt_plant.disturbance import Disturbance, ForceEvent
@@ -26,6 +26,15 @@ from rt_plant.spec import Friction, Hysteresis, load_plant
 @pytest.fixture(scope="module")
 def paper():
     return load_plant("idcarc_paper")
+
+
+HORIZON = 8192   # noise samples drawn per stream at reset (>= the steps of every test here)
+
+
+def mk(spec, dt, dist=None, **kw):
+    """A Plant with a short noise horizon (drawing 2^20 normals per reset is slow)."""
+    kw.setdefault("horizon", HORIZON)
+    return Plant(spec, dt, dist, **kw)
 
 
 def linear_only(spec):
@@ -46,12 +55,26 @@ def block_state_space(spec):
     return A, B, C, np.zeros((1, 1))
 
 
+def zoh_ref(alpha0, alpha1, s):
+    """Independent reference ZOH of blocks: scipy expm of [[A, b], [0, 0]] s, block by block.
+
+    Returns (P11, P12, P21, P22, G1, G2) as arrays over the blocks.
+    """
+    out = []
+    for a0, a1 in zip(alpha0, alpha1):
+        M = np.array([[0.0, 1.0, 0.0], [-a0, -a1, 1.0], [0.0, 0.0, 0.0]]) * s
+        E = expm(M)
+        out.append((E[0, 0], E[0, 1], E[1, 0], E[1, 1], E[0, 2], E[1, 2]))
+    return tuple(np.array(v) for v in zip(*out))
+
+
 def run(p: Plant, u, tau=None, seed=0):
     """Outputs (k = 0 .. len(u)) as an array (len(u)+1, 6) (or (len, 6, n) for a batch)."""
     out = [p.reset(seed)]
     for k in range(len(u)):
         out.append(p.step(u[k], None if tau is None else tau[k]))
-    return np.array(out, dtype=float)
+    shape = () if p.n_runs is None else (p.n_runs,)
+    return np.array([[np.broadcast_to(np.asarray(v, float), shape) for v in o] for o in out])
 
 
 # ----------------------------------------------------------------------------- exact ZOH
@@ -65,7 +88,7 @@ def test_zoh_step_and_random_response_equal_scipy(name, rate):
     rng = np.random.default_rng(3)
     for u in (np.full(1500, 1e-3), rng.uniform(-5e-3, 5e-3, 1500)):
         _, yref, xref = dlsim((Ad, Bd, Cd, Dd, T), u)
-        p = Plant(spec, T)
+        p = mk(spec, T)
         y = [p.reset(0)[0]]
         xs = [np.zeros(2 * len(spec.blocks))]
         for uk in u[:-1]:
@@ -80,21 +103,30 @@ def test_zoh_step_and_random_response_equal_scipy(name, rate):
         assert xerr.max() < 1e-8
 
 
-def test_split_gamma_closed_form_equals_expm(paper):
-    a0 = [b.alpha0 for b in paper.blocks]
-    a1 = [b.alpha1 for b in paper.blocks]
+@pytest.mark.parametrize("name", ["idcarc_paper", "modal_example"])
+def test_zoh_and_split_gamma_equal_expm_reference(name):
+    """linear.zoh / gamma / SplitGamma against scipy expm, for hold times 0 .. 200 us."""
+    spec = load_plant(name)
+    a0 = [b.alpha0 for b in spec.blocks]
+    a1 = [b.alpha1 for b in spec.blocks]
     sg = SplitGamma(a0, a1)
     g1, g2 = [0.0] * len(a0), [0.0] * len(a0)
-    T = 1 / paper.default_rate_hz
-    for s in np.linspace(0.0, 200e-6, 37):
+    for s in np.linspace(0.0, 200e-6, 23):
+        ref = zoh_ref(a0, a1, s)
+        got = zoh(np.array(a0), np.array(a1), s)
+        scale = [max(abs(r).max(), 1e-300) for r in ref]
+        for r, g, sc in zip(ref, got, scale):
+            assert np.max(np.abs(np.asarray(g) - r)) <= 1e-12 * max(sc, 1.0) + 1e-13 * sc
         sg.eval(float(s), g1, g2)
         e1, e2 = gamma(np.array(a0), np.array(a1), s)
-        assert np.allclose(g1, e1, rtol=1e-10, atol=1e-12 * T * T)
-        assert np.allclose(g2, e2, rtol=1e-10, atol=1e-12 * T)
+        for closed, lin, r in ((g1, e1, ref[4]), (g2, e2, ref[5])):
+            tol = 1e-10 * np.abs(r) + 1e-15 * np.abs(r).max()
+            assert np.all(np.abs(np.asarray(closed) - r) <= tol)
+            assert np.all(np.abs(np.asarray(lin) - r) <= tol)
 
 
 def two_sub_updates(spec, T, u, taus):
-    """Reference: hold u_old over tau T, then u_new over (1 - tau) T, each by zoh()."""
+    """Reference: hold u_old over tau T, then u_new over (1 - tau) T, each by zoh_ref()."""
     a0 = np.array([b.alpha0 for b in spec.blocks])
     a1 = np.array([b.alpha1 for b in spec.blocks])
     n0 = np.array([b.n0 for b in spec.blocks])
@@ -104,7 +136,7 @@ def two_sub_updates(spec, T, u, taus):
     cache = {}
     for uk, tau in zip(u, taus):
         if tau not in cache:
-            cache[tau] = (zoh(a0, a1, tau * T), zoh(a0, a1, (1.0 - tau) * T))
+            cache[tau] = (zoh_ref(a0, a1, tau * T), zoh_ref(a0, a1, (1.0 - tau) * T))
         for (P11, P12, P21, P22, G1, G2), w in zip(cache[tau], (u_old, uk)):
             x1, x2 = P11 * x1 + P12 * x2 + G1 * w, P21 * x1 + P22 * x2 + G2 * w
         u_old = uk
@@ -122,7 +154,7 @@ def test_split_period_equals_two_sub_updates(name):
     worst = 0.0
     for tau in (0.0, 0.1, 0.37, 0.5, 0.9, 0.999):
         ref = two_sub_updates(spec, T, u, [tau] * n)
-        y = run(Plant(spec, T, delay_fraction=tau), u)[:, 0]          # fixed tau (expm H)
+        y = run(mk(spec, T, delay_fraction=tau), u)[:, 0]          # fixed tau (expm H)
         err = np.max(np.abs(y - ref)) / np.max(np.abs(ref))
         worst = max(worst, err)
         assert err < 1e-10, (tau, err)
@@ -135,7 +167,7 @@ def test_split_period_equals_two_sub_updates(name):
     taus[3::11] = [0.25] * len(taus[3::11])
     ref = two_sub_updates(spec, T, u, taus)
     for delay in (0.0, 0.25):
-        y = run(Plant(spec, T, delay_fraction=delay), u, taus)[:, 0]
+        y = run(mk(spec, T, delay_fraction=delay), u, taus)[:, 0]
         err = np.max(np.abs(y - ref)) / np.max(np.abs(ref))
         worst = max(worst, err)
         assert err < 1e-10, (delay, err)
@@ -148,12 +180,12 @@ def test_tau_zero_equals_plain_update(paper):
     dist = Disturbance.from_runout(paper.runout, force=(ForceEvent(0.01, 5e-4),))
     rng = np.random.default_rng(8)
     u = rng.uniform(-2e-3, 2e-3, 400)
-    plain = run(Plant(paper, T, dist), u, seed=4)
-    via_split = run(Plant(paper, T, dist, delay_fraction=0.4), u, [0.0] * len(u), seed=4)
+    plain = run(mk(paper, T, dist), u, seed=4)
+    via_split = run(mk(paper, T, dist, delay_fraction=0.4), u, [0.0] * len(u), seed=4)
     assert np.max(np.abs(via_split - plain)) <= 1e-12 * np.max(np.abs(plain))
     # and tau=None on a plant built for tau equals tau per step on a tau=0 plant
-    fixed = run(Plant(paper, T, dist, delay_fraction=0.4), u, seed=4)
-    per_step = run(Plant(paper, T, dist), u, [0.4] * len(u), seed=4)
+    fixed = run(mk(paper, T, dist, delay_fraction=0.4), u, seed=4)
+    per_step = run(mk(paper, T, dist), u, [0.4] * len(u), seed=4)
     assert np.max(np.abs(fixed - per_step)) <= 1e-12 * np.max(np.abs(fixed))
     assert np.max(np.abs(fixed - plain)[:, 0]) > 1e-6 * np.max(np.abs(plain[:, 0]))
 
@@ -162,9 +194,9 @@ def test_force_disturbance_enters_the_input(paper):
     T = 1.0 / paper.default_rate_hz
     n = 400
     u = np.full(n, 1e-3)
-    with_force = run(Plant(paper, T, Disturbance(force=(ForceEvent(0.01, 5e-4),))), u)
+    with_force = run(mk(paper, T, Disturbance(force=(ForceEvent(0.01, 5e-4),))), u)
     t = np.arange(n) * T
-    by_hand = run(Plant(paper, T), u + np.where(t >= 0.01, 5e-4, 0.0))
+    by_hand = run(mk(paper, T), u + np.where(t >= 0.01, 5e-4, 0.0))
     assert np.max(np.abs(with_force[:, 0] - by_hand[:, 0])) <= 1e-12 * np.max(np.abs(by_hand[:, 0]))
     k_on = int(np.ceil(0.01 / T))
     assert np.all(with_force[1:k_on + 1, 4] == 0) and np.all(with_force[k_on + 1:, 4] == 5e-4)
@@ -172,8 +204,8 @@ def test_force_disturbance_enters_the_input(paper):
 
 def test_current_limit_saturates(paper):
     T = 1.0 / paper.default_rate_hz
-    big = run(Plant(paper, T), np.full(50, 1.0))
-    lim = run(Plant(paper, T), np.full(50, paper.current_limit))
+    big = run(mk(paper, T), np.full(50, 1.0))
+    lim = run(mk(paper, T), np.full(50, paper.current_limit))
     assert np.array_equal(big, lim)
 
 
@@ -187,9 +219,9 @@ def test_coulomb_friction_opposes_motion(paper):
     lin = linear_only(paper)
     for sign in (+1.0, -1.0):
         u = np.full(100, sign * 2e-3)
-        y_f = run(Plant(fr, T), u)[:, 0]
-        y_ref = run(Plant(lin, T), u - sign * A_f)[:, 0]
-        y_free = run(Plant(lin, T), u)[:, 0]
+        y_f = run(mk(fr, T), u)[:, 0]
+        y_ref = run(mk(lin, T), u - sign * A_f)[:, 0]
+        y_free = run(mk(lin, T), u)[:, 0]
         assert np.max(np.abs(y_f - y_ref)) <= 1e-12 * np.max(np.abs(y_ref))
         assert np.all(sign * (y_f[5:] - y_free[5:]) < 0)          # friction holds it back
 
@@ -199,7 +231,7 @@ def test_coulomb_friction_stops_the_head_without_chatter(paper):
     T = 1.0 / paper.default_rate_hz
     fr = dataclasses.replace(paper, friction=Friction(coulomb=1e-5, stick_velocity=1e-4),
                              hysteresis=Hysteresis())
-    p = Plant(fr, T)
+    p = mk(fr, T)
     p.reset(0)
     for _ in range(10):
         p.step(2e-4)                   # a short push: v ~ 2e-4 * 10 T / J ~ 0.1 m/s
@@ -232,12 +264,12 @@ def test_at_rest_below_A_f_does_not_move_above_it_moves(paper, hyst):
     spec = paper if hyst else dataclasses.replace(paper, hysteresis=Hysteresis())
     A_f = spec.friction.coulomb
     rng = np.random.default_rng(1)
-    below = run(Plant(spec, T), rng.uniform(-0.99 * A_f, 0.99 * A_f, 1000))
+    below = run(mk(spec, T), rng.uniform(-0.99 * A_f, 0.99 * A_f, 1000))
     assert np.all(below[:, 0] == 0.0)
     # above A_f (and above A_f + f_c with hysteresis): it breaks away in the sign of u
     u_break = A_f + (spec.hysteresis.f_c if hyst else 0.0)
     for sign in (1.0, -1.0):
-        y = run(Plant(spec, T), np.full(1000, sign * 1.5 * u_break))[:, 0]
+        y = run(mk(spec, T), np.full(1000, sign * 1.5 * u_break))[:, 0]
         assert sign * y[-1] > 1e-9
         assert np.all(sign * np.diff(y[1:]) >= -1e-15)
 
@@ -249,13 +281,14 @@ def test_dahl_hysteresis_loop(paper):
     spec = dataclasses.replace(paper, friction=Friction())
     h = spec.hysteresis
     assert h.model == "dahl"
-    p = Plant(spec, T)
+    L = h.f_c / h.sigma                                 # Dahl length: f_c reached over ~L
+    p = mk(spec, T)
     p.reset(0)
-    X, f0, fc_loop, J = 20e-6, 20.0, 150.0, spec.design.J
+    X, f0, fc_loop, J = 8 * L, 20.0, 150.0, spec.design.J
     w, wc = 2 * math.pi * f0, 2 * math.pi * fc_loop
     n = int(3 / f0 / T)
     y_prev, xr, F = 0.0, [0.0], [0.0]
-    for k in range(n):   # a PD loop tracking X (1 - cos w t): back-and-forth over ~35 tracks
+    for k in range(n):   # a PD loop tracking X (1 - cos w t): back and forth over ~16 L
         t = k * T
         r, rd, rdd = X * (1 - math.cos(w * t)), X * w * math.sin(w * t), X * w * w * math.cos(w * t)
         v = (p.y - y_prev) / T
@@ -267,16 +300,30 @@ def test_dahl_hysteresis_loop(paper):
     assert np.all(np.abs(F) <= h.f_c * (1 + 1e-12))
     last = slice(n - int(1 / f0 / T), n + 1)           # the last full cycle
     x, Fl = xr[last], F[last]
-    assert x.max() - x.min() > 20 * h.f_c / h.sigma     # many Dahl lengths of travel
+    D = x.max() - x.min()
+    assert D > 10 * L                                   # many Dahl lengths of travel
     area = np.sum(0.5 * (Fl[1:] + Fl[:-1]) * np.diff(x))
-    ideal = 2 * h.f_c * (x.max() - x.min())             # rectangle of the saturated loop
-    print(f"\nDahl loop: area {area:.3g} A m ({area / ideal:.3f} of 2 f_c x travel), "
-          f"max |F| {np.abs(Fl).max() / h.f_c:.4f} f_c")
-    assert 0.8 * ideal < area <= ideal
+    # Dahl is rate independent: the steady loop over a travel D has F = +/- f_c tanh(D/2L)
+    # at the turning points and area 2 [f_c D - (f_c + F0) L (1 - e^{-D/L})]
+    F0 = h.f_c * math.tanh(D / (2 * L))
+    expect = 2 * (h.f_c * D - (h.f_c + F0) * L * (1 - math.exp(-D / L)))
+    print(f"\nDahl loop over {D / L:.1f} L: area {area:.4g} A m, model {expect:.4g} "
+          f"({area / expect - 1:+.2%}); max |F| {np.abs(Fl).max() / h.f_c:.4f} f_c")
+    assert area > 0
+    assert abs(area / expect - 1) < 0.02
     assert np.abs(Fl).max() > 0.99 * h.f_c
+    # away from the turning points (> 3 L of travel since the last reversal) F is
+    # saturated and opposes the motion (it is subtracted from the input)
     dx = np.diff(xr)
-    moving = np.abs(dx) > 1e-9
-    assert np.mean(np.sign(F[1:][moving]) == np.sign(dx[moving])) > 0.95   # opposes motion
+    since, far = 0.0, []
+    for k in range(1, len(dx)):
+        since = since + abs(dx[k]) if np.sign(dx[k]) == np.sign(dx[k - 1]) else abs(dx[k])
+        if since > 3 * L:
+            far.append(k)
+    far = np.array(far)
+    assert len(far) > 0.5 * len(dx)
+    assert np.all(np.sign(F[far + 1]) == np.sign(dx[far]))
+    assert np.all(np.abs(F[far + 1]) > 0.9 * h.f_c)
     # the model itself: integrate dF/dx = sigma (1 - F/f_c sgn(dx)) along the same path
     Fi = [0.0]
     for k in range(400):
@@ -296,7 +343,7 @@ def test_rro_peaks_at_spindle_harmonics(paper):
     T = 1.0 / paper.default_rate_hz
     revs = 32
     n = paper.servo_sectors * revs                       # an integer number of revolutions
-    p = Plant(paper, T, Disturbance.from_runout(paper.runout))
+    p = mk(paper, T, Disturbance.from_runout(paper.runout), horizon=1 << 14)
     out = run(p, np.zeros(n - 1))
     spec_rro = np.fft.rfft(out[:, 2]) * 2 / n
     amps = {h.harmonic: h for h in paper.runout.rro}
@@ -322,10 +369,10 @@ def test_same_seed_same_sequence_different_seed_different(paper):
     T = 1.0 / paper.default_rate_hz
     dist = Disturbance.from_runout(paper.runout, force=(ForceEvent(0.01, 5e-4),))
     u = np.random.default_rng(2).uniform(-1e-3, 1e-3, 500)
-    p = Plant(paper, T, dist)
+    p = mk(paper, T, dist)
     a = run(p, u, seed=7)
     b = run(p, u, seed=7)                                 # same object, reset again
-    c = run(Plant(paper, T, dist), u, seed=7)             # a fresh object
+    c = run(mk(paper, T, dist), u, seed=7)             # a fresh object
     d = run(p, u, seed=8)
     assert np.array_equal(a, b) and np.array_equal(a, c)
     assert np.array_equal(a[:, 2], d[:, 2])               # RRO is deterministic
@@ -339,8 +386,8 @@ def test_runout_enters_measured_position_only(paper):
     T = 1.0 / paper.default_rate_hz
     u = np.random.default_rng(9).uniform(-3e-3, 3e-3, 800)
     force = (ForceEvent(0.01, 5e-4),)
-    full = run(Plant(paper, T, Disturbance.from_runout(paper.runout, force=force)), u, seed=3)
-    bare = run(Plant(paper, T, Disturbance(force=force)), u, seed=3)
+    full = run(mk(paper, T, Disturbance.from_runout(paper.runout, force=force)), u, seed=3)
+    bare = run(mk(paper, T, Disturbance(force=force)), u, seed=3)
     assert np.array_equal(full[:, 0], bare[:, 0])          # true position: bit-identical
     assert np.array_equal(bare[:, 0], bare[:, 1])          # no runout: measured = true
     parts = full[:, 2] + full[:, 3] + full[:, 5]
@@ -350,7 +397,7 @@ def test_runout_enters_measured_position_only(paper):
 
 def test_nrro_std_matches_spec(paper):
     T = 1.0 / paper.default_rate_hz
-    p = Plant(paper, T, Disturbance.from_runout(paper.runout, rro=False, noise=False))
+    p = mk(paper, T, Disturbance.from_runout(paper.runout, rro=False, noise=False), horizon=1 << 18)
     n = 150_000
     p.reset(21)
     step = p.step
@@ -360,7 +407,7 @@ def test_nrro_std_matches_spec(paper):
     print(f"\nNRRO std {got:.4g} m, spec sqrt(sum sigma^2) = {expect:.4g} m ({got / expect - 1:+.2%})")
     assert abs(got / expect - 1) < 0.05
     # sensor noise alone: white with the given std
-    p = Plant(paper, T, Disturbance.from_runout(paper.runout, rro=False, nrro=False))
+    p = mk(paper, T, Disturbance.from_runout(paper.runout, rro=False, nrro=False), horizon=1 << 15)
     p.reset(22)
     noise = np.array([p.step(0.0)[5] for _ in range(20_000)])
     assert abs(noise.std() / paper.runout.sensor_noise_m - 1) < 0.03
@@ -397,11 +444,11 @@ def _batch_vs_single(spec, params, seeds, tol_rel):
     u = rng.uniform(-4e-3, 4e-3, (steps, n))
     u[::13] = 0.3e-5                          # some slow, stuck-prone stretches
     u[:40] = 0.5e-5 * np.sign(rng.standard_normal((40, n)))
-    batch = run(Plant(spec, T, dist, params=params, delay_fraction=0.3), u, seed=seeds)
+    batch = run(mk(spec, T, dist, params=params, delay_fraction=0.3), u, seed=seeds)
     assert batch.shape == (steps + 1, 6, n)
     worst = 0.0
     for j in range(n):
-        single = run(Plant(spec, T, dist, params=params.select(j), delay_fraction=0.3), u[:, j],
+        single = run(mk(spec, T, dist, params=params.select(j), delay_fraction=0.3), u[:, j],
                      seed=seeds[j])
         scale = np.max(np.abs(single), axis=0) + 1e-30
         err = np.max(np.abs(batch[:, :, j] - single) / scale)
@@ -425,7 +472,7 @@ def test_batch_of_perturbed_plants_equals_selected_single_runs(paper):
 
 
 def test_batch_rejects_per_step_tau(paper):
-    p = Plant(paper, 1.0 / paper.default_rate_hz, params=batch_params(paper, 2))
+    p = mk(paper, 1.0 / paper.default_rate_hz, params=batch_params(paper, 2))
     p.reset([1, 2])
     with pytest.raises(ValueError):
         p.step(np.zeros(2), 0.5)
