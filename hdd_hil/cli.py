@@ -104,7 +104,8 @@ def cmd_simulate(args) -> int:
     print(f"{doc['controller']} on {scn.name} ({scn.description}); plant {scn.plant.name}, "
           f"{scn.rate_hz:.1f} Hz, {doc['samples']} samples, seed {doc['seed']}")
     if not doc["stable"]:
-        print(f"  UNSTABLE: diverged at t = {doc['diverged_at_s'] * 1e3:.2f} ms (|e| > 1 mm or non-finite)")
+        at = f" at t = {doc['diverged_at_s'] * 1e3:.2f} ms" if math.isfinite(doc["diverged_at_s"]) else ""
+        print(f"  UNSTABLE: {doc['reason']}{at}")
     else:
         print(f"  e_M {i['e_M']:.4g} m   e_F {i['e_F']:.4g} m   L2[e] {i['L2_e']:.4g} m")
         print(f"  L2[u] {i['L2_u']:.4g} A   L2[du] {i['L2_du']:.4g} A   c_u {i['c_u']:.4g}   clamps {doc['clamps']}")

@@ -21,7 +21,8 @@ feedback at the same 500 Hz crossover,
 
     u = k_s (k1 e_r - v) + I,     I[k+1] = I[k] + T k_s k1 k_i e_r,
 
-preset at the switch so that the command is continuous (bumpless transfer). The
+with the integrator starting empty at the switch (a bumpless preset to the last PTOS
+command would leave the deceleration current in the integrator, a slow tail). The
 velocity is the same backward difference as the ARC family uses. Generic over floats
 and arrays (the batch); mode is per run.
 """
@@ -113,7 +114,7 @@ class MSC:
         # linear track following (PI + lead on e_r), bumpless at the switch
         switch = (mag < self.switch_dist) & (abs(v) < g.switch_velocity) & ops.logical_not(self.following)
         u_fb = g.k_s * (g.k1 * e_r - v)
-        self.I = ops.where(switch, self.u - u_fb, self.I)       # preset: continuous command
+        self.I = ops.where(switch, 0.0, self.I)                 # integrator starts empty at the switch
         self.following = self.following | switch
         u = ops.where(self.following, u_fb + self.I, u_seek)
         self.I = ops.where(self.following, self.I + dt * g.k_s * g.k1 * g.k_i * e_r, self.I)

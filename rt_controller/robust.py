@@ -24,7 +24,7 @@ from rt_plant.plant import PlantParams
 
 from .indices import performance_indices
 from .scenario import Scenario
-from .simulate import Record, run_closed_loop
+from .simulate import Record, is_unstable, run_closed_loop
 
 BOUNDS = {"gain": (0.8, 1.2), "freq": (0.9, 1.1), "damping": (0.5, 1.5), "friction": (0.0, 2.0)}
 
@@ -63,16 +63,16 @@ def robust_run(scn: Scenario, controller: str, n: int, seed: int = 0, progress=N
     return rec, params
 
 
-def batch_indices(rec: Record) -> dict:
-    """Per-run indices (arrays over runs); NaN for diverged runs."""
+def batch_indices(rec: Record, i_max: float | None = None) -> dict:
+    """Per-run indices (arrays over runs); NaN for unstable runs."""
     idx = performance_indices(rec.e, rec.u, rec.dt)
-    bad = np.asarray(rec.diverged)
+    bad = np.asarray(rec.diverged) if i_max is None else is_unstable(rec, i_max)
     return {k: np.where(bad, np.nan, np.asarray(v, float)) for k, v in idx.items()}
 
 
 def robust_summary(scn: Scenario, rec: Record, n: int) -> dict:
-    idx = batch_indices(rec)
-    stable = ~np.asarray(rec.diverged)
+    idx = batch_indices(rec, scn.plant.current_limit)
+    stable = ~is_unstable(rec, scn.plant.current_limit)
     pct = {}
     for k, v in idx.items():
         good = v[np.isfinite(v)]

@@ -163,6 +163,19 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
                         "trajectory_end_s": traj.end_s})
 
 
+def saturated_oscillation(rec: Record, i_max: float):
+    """True (per run) if the command sits at the amplifier limit in more than half of the
+    last quarter of the run: a loop that is unstable in the small and only bounded by
+    saturation (a bang-bang limit cycle), reported as unstable like a divergence."""
+    n = len(rec.u)
+    tail = np.abs(rec.u[n - max(1, n // 4):]) >= 0.999 * i_max
+    return tail.mean(axis=0) > 0.5
+
+
+def is_unstable(rec: Record, i_max: float):
+    return np.asarray(rec.diverged) | saturated_oscillation(rec, i_max)
+
+
 def pes_window(scn: Scenario, rec: Record) -> slice:
     """Samples of track following used for the PES statistics."""
     if scn.trajectory_kind == "hold":
@@ -176,7 +189,8 @@ def pes_window(scn: Scenario, rec: Record) -> slice:
 
 def summarize(scn: Scenario, rec: Record) -> dict:
     """The ``simulate --json`` document (docs/cli.md); also the ``run`` indices."""
-    stable = not bool(rec.diverged)
+    limit_cycle = bool(saturated_oscillation(rec, scn.plant.current_limit)) and not bool(rec.diverged)
+    stable = not (bool(rec.diverged) or limit_cycle)
     units = {"L2_e": "m", "e_M": "m", "e_F": "m", "L2_u": "A", "L2_du": "A", "c_u": "1",
              "pes": "um and % of track pitch", "settle_time_s": "s (from seek start, within 10 % of track pitch)"}
     doc = {"controller": rec.meta["controller"], "scenario": scn.name, "stable": stable,
@@ -188,7 +202,9 @@ def summarize(scn: Scenario, rec: Record) -> dict:
                "nrro_three_sigma_um": math.nan, "revolutions": 0}
     if not stable:
         doc.update(indices=nan_idx, pes=nan_pes, settle_time_s=math.nan, units=units,
-                   diverged_at_s=float(rec.n_valid * rec.dt))
+                   diverged_at_s=float(rec.n_valid * rec.dt) if rec.diverged else math.nan,
+                   reason="limit cycle at the amplifier limit" if limit_cycle
+                   else "diverged (|e| > 10 mm or non-finite)")
         return doc
     idx = performance_indices(rec.e, rec.u, rec.dt)
     w = pes_window(scn, rec)

@@ -114,9 +114,11 @@ def test_zoh_and_split_gamma_equal_expm_reference(name):
     for s in np.linspace(0.0, 200e-6, 23):
         ref = zoh_ref(a0, a1, s)
         got = zoh(np.array(a0), np.array(a1), s)
-        scale = [max(abs(r).max(), 1e-300) for r in ref]
+        w2 = np.maximum(a0, 1.0)
+        # natural size of each entry (P11, P12, P21, P22, G1, G2) for a block of |pole|^2 w2
+        scale = (1.0, s, w2 * s, 1.0, s * s, s)
         for r, g, sc in zip(ref, got, scale):
-            assert np.max(np.abs(np.asarray(g) - r)) <= 1e-12 * max(sc, 1.0) + 1e-13 * sc
+            assert np.all(np.abs(np.asarray(g) - r) <= 1e-10 * np.asarray(sc) + 1e-300)
         sg.eval(float(s), g1, g2)
         e1, e2 = gamma(np.array(a0), np.array(a1), s)
         for closed, lin, r in ((g1, e1, ref[4]), (g2, e2, ref[5])):
