@@ -150,6 +150,9 @@ class ARC:
         u_a = 0.0
         k_pi = g.k_pi
         for i in range(4):
+            if g.gamma[i] == 0.0:                               # not adapted (paper: Gamma2 = 0)
+                u_a = u_a - phi[i] * th[i]
+                continue
             gt = g.gamma[i] * phi[i] * p                        # Gamma tau, tau = phi p (12)/(13)
             # discontinuous projection, eq. (7): no motion out of the bounds
             gt = ops.where(((th[i] >= hi[i]) & (gt > 0)) | ((th[i] <= lo[i]) & (gt < 0)), 0.0, gt)

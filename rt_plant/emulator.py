@@ -1,0 +1,520 @@
+"""The plant emulator process: the clock master of the two-process run.
+
+Per period k (docs/realtime.md has the full timing model):
+
+* **realtime**: tick k is at ``t_k = t0 + k T`` on a fixed grid (CLOCK_MONOTONIC).
+  The plant waits for it (:class:`hdd_hil.rt.Waiter`: sleep, then spin at normal
+  priority), sends PositionSample k, then polls the bus (``recv(0)``) until
+  ``t_{k+1}``.  CurrentCommand k arriving at ``t_a < t_{k+1}`` is applied at once,
+  ``plant.step(u, tau)`` with ``tau = (t_a - t_k) / T`` (the split-period update),
+  and the plant waits for the next tick.  No command k by ``t_{k+1}``: a **deadline
+  miss**; the plant holds the last command, or applies a **late** command (one for an
+  earlier sample, newer than the last applied) from its arrival inside this period
+  (the newest such command wins; older ones are *superseded*).  Commands whose
+  sequence number is not newer than the last one applied, or from the future
+  (compared modulo 2**16) are **stale**: counted, ignored.
+* **lockstep**: the plant sends sample k and waits for command k (``--timeout``),
+  applying it with the scenario's fixed ``delay_fraction``: bit for bit
+  :func:`rt_controller.simulate.run_closed_loop`.
+
+The loop allocates nothing but the frames python-can hands over and the floats of
+the arithmetic; every per-sample figure goes into preallocated numpy arrays
+(:class:`PlantRecords`), statistics are computed after the run.
+
+Telemetry hook: ``publisher(k)`` (when given) is called once per period after the
+period's command has been applied and the records of sample k written, i.e. after
+the time-critical part; its cost per call is recorded in ``pub_ns``.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from bridge import codec
+from bridge.bus import open_bus
+from bridge.codec import (DLC, ID_CURRENT_COMMAND, ID_HEARTBEAT_CONTROLLER, ID_RUN_CONTROL, NODE_CONTROLLER,
+                          NODE_PLANT, PS_LATE_COMMAND, PS_REALTIME, RUN_STOP, STATE_FAULT, STATE_RUNNING,
+                          STATE_STOPPED, decode_current_command, encode_position_sample, quantize_position)
+from hdd_hil import rtnode
+from hdd_hil.rt import Waiter, clock_ns, gc_frozen, lock_memory, pin_to_core
+from hdd_hil.rtnode import NodeFailure, filled, say
+from rt_controller.scenario import Scenario, load_scenario
+from rt_controller.simulate import DIVERGE_M
+from rt_plant.plant import Plant
+
+MODES = ("realtime", "lockstep")
+NODE = "plant"
+CONSUMES = frozenset({ID_RUN_CONTROL, ID_CURRENT_COMMAND})
+
+
+@dataclass
+class PlantOptions:
+    scenario: str
+    mode: str = "realtime"
+    plant: str | None = None
+    rate_hz: float | None = None
+    duration_s: float | None = None
+    seed: int | None = None
+    bus: str = "auto"
+    core: int | None = None
+    rt: bool = False
+    spin_us: float = 200.0
+    timeout_s: float = 2.0
+    ready_timeout_s: float = 60.0
+    records: str | None = None
+    autostart: bool = False
+    publisher_factory: object = None
+    extra: dict = field(default_factory=dict)
+
+
+class PlantRecords:
+    """Per-sample (= per-period) columns of the plant, preallocated, index k.
+
+    Times are CLOCK_MONOTONIC ns (``-1``: never happened).
+
+    ``grid_ns``      nominal tick t_k (realtime; lockstep: the send time)
+    ``tick_ns``      when the wait for tick k returned (tick lateness = tick - grid)
+    ``sent_ns``      when ``send`` of PositionSample k returned
+    ``arrival_ns``   first arrival of CurrentCommand k (round trip = arrival - tick), -1 never
+    ``arrival_period`` period in which command k first arrived (k: on time), -1 never
+    ``applied_seq``  sample whose command was applied in period k (k on time, < k late, -1 held)
+    ``tau``          arrival fraction of the switch applied in period k (NaN: held / lockstep)
+    ``miss``         1 when command k was not there by tick k+1 (deadline miss)
+    ``done_ns``      when period k's plant step was done
+    ``pub_ns``       cost of the telemetry publisher call after period k (0: none)
+    ``u``            command in force in period k after its switch [A] (decoded, quantized)
+    ``y`` ``y_m_raw`` ``rro`` ``nrro`` ``f_d``  sample k: true and measured position before
+                     quantization [m], runout parts [m], force disturbance [A]
+    ``y_d`` ``target`` reference and target at sample k [m] (precomputed)
+    """
+
+    INT_COLUMNS = ("grid_ns", "tick_ns", "sent_ns", "arrival_ns", "arrival_period", "applied_seq", "done_ns",
+                   "pub_ns")
+    FLOAT_COLUMNS = ("tau", "u", "y", "y_m_raw", "rro", "nrro", "f_d", "y_d", "target")
+
+    def __init__(self, n: int):
+        self.n = n
+        for name in self.INT_COLUMNS:
+            setattr(self, name, filled(n, np.int64, -1 if name not in ("pub_ns",) else 0))
+        for name in self.FLOAT_COLUMNS:
+            setattr(self, name, filled(n, np.float64, math.nan))
+        self.miss = filled(n, np.uint8, 0)
+
+    @property
+    def columns(self) -> dict[str, np.ndarray]:
+        cols = {name: getattr(self, name) for name in self.INT_COLUMNS + self.FLOAT_COLUMNS}
+        cols["miss"] = self.miss
+        return cols
+
+
+class PlantEmulator:
+    """Build with :class:`PlantOptions`, then :meth:`run` (returns the exit status)."""
+
+    def __init__(self, opts: PlantOptions):
+        if opts.mode not in MODES:
+            raise NodeFailure(f"mode {opts.mode!r}: choose one of {', '.join(MODES)}")
+        self.opts = opts
+        self.t_boot = clock_ns()
+        scn = load_scenario(opts.scenario, plant=opts.plant, rate_hz=opts.rate_hz, duration_s=opts.duration_s)
+        self.scn: Scenario = scn
+        self.seed = scn.seed if opts.seed is None else opts.seed
+        self.n = scn.n_steps
+        self.plant = Plant(scn.plant, scn.dt, scn.disturbance, delay_fraction=scn.delay_fraction,
+                           horizon=scn.n_steps + 2)
+        self.rec = PlantRecords(self.n)
+        traj = scn.trajectory()
+        dt = scn.dt
+        at, target_at = traj.at, traj.target_at
+        for k in range(self.n):               # exactly as run_closed_loop evaluates them
+            self.rec.y_d[k] = at(k * dt)[0]
+            self.rec.target[k] = target_at(k * dt)
+        self.counts = {"pos_sent": 0, "cmd_received": 0, "on_time": 0, "late_applied": 0, "superseded": 0,
+                       "stale": 0, "bad": 0, "other": 0, "after_end": 0, "misses": 0, "held": 0,
+                       "max_consecutive_held": 0}
+        self.meta: dict = {"node": NODE, "mode": opts.mode, "scenario": scn.name, "seed": self.seed,
+                           "rate_hz": scn.rate_hz, "n_steps": self.n, "delay_fraction": scn.delay_fraction,
+                           "status": "booting", "reason": "", "n_run": 0, "n_valid": 0, "diverged": False,
+                           "stopped_by": ""}
+        self.bus = None
+        self.publisher = None
+
+    # ------------------------------------------------------------------ process
+    def run(self) -> int:
+        o = self.opts
+        status = rtnode.EXIT_FAILED
+        try:
+            self.meta["core"] = pin_to_core(o.core)
+            self.bus, choice = open_bus(o.bus, node=NODE, receive_ids=None)
+            self.meta["bus"] = {"interface": choice.interface, "channel": choice.channel, "reason": choice.reason}
+            self.waiter = Waiter(spin_ns=int(o.spin_us * 1000), rt=o.rt)
+            self.meta["rt"] = self.waiter.rt_message
+            if o.rt:
+                self.meta["memory"] = lock_memory()
+                if not self.waiter.rt:
+                    say(NODE, f"warning: --rt refused: {self.waiter.rt_message}")
+            say(NODE, f"{choice.spec}; {self.meta['core']}; {self.waiter.rt_message}; {self.n} samples "
+                      f"at {self.scn.rate_hz:g} Hz, {o.mode}")
+            if o.publisher_factory is not None:
+                self.publisher = o.publisher_factory(self.rec, self.meta)
+            with gc_frozen():
+                rtnode.wait_for_start(self.bus, NODE, NODE_PLANT, rt=self.waiter.rt, t_boot_ns=self.t_boot,
+                                      timeout_s=o.ready_timeout_s, counts=self.counts, consumes=CONSUMES,
+                                      autostart_peer=NODE_CONTROLLER if o.autostart else None,
+                                      seed=self.seed)
+                self.meta["status"] = "running"
+                self.t_start = clock_ns()
+                loop = self._loop_realtime if o.mode == "realtime" else self._loop_lockstep
+                reason = loop()
+                self._finish(reason)
+            if reason:
+                raise NodeFailure(reason)
+            self.meta["status"] = "done"
+            status = rtnode.EXIT_OK
+        except NodeFailure as exc:
+            self.meta["status"] = "failed"
+            self.meta["reason"] = str(exc)
+        finally:
+            if self.publisher is not None and hasattr(self.publisher, "close"):
+                self.publisher.close()
+            self._save()
+            if self.bus is not None:
+                if status != rtnode.EXIT_OK:
+                    self._send_quietly(rtnode.heartbeat_frame(NODE_PLANT, STATE_FAULT, False,
+                                                              self.counts["misses"], self.t_boot))
+                self.bus.shutdown()
+        c = self.counts
+        if status == rtnode.EXIT_OK:
+            say(NODE, f"done: {self.meta['n_run']} samples, {c['misses']} deadline misses, "
+                      f"{c['stale']} stale, {c['bad']} bad frames"
+                      + (", diverged" if self.meta["diverged"] else ""))
+        else:
+            say(NODE, f"error: {self.meta['reason']}")
+        return status
+
+    def _send_quietly(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except can.CanError:
+            pass
+
+    def _save(self) -> None:
+        if not self.opts.records:
+            return
+        self.meta["counts"] = dict(self.counts)
+        rtnode.save_records(self.opts.records, self.rec.columns, self.meta)
+
+    def _finish(self, reason: str | None) -> None:
+        """Tell the controller to stop, drain what is still on its way, STOPPED heartbeat."""
+        bus = self.bus
+        c = self.counts
+        self.meta["t_end_ns"] = clock_ns()
+        bus.send(rtnode.run_control_frame(RUN_STOP))
+        deadline = time.monotonic() + (0.5 if reason else 1.0)
+        arr, n = self.rec.arrival_ns, self.n
+        last16 = (self.meta["n_run"] - 1) & 0xFFFF
+        while time.monotonic() < deadline:
+            msg = bus.recv(0.02)
+            if msg is None:
+                continue
+            aid = msg.arbitration_id
+            if aid == ID_CURRENT_COMMAND and msg.dlc == DLC:
+                c["cmd_received"] += 1
+                c["after_end"] += 1
+                seq = decode_current_command(msg.data)[0]
+                j = self.meta["n_run"] - 1 - ((last16 - seq) & 0xFFFF)
+                if 0 <= j < n and arr[j] < 0:
+                    arr[j] = clock_ns()
+                    self.rec.arrival_period[j] = self.meta["n_run"]
+            elif aid == ID_HEARTBEAT_CONTROLLER and msg.dlc == DLC:
+                if codec.decode_heartbeat(msg.data)[0] in (STATE_STOPPED, STATE_FAULT):
+                    break
+                c["other"] += 1
+            else:
+                c[rtnode.classify(msg, CONSUMES)] += 1
+        self._send_quietly(rtnode.heartbeat_frame(NODE_PLANT, STATE_STOPPED if not reason else STATE_FAULT,
+                                                  self.waiter.rt, c["misses"], self.t_boot))
+
+    # ------------------------------------------------------------------ loops
+    def _first_sample(self):
+        rec = self.rec
+        s = self.plant.reset(self.seed)
+        rec.y[0], rec.y_m_raw[0], rec.rro[0], rec.nrro[0], rec.f_d[0] = s[0], s[1], s[2], s[3], s[4]
+        diverged = not (abs(quantize_position(s[1]) - rec.y_d[0]) <= DIVERGE_M)
+        return s[1], diverged
+
+    def _loop_realtime(self) -> str | None:
+        """The realtime loop; returns None when the run completed, else the reason it failed."""
+        n = self.n
+        rec = self.rec
+        A_grid, A_tick, A_sent, A_arr, A_arrp = rec.grid_ns, rec.tick_ns, rec.sent_ns, rec.arrival_ns, rec.arrival_period
+        A_app, A_tau, A_miss, A_done, A_pub, A_u = rec.applied_seq, rec.tau, rec.miss, rec.done_ns, rec.pub_ns, rec.u
+        A_y, A_ym, A_rro, A_nrro, A_fd, A_yd = rec.y, rec.y_m_raw, rec.rro, rec.nrro, rec.f_d, rec.y_d
+        bus = self.bus
+        recv, send = bus.recv, bus.send
+        out = rtnode.frame(codec.ID_POSITION_SAMPLE, bytes(DLC))
+        enc, dec, quant = encode_position_sample, decode_current_command, quantize_position
+        step = self.plant.step
+        wait = self.waiter.wait_until
+        clock = clock_ns
+        pub = self.publisher
+        CMD, DLC8, RUN = ID_CURRENT_COMMAND, DLC, ID_RUN_CONTROL
+        LIM = DIVERGE_M
+        rate = self.scn.rate_hz
+        Tf = 1e9 / rate
+        inv_T = rate / 1e9
+        max_held = max(1, int(math.ceil(self.opts.timeout_s * rate)))
+        hb_every = max(1, int(rate * rtnode.HEARTBEAT_PERIOD_S))
+        hb_next = hb_every
+        classify = rtnode.classify
+        c = self.counts
+
+        ym, div = self._first_sample()
+        payload = enc(0, ym, PS_REALTIME, 0)
+        t0 = clock() + rtnode.START_LEAD_NS
+        self.meta["t0_ns"] = t0
+        carry = None
+        t_c = 0
+        last_applied = -1
+        u_hold = 0.0
+        held = max_run = 0
+        misses = late = superseded = stale = cmd_rx = 0
+        stop = False
+        reason = None
+        k = 0
+        try:
+            while k < n:
+                grid = t0 + int(k * Tf)
+                nxt = t0 + int((k + 1) * Tf)
+                now = wait(grid)
+                out.data = payload
+                send(out)
+                t_sent = clock()
+                # ---- poll until the command for sample k, or the next tick ----
+                stepped = pend = False
+                while True:
+                    if carry is None:
+                        msg = recv(0)
+                        if msg is None:
+                            if clock() >= nxt:
+                                break
+                            continue
+                        t_a = clock()
+                    else:
+                        msg, t_a, carry = carry, t_c, None
+                    if t_a >= nxt:              # arrived after this period: the next one's
+                        carry, t_c = msg, t_a
+                        break
+                    if msg.arbitration_id == CMD and msg.dlc == DLC8:
+                        cmd_rx += 1
+                        seq, u, _mode, _status = dec(msg.data)
+                        age = (k - seq) & 0xFFFF
+                        if age == 0:
+                            tau = (t_a - grid) * inv_T
+                            s = step(u, tau)
+                            t_d = clock()
+                            stepped = True
+                            break
+                        j = k - age
+                        if age < 0x8000 and j > last_applied:       # late: newer than the last applied
+                            if A_arr[j] < 0:
+                                A_arr[j] = t_a
+                                A_arrp[j] = k
+                            if pend:
+                                superseded += 1
+                            pend = True
+                            pu, ptau, pj = u, (t_a - grid) * inv_T, j
+                        else:
+                            stale += 1
+                    elif msg.arbitration_id == RUN and msg.dlc == DLC8:
+                        if codec.decode_run_control(msg.data)[0] == RUN_STOP:
+                            stop = True
+                        else:
+                            c["other"] += 1
+                    else:
+                        c[classify(msg, CONSUMES)] += 1
+                # ---- after the time-critical part: bookkeeping ----
+                if stepped:
+                    A_arr[k] = t_a
+                    A_arrp[k] = k
+                    A_app[k] = k
+                    A_tau[k] = tau
+                    u_hold = u
+                    last_applied = k
+                    held = 0
+                    if pend:
+                        superseded += 1
+                else:
+                    misses += 1
+                    A_miss[k] = 1
+                    if pend:
+                        s = step(pu, ptau)
+                        A_app[k] = pj
+                        A_tau[k] = ptau
+                        u_hold = pu
+                        last_applied = pj
+                        late += 1
+                        held = 0
+                    else:
+                        s = step(u_hold, None)   # held: no switch, the arrival fraction is moot
+                        held += 1
+                        if held > max_run:
+                            max_run = held
+                        if held >= max_held:
+                            reason = (f"no command from the controller for {held} periods "
+                                      f"({held / rate:.2f} s, since sample {k - held + 1}); "
+                                      "is the controller alive?")
+                    t_d = clock()
+                A_u[k] = u_hold
+                A_grid[k] = grid
+                A_tick[k] = now
+                A_sent[k] = t_sent
+                A_done[k] = t_d
+                k1 = k + 1
+                ym = s[1]
+                if k1 < n:
+                    A_y[k1] = s[0]
+                    A_ym[k1] = ym
+                    A_rro[k1] = s[2]
+                    A_nrro[k1] = s[3]
+                    A_fd[k1] = s[4]
+                    payload = enc(k1, ym, PS_REALTIME if stepped else PS_REALTIME | PS_LATE_COMMAND, held)
+                if k1 >= hb_next:
+                    hb_next += hb_every
+                    send(rtnode.heartbeat_frame(NODE_PLANT, STATE_RUNNING, self.waiter.rt, misses, self.t_boot))
+                # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
+                if pub is not None:
+                    tp = clock()
+                    pub(k)
+                    A_pub[k] = clock() - tp
+                k = k1
+                if div:          # sample k-1 was beyond DIVERGE_M of the reference: stop, as simulate does
+                    self.meta["diverged"] = True
+                    break
+                if reason is not None or stop:
+                    break
+                if k < n:
+                    div = not (abs(quant(ym) - A_yd[k]) <= LIM)
+        except ValueError as exc:      # a non-finite position cannot be encoded
+            reason = f"sample {k}: {exc}"
+        c.update(cmd_received=c["cmd_received"] + cmd_rx, misses=misses, late_applied=late,
+                 superseded=superseded, stale=c["stale"] + stale, held=int(np.count_nonzero(A_app[:k] < 0)),
+                 max_consecutive_held=max_run, pos_sent=int(np.count_nonzero(A_sent >= 0)),
+                 on_time=int(np.count_nonzero(A_app[:k] == np.arange(k))))
+        self.meta["n_run"] = k
+        self.meta["n_valid"] = k
+        if stop and reason is None and k < n and not self.meta["diverged"]:
+            reason = f"stopped by RunControl STOP at sample {k}"
+            self.meta["stopped_by"] = "RunControl"
+        return reason
+
+    def _loop_lockstep(self) -> str | None:
+        """Lockstep: wait for command k (``timeout_s``), apply it with the fixed delay."""
+        n = self.n
+        rec = self.rec
+        A_grid, A_tick, A_sent, A_arr, A_arrp = rec.grid_ns, rec.tick_ns, rec.sent_ns, rec.arrival_ns, rec.arrival_period
+        A_app, A_done, A_pub, A_u = rec.applied_seq, rec.done_ns, rec.pub_ns, rec.u
+        A_y, A_ym, A_rro, A_nrro, A_fd, A_yd = rec.y, rec.y_m_raw, rec.rro, rec.nrro, rec.f_d, rec.y_d
+        bus = self.bus
+        recv, send = bus.recv, bus.send
+        out = rtnode.frame(codec.ID_POSITION_SAMPLE, bytes(DLC))
+        enc, dec, quant = encode_position_sample, decode_current_command, quantize_position
+        step = self.plant.step
+        clock = clock_ns
+        pub = self.publisher
+        CMD, DLC8, RUN = ID_CURRENT_COMMAND, DLC, ID_RUN_CONTROL
+        LIM = DIVERGE_M
+        timeout_ns = int(self.opts.timeout_s * 1e9)
+        hb_every_ns = int(rtnode.HEARTBEAT_PERIOD_S * 1e9)
+        classify = rtnode.classify
+        c = self.counts
+
+        ym, div = self._first_sample()
+        payload = enc(0, ym, 0, 0)
+        self.meta["t0_ns"] = clock()
+        hb_next = self.meta["t0_ns"] + hb_every_ns
+        stale = cmd_rx = 0
+        stop = False
+        reason = None
+        k = 0
+        try:
+            while k < n:
+                now = clock()
+                out.data = payload
+                send(out)
+                t_sent = clock()
+                A_grid[k] = now
+                A_tick[k] = now
+                A_sent[k] = t_sent
+                give_up = t_sent + timeout_ns
+                seq16 = k & 0xFFFF
+                got = False
+                while True:
+                    msg = recv(0)
+                    if msg is None:
+                        if clock() > give_up:
+                            break
+                        continue
+                    if msg.arbitration_id == CMD and msg.dlc == DLC8:
+                        t_a = clock()
+                        cmd_rx += 1
+                        seq, u, _mode, _status = dec(msg.data)
+                        if seq == seq16:
+                            s = step(u, None)
+                            got = True
+                            break
+                        stale += 1
+                    elif msg.arbitration_id == RUN and msg.dlc == DLC8:
+                        if codec.decode_run_control(msg.data)[0] == RUN_STOP:
+                            stop = True
+                            break
+                        c["other"] += 1
+                    else:
+                        c[classify(msg, CONSUMES)] += 1
+                if not got:
+                    if not stop:
+                        reason = (f"no command for sample {k} within {self.opts.timeout_s:g} s; "
+                                  "is the controller alive?")
+                    break
+                t_d = clock()
+                A_arr[k] = t_a
+                A_arrp[k] = k
+                A_app[k] = k
+                A_u[k] = u
+                A_done[k] = t_d
+                k1 = k + 1
+                ym = s[1]
+                if k1 < n:
+                    A_y[k1] = s[0]
+                    A_ym[k1] = ym
+                    A_rro[k1] = s[2]
+                    A_nrro[k1] = s[3]
+                    A_fd[k1] = s[4]
+                    payload = enc(k1, ym, 0, 0)
+                if t_d >= hb_next:
+                    hb_next += hb_every_ns
+                    send(rtnode.heartbeat_frame(NODE_PLANT, STATE_RUNNING, self.waiter.rt, 0, self.t_boot))
+                # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
+                if pub is not None:
+                    tp = clock()
+                    pub(k)
+                    A_pub[k] = clock() - tp
+                k = k1
+                if div:
+                    self.meta["diverged"] = True
+                    break
+                if k < n:
+                    div = not (abs(quant(ym) - A_yd[k]) <= LIM)
+        except ValueError as exc:
+            reason = f"sample {k}: {exc}"
+        c.update(cmd_received=c["cmd_received"] + cmd_rx, stale=c["stale"] + stale,
+                 pos_sent=int(np.count_nonzero(A_sent >= 0)), on_time=k)
+        self.meta["n_run"] = k
+        self.meta["n_valid"] = k
+        if stop and reason is None and k < n and not self.meta["diverged"]:
+            reason = f"stopped by RunControl STOP at sample {k}"
+            self.meta["stopped_by"] = "RunControl"
+        return reason

@@ -1,0 +1,332 @@
+"""The servo bus on real SocketCAN (vcan0, and vcan1 with mtu 72 for CAN FD).
+
+Skipped as a whole where the host has no vcan (see conftest.py); there
+``tests/test_vcan_vm.py`` runs this file inside a qemu VM whose kernel has it.
+Everything a frame carries is checked against the kernel's own view, a raw
+``AF_CAN`` socket (``struct can_frame`` / ``struct canfd_frame``), not against
+python-can's idea of it.
+"""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import os
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from bridge import codec, dbc_path
+from bridge.bus import DEFAULT_RECEIVE_IDS, choose_bus
+
+from .conftest import DRAIN_S, FRAME_TIMEOUT_S, IN_VM, ROOT, netdev_mtu
+
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
+CAN_ERR_FLAG = 0x20000000
+CAN_FRAME = struct.Struct("=IB3x8s")  # struct can_frame: can_id, len, pad/res0/len8_dlc, data[8]
+CANFD_FRAME = struct.Struct("=IBBBB64s")  # struct canfd_frame: can_id, len, flags, res0, res1, data[64]
+CANFD_BRS = 0x01
+
+# (id, payload, decoder, decoded) for every message of the servo bus, including the range ends.
+LSB_P, LSB_C = codec.POSITION_LSB_M, codec.CURRENT_LSB_A
+SERVO_FRAMES = [
+    (codec.ID_POSITION_SAMPLE, codec.encode_position_sample(0x1_0005, codec.POSITION_MAX_M, codec.PS_REALTIME, 3),
+     codec.decode_position_sample, (5, codec.POSITION_MAX_M, codec.PS_REALTIME, 3)),
+    (codec.ID_POSITION_SAMPLE, codec.encode_position_sample(0xFFFF, codec.POSITION_MIN_M, 0, 999),
+     codec.decode_position_sample, (0xFFFF, codec.POSITION_MIN_M, 0, 255)),
+    (codec.ID_POSITION_SAMPLE, codec.encode_position_sample(7, 1.0, codec.PS_LATE_COMMAND, 1),
+     codec.decode_position_sample,
+     (7, codec.POSITION_MAX_M, codec.PS_LATE_COMMAND | codec.PS_SATURATED, 1)),
+    (codec.ID_POSITION_SAMPLE, codec.encode_position_sample(42, -123_456 * LSB_P),
+     codec.decode_position_sample, (42, -123_456 * LSB_P, 0, 0)),
+    (codec.ID_CURRENT_COMMAND, codec.encode_current_command(42, -0.123456789, codec.MODE_SEEK, codec.CC_CLAMPED),
+     codec.decode_current_command, (42, -123_456_789 * LSB_C, codec.MODE_SEEK, codec.CC_CLAMPED)),
+    (codec.ID_CURRENT_COMMAND, codec.encode_current_command(1, math.inf, codec.MODE_TRACK_FOLLOW),
+     codec.decode_current_command, (1, codec.CURRENT_MAX_A, codec.MODE_TRACK_FOLLOW, codec.CC_SATURATED)),
+    (codec.ID_CURRENT_COMMAND, codec.encode_current_command(2, codec.CURRENT_MIN_A),
+     codec.decode_current_command, (2, codec.CURRENT_MIN_A, codec.MODE_IDLE, 0)),
+    (codec.ID_RUN_CONTROL, codec.encode_run_control(codec.RUN_START, 7, 0xDEADBEEF, codec.NODE_PLANT),
+     codec.decode_run_control, (codec.RUN_START, codec.NODE_PLANT, 7, 0xDEADBEEF)),
+    (codec.ID_HEARTBEAT_PLANT, codec.encode_heartbeat(codec.STATE_RUNNING, codec.HB_REALTIME, 65537, 2**32 + 9),
+     codec.decode_heartbeat, (codec.STATE_RUNNING, codec.HB_REALTIME, 1, 9)),
+    (codec.ID_HEARTBEAT_CONTROLLER, codec.encode_heartbeat(codec.STATE_FAULT, 0, 0, 123),
+     codec.decode_heartbeat, (codec.STATE_FAULT, 0, 0, 123)),
+]
+
+
+def raw_recv(sock: socket.socket) -> tuple[int, int, bytes]:
+    """One classic frame from a raw socket: (can_id with flags, len, data[:len])."""
+    frame = sock.recv(CAN_FRAME.size)
+    assert len(frame) == CAN_FRAME.size, f"not a classic can_frame ({len(frame)} bytes)"
+    can_id, length, data = CAN_FRAME.unpack(frame)
+    return can_id, length, data[:length]
+
+
+def raw_send(sock: socket.socket, can_id: int, data: bytes) -> None:
+    sock.send(CAN_FRAME.pack(can_id, len(data), data.ljust(8, b"\0")))
+
+
+def drain(bus: can.BusABC, wait: float = DRAIN_S) -> list[can.Message]:
+    """Every frame the bus delivers until ``wait`` seconds pass with none."""
+    got = []
+    while (msg := bus.recv(timeout=wait)) is not None:
+        got.append(msg)
+    return got
+
+
+def kernel_filters(bus: can.BusABC) -> list[tuple[int, int]]:
+    """The CAN_RAW_FILTER list the kernel holds for this python-can socketcan bus."""
+    raw = bus.socket.getsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, 8 * 64)
+    words = struct.unpack(f"={len(raw) // 4}I", raw)
+    return list(zip(words[::2], words[1::2]))
+
+
+# --- auto -----------------------------------------------------------------------------------
+def test_auto_picks_socketcan_vcan0(monkeypatch: pytest.MonkeyPatch, open_node) -> None:
+    monkeypatch.delenv("CAN_INTERFACE", raising=False)
+    monkeypatch.delenv("CAN_CONFIG", raising=False)
+    choice = choose_bus("auto")
+    assert (choice.interface, choice.channel, choice.spec) == ("socketcan", "vcan0", "socketcan:vcan0")
+    assert choice.reason.startswith("socketcan:vcan0: "), choice.reason
+    bus, opened = open_node("auto", node="controller")
+    assert opened.spec == "socketcan:vcan0", opened.reason
+    assert isinstance(bus, can.interfaces.socketcan.SocketcanBus)
+    assert bus.channel == "vcan0"
+    print(f"auto -> {opened.reason}")
+
+
+# --- bit-exact frames --------------------------------------------------------------------------
+def test_codec_frames_are_bit_exact_on_a_raw_socket(raw_socket, open_node) -> None:
+    raw = raw_socket("vcan0")
+    bus, _ = open_node("socketcan:vcan0", node="launcher", receive_ids=None)
+    for can_id, payload, decode, decoded in SERVO_FRAMES:
+        assert len(payload) == codec.DLC
+        bus.send(can.Message(arbitration_id=can_id, data=payload, is_extended_id=False))
+        got_id, length, data = raw_recv(raw)
+        assert got_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG) == 0, hex(got_id)
+        assert (got_id, length, data) == (can_id, codec.DLC, payload)
+        assert decode(data) == decoded
+
+
+def test_raw_socket_frames_are_decoded_by_the_codec(raw_socket, open_node) -> None:
+    raw = raw_socket("vcan0")
+    plant, _ = open_node("socketcan:vcan0", node="plant")
+    ctrl, _ = open_node("socketcan:vcan0", node="controller")
+    # laid out by hand (little-endian), not by the codec under test
+    pos = (0x1234).to_bytes(2, "little") + (-123_456).to_bytes(4, "little", signed=True) + bytes([0x05, 9])
+    cmd = (0xFFFE).to_bytes(2, "little") + (2_000_000_000).to_bytes(4, "little", signed=True) + bytes([3, 0x01])
+    run = bytes([codec.RUN_STOP, 0]) + (513).to_bytes(2, "little") + (0xCAFEF00D).to_bytes(4, "little")
+    raw_send(raw, codec.ID_POSITION_SAMPLE, pos)
+    raw_send(raw, codec.ID_CURRENT_COMMAND, cmd)
+    raw_send(raw, codec.ID_RUN_CONTROL, run)
+
+    def one(bus: can.BusABC, can_id: int) -> can.Message:
+        msg = bus.recv(timeout=FRAME_TIMEOUT_S)
+        assert msg is not None, f"no frame {can_id:#x}"
+        assert (msg.arbitration_id, msg.dlc, msg.is_extended_id, msg.is_fd, msg.is_remote_frame) == (
+            can_id, 8, False, False, False)
+        assert msg.channel == "vcan0"
+        return msg
+
+    assert codec.decode_position_sample(one(ctrl, codec.ID_POSITION_SAMPLE).data) == (
+        0x1234, -123_456 * LSB_P, codec.PS_REALTIME | codec.PS_SATURATED, 9)
+    assert codec.decode_run_control(one(ctrl, codec.ID_RUN_CONTROL).data) == (codec.RUN_STOP, 0, 513, 0xCAFEF00D)
+    assert codec.decode_current_command(one(plant, codec.ID_CURRENT_COMMAND).data) == (
+        0xFFFE, 2_000_000_000 * LSB_C, codec.MODE_TRACK_FOLLOW, codec.CC_CLAMPED)
+    assert codec.decode_run_control(one(plant, codec.ID_RUN_CONTROL).data) == (codec.RUN_STOP, 0, 513, 0xCAFEF00D)
+
+
+# --- kernel filters ------------------------------------------------------------------------------
+def test_kernel_filters_deliver_only_the_ids_asked_for(raw_socket, open_node) -> None:
+    raw = raw_socket("vcan0")
+    asked = {
+        "plant": DEFAULT_RECEIVE_IDS["plant"],
+        "controller": DEFAULT_RECEIVE_IDS["controller"],
+        "monitor": frozenset({codec.ID_HEARTBEAT_PLANT, codec.ID_HEARTBEAT_CONTROLLER}),
+    }
+    buses = {
+        "plant": open_node("socketcan:vcan0", node="plant")[0],
+        "controller": open_node("socketcan:vcan0", node="controller")[0],
+        "monitor": open_node("socketcan:vcan0", node="monitor", receive_ids=asked["monitor"])[0],
+    }
+    for name, bus in buses.items():  # the filters live in the kernel, one exact 11-bit match each
+        held = kernel_filters(bus)
+        assert sorted(can_id for can_id, _ in held) == sorted(asked[name]), name
+        assert {mask for _, mask in held} == {CAN_EFF_FLAG | 0x7FF}, name
+    standard = [codec.ID_RUN_CONTROL, codec.ID_CURRENT_COMMAND, codec.ID_POSITION_SAMPLE,
+                codec.ID_HEARTBEAT_PLANT, codec.ID_HEARTBEAT_CONTROLLER, 0x000, 0x123, 0x111, 0x7FF]
+    for i, can_id in enumerate(standard):
+        raw_send(raw, can_id, bytes([i]) * 8)
+    # the same ids as 29-bit frames must not match the 11-bit filters
+    for can_id in (codec.ID_CURRENT_COMMAND, codec.ID_POSITION_SAMPLE, codec.ID_RUN_CONTROL):
+        raw_send(raw, can_id | CAN_EFF_FLAG, b"\xee" * 8)
+    for name, bus in buses.items():
+        got = drain(bus)
+        assert all(not m.is_extended_id for m in got), name
+        ids = [m.arbitration_id for m in got]
+        assert sorted(ids) == sorted(asked[name]), f"{name} got {[hex(i) for i in ids]}"
+        for m in got:
+            assert bytes(m.data) == bytes([standard.index(m.arbitration_id)]) * 8
+
+
+def test_a_node_never_receives_its_own_frames(open_node) -> None:
+    a, _ = open_node("socketcan:vcan0", node="controller")
+    b, _ = open_node("socketcan:vcan0", node="controller")
+    a.send(can.Message(arbitration_id=codec.ID_POSITION_SAMPLE, data=codec.encode_position_sample(1, 0.0),
+                       is_extended_id=False))
+    assert [m.arbitration_id for m in drain(b)] == [codec.ID_POSITION_SAMPLE]
+    assert drain(a) == []
+
+
+# --- CAN FD ------------------------------------------------------------------------------------------
+def _fd_ready() -> None:
+    mtu = netdev_mtu("vcan1")
+    if mtu != 72:
+        pytest.skip(f"vcan1 {'absent' if mtu is None else f'has mtu {mtu}'}: CAN FD needs a vcan with mtu 72")
+
+
+def test_the_dbc_is_classic_can() -> None:
+    """servo_bus.dbc defines no CAN FD message today; if one is added, the FD test below
+    sends it over vcan1 (and this test must be updated)."""
+    cantools = pytest.importorskip("cantools")
+    db = cantools.database.load_file(dbc_path())
+    assert [m.name for m in db.messages if m.is_fd] == []
+    assert {m.length for m in db.messages} == {8}
+
+
+def test_dbc_fd_messages_cross_vcan1(raw_socket, open_node) -> None:
+    cantools = pytest.importorskip("cantools")
+    db = cantools.database.load_file(dbc_path())
+    fd_messages = [m for m in db.messages if m.is_fd]
+    if not fd_messages:
+        pytest.skip("servo_bus.dbc defines no CAN FD message (all classic, 8 bytes); FD is checked raw on vcan1")
+    _fd_ready()
+    raw = raw_socket("vcan1", fd=True)
+    bus, _ = open_node("socketcan:vcan1", node="monitor", receive_ids=None, fd=True)
+    for m in fd_messages:
+        values = {s.name: (s.minimum if s.minimum is not None else 0) for s in m.signals}
+        data = m.encode(values)
+        bus.send(can.Message(arbitration_id=m.frame_id, data=data, is_fd=True, bitrate_switch=True,
+                             is_extended_id=m.is_extended_frame))
+        frame = raw.recv(CANFD_FRAME.size)
+        can_id, length, _flags, _, _, payload = CANFD_FRAME.unpack(frame)
+        assert (can_id & 0x1FFFFFFF, payload[:length]) == (m.frame_id, data)
+        assert m.decode(payload[:length]) == m.decode(data)
+
+
+def test_an_fd_frame_crosses_vcan1_raw(raw_socket, open_node) -> None:
+    _fd_ready()
+    raw = raw_socket("vcan1", fd=True)
+    bus, choice = open_node("socketcan:vcan1", node="monitor", receive_ids=None, fd=True)
+    assert choice.spec == "socketcan:vcan1"
+    payload = bytes(range(64))
+    bus.send(can.Message(arbitration_id=0x123, data=payload, is_fd=True, bitrate_switch=True, is_extended_id=False))
+    frame = raw.recv(CANFD_FRAME.size)
+    assert len(frame) == CANFD_FRAME.size, "the kernel did not deliver a canfd_frame"
+    can_id, length, flags, _, _, data = CANFD_FRAME.unpack(frame)
+    assert (can_id, length, data) == (0x123, 64, payload)
+    assert flags & CANFD_BRS
+    # and the other way: a raw FD frame of 48 bytes (a valid FD length), read by python-can
+    sent = bytes(range(100, 148))
+    raw.send(CANFD_FRAME.pack(0x456, len(sent), CANFD_BRS, 0, 0, sent.ljust(64, b"\0")))
+    msg = bus.recv(timeout=FRAME_TIMEOUT_S)
+    assert msg is not None
+    assert (msg.arbitration_id, msg.is_fd, msg.bitrate_switch, msg.dlc, bytes(msg.data)) == (
+        0x456, True, True, 48, sent)
+
+
+def test_classic_vcan0_refuses_fd_frames(raw_socket) -> None:
+    mtu = netdev_mtu("vcan0")
+    if mtu != 16:
+        pytest.skip(f"vcan0 has mtu {mtu} (FD-capable) on this host; the VM's vcan0 is classic (mtu 16)")
+    raw = raw_socket("vcan0", fd=True)
+    with pytest.raises(OSError):
+        raw.send(CANFD_FRAME.pack(0x123, 64, 0, 0, 0, bytes(64)))
+
+
+# --- a lockstep two-process run over vcan0 ---------------------------------------------------------
+RUN = {"controller": "idcarc", "scenario": "set1", "rate_hz": 20_000.0, "duration_s": 0.1}  # 2000 samples
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """One ``hdd-hil run --mode lockstep --bus socketcan:vcan0`` with a bus log (shared by the tests)."""
+    if importlib.util.find_spec("hdd_hil.launcher") is None:
+        pytest.skip("hdd_hil.launcher is not built yet (issue 4): no two-process run over vcan0 to test")
+    log = tmp_path_factory.mktemp("lockstep") / "bus.log"
+    cmd = [sys.executable, "-m", "hdd_hil.cli", "run", "--mode", "lockstep", "--bus", "socketcan:vcan0",
+           "--controller", RUN["controller"], "--scenario", RUN["scenario"], "--rate", str(RUN["rate_hz"]),
+           "--duration", str(RUN["duration_s"]), "--bus-log", str(log), "--json"]
+    start = time.monotonic()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240 if IN_VM else 60, cwd=ROOT,
+                       env={**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}, check=False)
+    took = time.monotonic() - start
+    assert r.returncode == 0, f"{' '.join(cmd[2:])} exited {r.returncode}:\n{r.stderr[-3000:]}"
+    print(f"lockstep run over vcan0: {took:.1f} s")
+    return {"doc": json.loads(r.stdout), "log": log, "stderr": r.stderr}
+
+
+@pytest.fixture(scope="module")
+def simulated():
+    from rt_controller.scenario import load_scenario
+    from rt_controller.simulate import run_closed_loop, summarize
+
+    scn = load_scenario(RUN["scenario"], rate_hz=RUN["rate_hz"], duration_s=RUN["duration_s"])
+    rec = run_closed_loop(scn, RUN["controller"])
+    return scn, rec, summarize(scn, rec)
+
+
+def _same(a, b) -> bool:
+    """JSON-equal, with NaN (JSON null) equal to itself."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    nan = lambda v: v is None or (isinstance(v, float) and math.isnan(v))  # noqa: E731
+    return (nan(a) and nan(b)) or a == b
+
+
+def test_lockstep_over_vcan0_reproduces_simulate(lockstep_run, simulated) -> None:
+    scn, rec, sim = simulated
+    doc = lockstep_run["doc"]
+    assert scn.n_steps == 2000
+    assert (doc["bus"]["interface"], doc["bus"]["channel"]) == ("socketcan", "vcan0"), doc["bus"]
+    assert doc["mode"] == "lockstep"
+    assert (doc["controller"], doc["scenario"]) == (RUN["controller"], RUN["scenario"])
+    assert doc["stable"] == sim["stable"]
+    assert doc["timing"]["samples"] == scn.n_steps
+    for k, v in sim["indices"].items():
+        assert _same(doc["indices"][k], v), f"index {k}: run {doc['indices'][k]!r} != simulate {v!r}"
+    for k, v in sim["pes"].items():
+        assert _same(doc["pes"][k], v), f"pes {k}: run {doc['pes'][k]!r} != simulate {v!r}"
+    f = doc["frames"]
+    assert f["pos_sent"] == f["pos_received"] == f["cmd_sent"] == f["cmd_received"] == scn.n_steps, f
+    assert f["stale"] == f["bad"] == 0, f
+
+
+def test_bus_log_reads_back_and_decodes_with_the_dbc(lockstep_run, simulated) -> None:
+    cantools = pytest.importorskip("cantools")
+    scn, rec, _ = simulated
+    db = cantools.database.load_file(dbc_path())
+    frames = list(can.LogReader(lockstep_run["log"]))  # python-can's own reader, not bridge.buslog
+    assert frames, "empty bus log"
+    known = {m.frame_id for m in db.messages}
+    assert {m.arbitration_id for m in frames} <= known, "frames the DBC does not define"
+    pos = [db.decode_message(m.arbitration_id, m.data, decode_choices=False)
+           for m in frames if m.arbitration_id == codec.ID_POSITION_SAMPLE]
+    cmd = [db.decode_message(m.arbitration_id, m.data, decode_choices=False)
+           for m in frames if m.arbitration_id == codec.ID_CURRENT_COMMAND]
+    f = lockstep_run["doc"]["frames"]
+    assert (len(pos), len(cmd)) == (f["pos_sent"], f["cmd_sent"]) == (scn.n_steps, scn.n_steps)
+    assert [d["seq"] for d in pos] == [k & 0xFFFF for k in range(scn.n_steps)]
+    assert [d["seq"] for d in cmd] == [k & 0xFFFF for k in range(scn.n_steps)]
+    # the positions the controller saw and the commands the plant applied, as simulate has them
+    assert [d["position"] for d in pos] == [float(v) for v in rec.y_m]
+    assert [d["current"] for d in cmd] == [float(v) for v in rec.u]
+    assert all(m.channel in (None, "vcan0") for m in frames), {m.channel for m in frames}
+    assert Path(lockstep_run["log"]).read_text().splitlines()[0].split()[1] == "vcan0"
