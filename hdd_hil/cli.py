@@ -235,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job: report on the paper plant (README)")
     p.add_argument("--out", default="out", help="directory for plots (default out/)")
     p.set_defaults(func=cmd_demo)
+    __import__("hdd_hil.cli_run", fromlist=["register"]).register(sub)  # run, replay (hdd_hil/cli_run.py)
+    __import__("hdd_hil.cli_telemetry", fromlist=["register"]).register(sub)  # record, review (telemetry)
     return ap
 
 

@@ -115,6 +115,31 @@ def say(node: str, text: str) -> None:
     print(f"{node}: {text}", file=sys.stderr, flush=True)
 
 
+def enlarge_receive_buffer(bus: can.BusABC, nbytes: int = 4 << 20) -> str:
+    """Best effort: a receive buffer of ``nbytes`` on the bus's socket, so that a
+    node descheduled for a few ms does not lose frames (the default, ~200 kB, holds
+    ~150 frames on udp_multicast).  Returns what was done."""
+    import socket
+
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, AttributeError, can.CanError):
+        return "receive buffer: not a socket bus"
+    if fd is None or fd < 0:
+        return "receive buffer: not a socket bus"
+    sock = socket.socket(fileno=os.dup(fd))
+    try:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), nbytes)
+        except OSError:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, nbytes)
+        return f"receive buffer {sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) // 1024} kB"
+    except OSError as exc:
+        return f"receive buffer unchanged ({exc.strerror})"
+    finally:
+        sock.close()
+
+
 # ----------------------------------------------------------------------- frames
 def frame(arbitration_id: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, dlc=len(data))

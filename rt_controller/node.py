@@ -20,7 +20,6 @@ at servo rates with the default 200 us it never sleeps.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import can
@@ -107,6 +106,7 @@ class ControllerNode:
             self.meta["core"] = pin_to_core(o.core)
             self.bus, choice = open_bus(o.bus, node=NODE, receive_ids=None)
             self.meta["bus"] = {"interface": choice.interface, "channel": choice.channel, "reason": choice.reason}
+            self.meta["rcvbuf"] = rtnode.enlarge_receive_buffer(self.bus)
             self.sleeper = Waiter(spin_ns=0, rt=o.rt)
             self.meta["rt"] = self.sleeper.rt_message
             if o.rt:
@@ -116,6 +116,7 @@ class ControllerNode:
             say(NODE, f"{choice.spec}; {self.meta['core']}; {self.sleeper.rt_message}; {self.ctrl.name}")
             if o.publisher_factory is not None:
                 self.publisher = o.publisher_factory(self.rec, self.meta)
+            self._warm_up()
             with gc_frozen():
                 first = rtnode.wait_for_start(self.bus, NODE, NODE_CONTROLLER, rt=self.sleeper.rt,
                                               t_boot_ns=self.t_boot, timeout_s=o.ready_timeout_s,
@@ -147,6 +148,21 @@ class ControllerNode:
         else:
             say(NODE, f"error: {self.meta['reason']}")
         return status
+
+    def _warm_up(self) -> None:
+        """Run the loop's paths once before the start on a scratch controller (first calls
+        are slow: adaptive specialization, lazy imports, first-touch page faults)."""
+        scn = self.scn
+        scratch = make_controller(self.opts.controller, scn, scn.trajectory())
+        at = scn.trajectory().at
+        for k in range(min(256, self.n)):
+            y = at(k * scn.dt)[0]
+            u = scratch.step(y, k)
+            payload = encode_current_command(k, u, scratch.mode, 0)
+            decode_position_sample(payload)
+        for _ in range(200):
+            self.bus.recv(0)
+            clock_ns()
 
     def _loop(self, first: can.Message | None) -> str | None:
         n = self.n
@@ -197,7 +213,7 @@ class ControllerNode:
                     continue
             else:
                 msg, carry = carry, None
-            if msg.arbitration_id == POS and msg.dlc == DLC8:
+            if msg.arbitration_id == POS and msg.dlc == DLC8 and not msg.is_extended_id:
                 t_rx = clock()
                 seq, ym, flags, _ctr = dec(msg.data)
                 d = (seq - last16) & 0xFFFF
@@ -242,7 +258,7 @@ class ControllerNode:
                     tp = clock()
                     pub(k)
                     A_pub[k] = clock() - tp
-            elif msg.arbitration_id == RUN and msg.dlc == DLC8:
+            elif msg.arbitration_id == RUN and msg.dlc == DLC8 and not msg.is_extended_id:
                 cmd = codec.decode_run_control(msg.data)[0]
                 if cmd == RUN_STOP:
                     self.meta["end"] = "RunControl STOP"
@@ -251,11 +267,7 @@ class ControllerNode:
                     c["other"] += 1
             else:
                 c[classify(msg, CONSUMES)] += 1
-        c.update(pos_received=c.get("stale", 0) + stale + rx, cmd_sent=rx, stale=c["stale"] + stale, lost=lost)
+        c.update(pos_received=c["stale"] + stale + rx, cmd_sent=rx, stale=c["stale"] + stale, lost=lost)
         self.meta["last_k"] = last_k
         self.meta["answered"] = rx
         return reason
-
-
-def _unused() -> None:  # keep linters quiet about imported-for-docs names
-    time.sleep

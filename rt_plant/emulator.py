@@ -67,6 +67,9 @@ class PlantOptions:
     ready_timeout_s: float = 60.0
     records: str | None = None
     autostart: bool = False
+    #: a gap longer than this in the plant's own loop (it lost the CPU) pauses the
+    #: virtual clock (the grid slips); None: half a period; math.inf: never (wall clock)
+    slip_us: float | None = None
     publisher_factory: object = None
     extra: dict = field(default_factory=dict)
 
@@ -86,6 +89,8 @@ class PlantRecords:
     ``miss``         1 when command k was not there by tick k+1 (deadline miss)
     ``done_ns``      when period k's plant step was done
     ``pub_ns``       cost of the telemetry publisher call after period k (0: none)
+    ``slip_ns``      how far the grid slipped in period k because the plant itself lost the
+                     CPU (virtual time paused; 0 normally)
     ``u``            command in force in period k after its switch [A] (decoded, quantized)
     ``y`` ``y_m_raw`` ``rro`` ``nrro`` ``f_d``  sample k: true and measured position before
                      quantization [m], runout parts [m], force disturbance [A]
@@ -93,13 +98,13 @@ class PlantRecords:
     """
 
     INT_COLUMNS = ("grid_ns", "tick_ns", "sent_ns", "arrival_ns", "arrival_period", "applied_seq", "done_ns",
-                   "pub_ns")
+                   "pub_ns", "slip_ns")
     FLOAT_COLUMNS = ("tau", "u", "y", "y_m_raw", "rro", "nrro", "f_d", "y_d", "target")
 
     def __init__(self, n: int):
         self.n = n
         for name in self.INT_COLUMNS:
-            setattr(self, name, filled(n, np.int64, -1 if name not in ("pub_ns",) else 0))
+            setattr(self, name, filled(n, np.int64, 0 if name in ("pub_ns", "slip_ns") else -1))
         for name in self.FLOAT_COLUMNS:
             setattr(self, name, filled(n, np.float64, math.nan))
         self.miss = filled(n, np.uint8, 0)
@@ -141,6 +146,7 @@ class PlantEmulator:
                            "stopped_by": ""}
         self.bus = None
         self.publisher = None
+        self._carry = None
 
     # ------------------------------------------------------------------ process
     def run(self) -> int:
@@ -150,6 +156,7 @@ class PlantEmulator:
             self.meta["core"] = pin_to_core(o.core)
             self.bus, choice = open_bus(o.bus, node=NODE, receive_ids=None)
             self.meta["bus"] = {"interface": choice.interface, "channel": choice.channel, "reason": choice.reason}
+            self.meta["rcvbuf"] = rtnode.enlarge_receive_buffer(self.bus)
             self.waiter = Waiter(spin_ns=int(o.spin_us * 1000), rt=o.rt)
             self.meta["rt"] = self.waiter.rt_message
             if o.rt:
@@ -160,6 +167,7 @@ class PlantEmulator:
                       f"at {self.scn.rate_hz:g} Hz, {o.mode}")
             if o.publisher_factory is not None:
                 self.publisher = o.publisher_factory(self.rec, self.meta)
+            self._warm_up()
             with gc_frozen():
                 rtnode.wait_for_start(self.bus, NODE, NODE_PLANT, rt=self.waiter.rt, t_boot_ns=self.t_boot,
                                       timeout_s=o.ready_timeout_s, counts=self.counts, consumes=CONSUMES,
@@ -216,12 +224,13 @@ class PlantEmulator:
         deadline = time.monotonic() + (0.5 if reason else 1.0)
         arr, n = self.rec.arrival_ns, self.n
         last16 = (self.meta["n_run"] - 1) & 0xFFFF
+        carry, self._carry = self._carry, None
         while time.monotonic() < deadline:
-            msg = bus.recv(0.02)
+            msg, carry = (carry, None) if carry is not None else (bus.recv(0.02), None)
             if msg is None:
                 continue
             aid = msg.arbitration_id
-            if aid == ID_CURRENT_COMMAND and msg.dlc == DLC:
+            if aid == ID_CURRENT_COMMAND and msg.dlc == DLC and not msg.is_extended_id:
                 c["cmd_received"] += 1
                 c["after_end"] += 1
                 seq = decode_current_command(msg.data)[0]
@@ -229,7 +238,7 @@ class PlantEmulator:
                 if 0 <= j < n and arr[j] < 0:
                     arr[j] = clock_ns()
                     self.rec.arrival_period[j] = self.meta["n_run"]
-            elif aid == ID_HEARTBEAT_CONTROLLER and msg.dlc == DLC:
+            elif aid == ID_HEARTBEAT_CONTROLLER and msg.dlc == DLC and not msg.is_extended_id:
                 if codec.decode_heartbeat(msg.data)[0] in (STATE_STOPPED, STATE_FAULT):
                     break
                 c["other"] += 1
@@ -237,6 +246,21 @@ class PlantEmulator:
                 c[rtnode.classify(msg, CONSUMES)] += 1
         self._send_quietly(rtnode.heartbeat_frame(NODE_PLANT, STATE_STOPPED if not reason else STATE_FAULT,
                                                   self.waiter.rt, c["misses"], self.t_boot))
+
+    def _warm_up(self) -> None:
+        """Run every path of the loop once before the start (first calls are slow:
+        adaptive specialization, lazy imports, first-touch page faults) on a scratch plant."""
+        scn = self.scn
+        scratch = Plant(scn.plant, scn.dt, scn.disturbance, delay_fraction=scn.delay_fraction, horizon=64)
+        scratch.reset(self.seed)
+        for i in range(48):
+            s = scratch.step(1e-4 * ((i % 5) - 2), None if i % 3 == 0 else 0.1 + 0.01 * (i % 7))
+            payload = encode_position_sample(i, s[1], PS_REALTIME, 0)
+            decode_current_command(payload)
+            quantize_position(s[1])
+        for _ in range(200):
+            self.bus.recv(0)
+            clock_ns()
 
     # ------------------------------------------------------------------ loops
     def _first_sample(self):
@@ -271,6 +295,11 @@ class PlantEmulator:
         hb_next = hb_every
         classify = rtnode.classify
         c = self.counts
+        slip_us = self.opts.slip_us
+        slip_ns = (1 << 62) if slip_us == math.inf else int((slip_us if slip_us is not None else 0.5e6 / rate) * 1000)
+        self.meta["slip_us"] = None if slip_ns == (1 << 62) else slip_ns / 1000
+        A_slip = rec.slip_ns
+        slips = 0
 
         ym, div = self._first_sample()
         payload = enc(0, ym, PS_REALTIME, 0)
@@ -278,6 +307,7 @@ class PlantEmulator:
         self.meta["t0_ns"] = t0
         carry = None
         t_c = 0
+        pj = -1
         last_applied = -1
         u_hold = 0.0
         held = max_run = 0
@@ -293,22 +323,40 @@ class PlantEmulator:
                 out.data = payload
                 send(out)
                 t_sent = clock()
+                A_grid[k] = grid
+                g = now - grid
+                if g > slip_ns:      # the plant itself lost the CPU: its virtual clock pauses
+                    t0 += g
+                    grid += g
+                    nxt += g
+                    t_c += g
+                    A_slip[k] = g
+                    slips += 1
+                t_p = now
                 # ---- poll until the command for sample k, or the next tick ----
                 stepped = pend = False
                 while True:
                     if carry is None:
                         msg = recv(0)
+                        t_a = clock()
+                        g = t_a - t_p
+                        t_p = t_a
+                        if g > slip_ns:
+                            t0 += g
+                            grid += g
+                            nxt += g
+                            A_slip[k] += g
+                            slips += 1
                         if msg is None:
-                            if clock() >= nxt:
+                            if t_a >= nxt:
                                 break
                             continue
-                        t_a = clock()
                     else:
                         msg, t_a, carry = carry, t_c, None
                     if t_a >= nxt:              # arrived after this period: the next one's
                         carry, t_c = msg, t_a
                         break
-                    if msg.arbitration_id == CMD and msg.dlc == DLC8:
+                    if msg.arbitration_id == CMD and msg.dlc == DLC8 and not msg.is_extended_id:
                         cmd_rx += 1
                         seq, u, _mode, _status = dec(msg.data)
                         age = (k - seq) & 0xFFFF
@@ -319,7 +367,7 @@ class PlantEmulator:
                             stepped = True
                             break
                         j = k - age
-                        if age < 0x8000 and j > last_applied:       # late: newer than the last applied
+                        if age < 0x8000 and j > last_applied and (not pend or j > pj):   # late, and newer
                             if A_arr[j] < 0:
                                 A_arr[j] = t_a
                                 A_arrp[j] = k
@@ -329,7 +377,7 @@ class PlantEmulator:
                             pu, ptau, pj = u, (t_a - grid) * inv_T, j
                         else:
                             stale += 1
-                    elif msg.arbitration_id == RUN and msg.dlc == DLC8:
+                    elif msg.arbitration_id == RUN and msg.dlc == DLC8 and not msg.is_extended_id:
                         if codec.decode_run_control(msg.data)[0] == RUN_STOP:
                             stop = True
                         else:
@@ -369,7 +417,6 @@ class PlantEmulator:
                                       "is the controller alive?")
                     t_d = clock()
                 A_u[k] = u_hold
-                A_grid[k] = grid
                 A_tick[k] = now
                 A_sent[k] = t_sent
                 A_done[k] = t_d
@@ -403,9 +450,11 @@ class PlantEmulator:
         c.update(cmd_received=c["cmd_received"] + cmd_rx, misses=misses, late_applied=late,
                  superseded=superseded, stale=c["stale"] + stale, held=int(np.count_nonzero(A_app[:k] < 0)),
                  max_consecutive_held=max_run, pos_sent=int(np.count_nonzero(A_sent >= 0)),
-                 on_time=int(np.count_nonzero(A_app[:k] == np.arange(k))))
+                 on_time=int(np.count_nonzero(A_app[:k] == np.arange(k))), slips=slips,
+                 slipped_us=float(A_slip[:k].sum()) / 1000)
         self.meta["n_run"] = k
         self.meta["n_valid"] = k
+        self._carry = carry
         if stop and reason is None and k < n and not self.meta["diverged"]:
             reason = f"stopped by RunControl STOP at sample {k}"
             self.meta["stopped_by"] = "RunControl"
@@ -458,7 +507,7 @@ class PlantEmulator:
                         if clock() > give_up:
                             break
                         continue
-                    if msg.arbitration_id == CMD and msg.dlc == DLC8:
+                    if msg.arbitration_id == CMD and msg.dlc == DLC8 and not msg.is_extended_id:
                         t_a = clock()
                         cmd_rx += 1
                         seq, u, _mode, _status = dec(msg.data)
@@ -467,7 +516,7 @@ class PlantEmulator:
                             got = True
                             break
                         stale += 1
-                    elif msg.arbitration_id == RUN and msg.dlc == DLC8:
+                    elif msg.arbitration_id == RUN and msg.dlc == DLC8 and not msg.is_extended_id:
                         if codec.decode_run_control(msg.data)[0] == RUN_STOP:
                             stop = True
                             break

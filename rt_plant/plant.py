@@ -148,6 +148,13 @@ class Plant:
             raise ValueError("hysteresis f_c must be > 0 for every plant of a batch, or 0 for all")
         self._w_s = 2.0 * math.pi * spec.spindle_hz
         self._rro = [(float(h.harmonic), h.amplitude_m, math.radians(h.phase_deg)) for h in self.dist.rro]
+        # With a whole number N of samples per revolution the RRO repeats every N samples:
+        # one revolution is tabulated (same formula, phase k mod N), else evaluated per sample.
+        spr = 1.0 / (spec.spindle_hz * self.dt)
+        self._rro_n = int(round(spr)) if self._rro and abs(spr - round(spr)) < 1e-9 else 0
+        self._rro_table = array("d", [sum(a * math.sin(h * 2.0 * math.pi * j / self._rro_n + ph)
+                                          for h, a, ph in self._rro) for j in range(self._rro_n)]) \
+            if self._rro_n else None
         self.reset(0)
 
     # ------------------------------------------------------------------ helpers
@@ -201,9 +208,12 @@ class Plant:
     def _measure(self, f_d):
         """The measurement at the current tick: (y, y_m, rro, nrro, f_d, noise)."""
         t, k = self.t, self.k % self.horizon
-        rro = 0.0
-        for h, a, ph in self._rro:
-            rro += a * math.sin(h * self._w_s * t + ph)
+        if self._rro_table is not None:
+            rro = self._rro_table[self.k % self._rro_n]
+        else:
+            rro = 0.0
+            for h, a, ph in self._rro:
+                rro += a * math.sin(h * self._w_s * t + ph)
         nrro = 0.0
         for (_, _, _, _, _, _, c1, c2), z1, z2 in zip(self._nrro, self.z1, self.z2):
             nrro = nrro + c1 * z1 + c2 * z2

@@ -66,6 +66,7 @@ TMPFS_DIRS = ("/tmp", "/run", "/var/tmp")
 MARK = "HDDHIL-VCAN-VM"
 FORMAT = 3  # bump when the initramfs layout or /init changes (part of the cache key)
 DEFAULT_TIMEOUT_S = 290.0  # the VM part must add at most 5 minutes to CI
+KEEP_RUNS = 10  # console logs of failed runs kept under the cache's logs/
 
 _SUMMARY = re.compile(
     r"^=*\s*((?:\d+ (?:passed|failed|skipped|errors?|xfailed|xpassed|deselected|warnings?)(?:, )?)+"
@@ -269,7 +270,15 @@ def native_vcan() -> tuple[bool, str]:
     if why:
         return False, why
     fd = ensure_vcan("vcan1", mtu=72)
-    return True, "vcan0 up" + ("" if fd is None else f" (vcan1: {fd})") + " on this host"
+    vcan1 = f"vcan1 mtu {_mtu('vcan1')}" if fd is None else f"vcan1: {fd}"
+    return True, f"vcan0 up (mtu {_mtu('vcan0')}), {vcan1}"
+
+
+def _mtu(name: str) -> str:
+    try:
+        return (Path("/sys/class/net") / name / "mtu").read_text().strip()
+    except OSError:
+        return "?"
 
 
 # --- the initramfs ---------------------------------------------------------------
@@ -496,6 +505,8 @@ def run_in_vm(
     initrd, built = build_initramfs(kernel)
     logs = log_dir or cache_dir() / "logs"
     logs.mkdir(parents=True, exist_ok=True)
+    for old in sorted(logs.glob("run-*"))[:-KEEP_RUNS]:  # kept logs of earlier failures: the newest few
+        shutil.rmtree(old, ignore_errors=True)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     run_dir = Path(tempfile.mkdtemp(prefix=f"run-{stamp}-", dir=logs))
     console = run_dir / "console.log"
@@ -517,6 +528,7 @@ def run_in_vm(
         "-serial", f"file:{console}",
         "-kernel", str(kernel.image), "-initrd", str(initrd), "-append", append,
         "-virtfs", "local,path=/,mount_tag=hostroot,security_model=passthrough,readonly=on,multidevs=remap",
+        *shlex.split(os.environ.get("HDD_HIL_VM_QEMU_ARGS", "")),  # debugging aid: extra qemu options
     ]
     (run_dir / "qemu-cmdline").write_text(shlex.join(cmd) + "\n")
     start = time.monotonic()
@@ -617,7 +629,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.check or not ok:
         print(f"vcan VM: {'available, kernel ' + what if ok else what}")
         return 0 if ok else 1
-    command = [c for c in args.command if c != "--"] or None
+    command = args.command[1:] if args.command[:1] == ["--"] else args.command
+    if not command:  # the project's venv when there is one: the interpreter that has the dependencies
+        venv = ROOT / ".venv" / "bin" / "python"
+        command = pytest_argv(str(venv) if venv.exists() else sys.executable)
     result = run_in_vm(command, timeout=args.timeout, echo=None if args.quiet else (lambda s: print(f"[vm] {s}")))
     print(result.describe())
     print(f"summary: {result.summary}")

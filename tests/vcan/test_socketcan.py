@@ -9,15 +9,10 @@ python-can's idea of it.
 from __future__ import annotations
 
 import importlib.util
-import json
 import math
-import os
 import socket
 import struct
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import can
 import pytest
@@ -25,7 +20,7 @@ import pytest
 from bridge import codec, dbc_path
 from bridge.bus import DEFAULT_RECEIVE_IDS, choose_bus
 
-from .conftest import DRAIN_S, FRAME_TIMEOUT_S, IN_VM, ROOT, netdev_mtu
+from .conftest import DRAIN_S, FRAME_TIMEOUT_S, IN_VM, netdev_mtu
 
 CAN_EFF_FLAG = 0x80000000
 CAN_RTR_FLAG = 0x40000000
@@ -256,21 +251,23 @@ RUN = {"controller": "idcarc", "scenario": "set1", "rate_hz": 20_000.0, "duratio
 
 
 @pytest.fixture(scope="module")
-def lockstep_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """One ``hdd-hil run --mode lockstep --bus socketcan:vcan0`` with a bus log (shared by the tests)."""
+def lockstep_run(tmp_path_factory: pytest.TempPathFactory):
+    """One lockstep two-process run over socketcan:vcan0 with a bus log, through
+    ``hdd_hil.launcher.run`` (what ``hdd-hil run --mode lockstep --bus socketcan:vcan0
+    --bus-log FILE`` calls); shared by the tests below."""
     if importlib.util.find_spec("hdd_hil.launcher") is None:
         pytest.skip("hdd_hil.launcher is not built yet (issue 4): no two-process run over vcan0 to test")
+    from hdd_hil import launcher
+
     log = tmp_path_factory.mktemp("lockstep") / "bus.log"
-    cmd = [sys.executable, "-m", "hdd_hil.cli", "run", "--mode", "lockstep", "--bus", "socketcan:vcan0",
-           "--controller", RUN["controller"], "--scenario", RUN["scenario"], "--rate", str(RUN["rate_hz"]),
-           "--duration", str(RUN["duration_s"]), "--bus-log", str(log), "--json"]
+    req = launcher.RunRequest(controller=RUN["controller"], scenario=RUN["scenario"], mode="lockstep",
+                              rate_hz=RUN["rate_hz"], duration_s=RUN["duration_s"], bus="socketcan:vcan0",
+                              bus_log=str(log), timeout_s=10.0 if IN_VM else 2.0)
     start = time.monotonic()
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240 if IN_VM else 60, cwd=ROOT,
-                       env={**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}, check=False)
-    took = time.monotonic() - start
-    assert r.returncode == 0, f"{' '.join(cmd[2:])} exited {r.returncode}:\n{r.stderr[-3000:]}"
-    print(f"lockstep run over vcan0: {took:.1f} s")
-    return {"doc": json.loads(r.stdout), "log": log, "stderr": r.stderr}
+    result = launcher.run(req)
+    print(f"lockstep run over {result.bus.spec}: {result.summary['timing']['samples']} samples "
+          f"in {time.monotonic() - start:.1f} s")
+    return result, log
 
 
 @pytest.fixture(scope="module")
@@ -284,7 +281,7 @@ def simulated():
 
 
 def _same(a, b) -> bool:
-    """JSON-equal, with NaN (JSON null) equal to itself."""
+    """Equal, with NaN equal to itself."""
     if isinstance(a, dict) and isinstance(b, dict):
         return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
     nan = lambda v: v is None or (isinstance(v, float) and math.isnan(v))  # noqa: E731
@@ -292,14 +289,24 @@ def _same(a, b) -> bool:
 
 
 def test_lockstep_over_vcan0_reproduces_simulate(lockstep_run, simulated) -> None:
+    import numpy as np
+
+    result, _ = lockstep_run
     scn, rec, sim = simulated
-    doc = lockstep_run["doc"]
+    doc = result.summary
     assert scn.n_steps == 2000
+    assert result.bus.spec == "socketcan:vcan0", result.bus.reason
     assert (doc["bus"]["interface"], doc["bus"]["channel"]) == ("socketcan", "vcan0"), doc["bus"]
     assert doc["mode"] == "lockstep"
-    assert (doc["controller"], doc["scenario"]) == (RUN["controller"], RUN["scenario"])
-    assert doc["stable"] == sim["stable"]
     assert doc["timing"]["samples"] == scn.n_steps
+    run = result.record
+    assert run is not None and run.n_valid == rec.n_valid == scn.n_steps
+    # the same sequences, sample for sample (after the bus's quantization, which simulate applies too)
+    for name in ("y", "y_m", "u", "y_d", "target", "p", "mode", "theta"):
+        a, b = np.asarray(getattr(run, name)), np.asarray(getattr(rec, name))
+        assert a.shape == b.shape and np.array_equal(a, b), (
+            f"{name}: first difference at sample {int(np.argmax(a != b)) if a.shape == b.shape else '?'}")
+    assert doc["stable"] == sim["stable"] is True
     for k, v in sim["indices"].items():
         assert _same(doc["indices"][k], v), f"index {k}: run {doc['indices'][k]!r} != simulate {v!r}"
     for k, v in sim["pes"].items():
@@ -309,24 +316,29 @@ def test_lockstep_over_vcan0_reproduces_simulate(lockstep_run, simulated) -> Non
     assert f["stale"] == f["bad"] == 0, f
 
 
-def test_bus_log_reads_back_and_decodes_with_the_dbc(lockstep_run, simulated) -> None:
+def test_bus_log_reads_back_and_decodes_with_the_dbc(lockstep_run) -> None:
     cantools = pytest.importorskip("cantools")
-    scn, rec, _ = simulated
+    result, log = lockstep_run
+    n = result.summary["timing"]["samples"]
     db = cantools.database.load_file(dbc_path())
-    frames = list(can.LogReader(lockstep_run["log"]))  # python-can's own reader, not bridge.buslog
-    assert frames, "empty bus log"
+    frames = list(can.LogReader(log))  # python-can's own reader, not bridge.buslog
+    assert result.bus_log_frames == len(frames) > 0
     known = {m.frame_id for m in db.messages}
     assert {m.arbitration_id for m in frames} <= known, "frames the DBC does not define"
-    pos = [db.decode_message(m.arbitration_id, m.data, decode_choices=False)
-           for m in frames if m.arbitration_id == codec.ID_POSITION_SAMPLE]
-    cmd = [db.decode_message(m.arbitration_id, m.data, decode_choices=False)
-           for m in frames if m.arbitration_id == codec.ID_CURRENT_COMMAND]
-    f = lockstep_run["doc"]["frames"]
-    assert (len(pos), len(cmd)) == (f["pos_sent"], f["cmd_sent"]) == (scn.n_steps, scn.n_steps)
-    assert [d["seq"] for d in pos] == [k & 0xFFFF for k in range(scn.n_steps)]
-    assert [d["seq"] for d in cmd] == [k & 0xFFFF for k in range(scn.n_steps)]
-    # the positions the controller saw and the commands the plant applied, as simulate has them
-    assert [d["position"] for d in pos] == [float(v) for v in rec.y_m]
-    assert [d["current"] for d in cmd] == [float(v) for v in rec.u]
-    assert all(m.channel in (None, "vcan0") for m in frames), {m.channel for m in frames}
-    assert Path(lockstep_run["log"]).read_text().splitlines()[0].split()[1] == "vcan0"
+    decoded = [(m.arbitration_id, db.decode_message(m.arbitration_id, m.data, decode_choices=False))
+               for m in frames]  # every frame decodes with the DBC
+    pos = [d for i, d in decoded if i == codec.ID_POSITION_SAMPLE]
+    cmd = [d for i, d in decoded if i == codec.ID_CURRENT_COMMAND]
+    f = result.summary["frames"]
+    assert (len(pos), len(cmd)) == (f["pos_sent"], f["cmd_sent"]) == (n, n)
+    assert [d["seq"] for d in pos] == [k & 0xFFFF for k in range(n)]
+    assert [d["seq"] for d in cmd] == [k & 0xFFFF for k in range(n)]
+    # the run's own records: what the controller saw and what the plant applied
+    assert [d["position"] for d in pos] == [float(v) for v in result.record.y_m]
+    assert [d["current"] for d in cmd] == [codec.quantize_current(float(v)) for v in result.controller["u"][:n]]
+    assert [d["current"] for d in cmd] == [float(v) for v in result.record.u]
+    assert {d["late_command"] for d in pos} == {0}  # lockstep: never late
+    # stepped, not paced by the clock (sample 0 is built before the mode is known: not checked)
+    assert {d["realtime"] for d in pos[1:]} == {0}
+    beats = [d for i, d in decoded if i in (codec.ID_HEARTBEAT_PLANT, codec.ID_HEARTBEAT_CONTROLLER)]
+    assert beats and {d["state"] for d in beats} <= {codec.STATE_READY, codec.STATE_RUNNING, codec.STATE_STOPPED}

@@ -1,0 +1,199 @@
+"""``hdd-hil run``, ``hdd-hil replay`` and the real-time ``demo`` (registered by
+:func:`register`; the lead's cli.py calls it from ``build_parser``).
+
+Exit status: 0 done; 2 a user mistake (one line); 3 a node failed or the run did
+not finish (the reason on stderr, after the summary when there is one).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .errors import UserError
+
+EXIT_RUN_FAILED = 3
+
+
+def _positive(text: str) -> float:
+    from .cli import positive_float
+
+    return positive_float(text)
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= v < 2**32:
+        raise argparse.ArgumentTypeError(f"expected 0 .. 2**32-1, got {v}")
+    return v
+
+
+def register(sub) -> None:
+    """Add ``run`` and ``replay`` to the ``hdd-hil`` subparsers."""
+    p = sub.add_parser("run", help="two-process real-time run (plant and controller over the servo bus)",
+                       description="Start the plant and the controller as two processes on the servo bus, "
+                                   "start them together, wait, and print one summary (docs/realtime.md).")
+    p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
+    p.add_argument("--scenario", required=True, help="scenario TOML file or shipped name")
+    p.add_argument("--rate", type=_positive, metavar="HZ", help="servo rate (default: the scenario's)")
+    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+                   help="realtime (default): ticks on the clock; lockstep: each command awaited (deterministic)")
+    p.add_argument("--bus", default="auto", help="auto | socketcan:vcan0 | udp_multicast[:GROUP[:PORT]] | "
+                                                 "INTERFACE:CHANNEL (default auto)")
+    p.add_argument("--duration", type=_positive, metavar="S", help="run length (default: the scenario's)")
+    p.add_argument("--bus-log", metavar="FILE", help="record every frame (.log candump, .blf, .asc)")
+    p.add_argument("--seed", type=_seed, help="plant noise seed (default: the scenario's)")
+    p.add_argument("--plant", help="plant file or shipped name (default: the scenario's)")
+    p.add_argument("--rt", action="store_true", help="ask for SCHED_FIFO for the sleeping phases (warns when refused)")
+    p.add_argument("--wall-clock", action="store_true",
+                   help="a fixed wall-clock grid: stalls of the plant process count as deadline misses too "
+                        "(default: the plant's virtual clock pauses while the plant itself lost the CPU)")
+    p.add_argument("--timeout", type=_positive, default=2.0, metavar="S",
+                   help="a node gives up when its peer is silent this long (default 2 s)")
+    p.add_argument("--json", action="store_true", help="print the JSON summary")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("replay", help="feed a bus log's position stream to a controller offline",
+                       description="Read the PositionSample frames of a bus log (.log/.blf/.asc), step the "
+                                   "controller on them offline and compare its commands with the logged ones.")
+    p.add_argument("file", help="bus log written by `hdd-hil run --bus-log` (or any tool)")
+    p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
+    p.add_argument("--scenario", required=True, help="the scenario the log was recorded with")
+    p.add_argument("--rate", type=_positive, metavar="HZ", help="servo rate (default: the scenario's)")
+    p.add_argument("--duration", type=_positive, metavar="S", help="run length (default: the scenario's)")
+    p.add_argument("--plant", help="plant file or shipped name (default: the scenario's)")
+    p.add_argument("--json", action="store_true", help="print the JSON report")
+    p.set_defaults(func=cmd_replay)
+
+
+def _request(args):
+    from .launcher import RunRequest
+
+    return RunRequest(controller=args.controller, scenario=args.scenario, mode=args.mode, rate_hz=args.rate,
+                      duration_s=args.duration, bus=args.bus, bus_log=args.bus_log, seed=args.seed,
+                      plant=args.plant, rt=args.rt, timeout_s=args.timeout,
+                      wall_clock=args.wall_clock)
+
+
+def _run_and_print(req, as_json: bool):
+    """Run, print the bus line, the summary (JSON or table); returns (exit status, result)."""
+    from .cli import print_json
+    from .launcher import RunFailed, format_table, run
+
+    def on_bus(choice):
+        print(f"bus: {choice.reason}", file=sys.stderr if as_json else sys.stdout, flush=True)
+
+    try:
+        result = run(req, on_bus=on_bus)
+    except RunFailed as exc:
+        if exc.summary is not None:
+            print_json(exc.summary) if as_json else print(format_table(exc.summary))
+        print(f"hdd-hil: run failed: {exc.reason}", file=sys.stderr)
+        return EXIT_RUN_FAILED, None
+    print_json(result.summary) if as_json else print(format_table(result.summary))
+    return 0, result
+
+
+def cmd_run(args) -> int:
+    status, _ = _run_and_print(_request(args), args.json)
+    return status
+
+
+def cmd_replay(args) -> int:
+    from .cli import print_json
+    from .replay import format_report, replay
+
+    doc = replay(args.file, controller=args.controller, scenario=args.scenario, rate_hz=args.rate,
+                 duration_s=args.duration, plant=args.plant)
+    print_json(doc) if args.json else print(format_report(doc))
+    return 0
+
+
+DEMO_SCENARIO = "demo"
+
+
+def cmd_demo(args) -> int:
+    """The README's main job: a realtime two-process run of the 2600-track seek followed by
+    track following with runout (scenario ``demo``), IDCARC, the default rate, bus ``auto``;
+    prints the summary table and writes ``<out>/demo_run.png``."""
+    from .launcher import RunRequest
+
+    out = Path(getattr(args, "out", None) or "out")
+    req = RunRequest(controller="idcarc", scenario=DEMO_SCENARIO, mode="realtime",
+                     bus=getattr(args, "bus", None) or "auto", rt=bool(getattr(args, "rt", False)))
+    status, result = _run_and_print(req, bool(getattr(args, "json", False)))
+    if result is not None and result.record is not None:
+        path = plot_run(result, out / "demo_run.png")
+        print(f"plot      {path}", file=sys.stderr if getattr(args, "json", False) else sys.stdout)
+    return status
+
+
+def plot_run(result, path: str | Path) -> Path:
+    """Position vs reference, PES with +/-10 % track-pitch bands, current, and the timing
+    histograms of a :class:`hdd_hil.launcher.RunResult`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{path.parent}: cannot create the plot directory: {exc.strerror}") from None
+    rec, scn, s = result.record, result.scenario, result.summary
+    pitch = scn.plant.track_pitch_m
+    t_ms = rec.t * 1e3
+    pc = result.plant
+    n = rec.n_valid
+    fig, ax = plt.subplots(2, 2, figsize=(12, 7.5))
+    a = ax[0, 0]
+    a.plot(t_ms, rec.y_d / pitch, label="reference y_d", lw=1)
+    a.plot(t_ms, rec.y_m / pitch, label="measured y_m", lw=0.8)
+    end_ms = scn.trajectory().end_s * 1e3
+    if end_ms > 0 and len(t_ms) and t_ms[-1] > 3 * end_ms:
+        a.set_xlim(0, 2.5 * end_ms)                      # the seek, and the start of following
+    a.set(xlabel="t [ms]", ylabel="position [tracks]", title=f"{s['controller']} on {scn.name}: the seek")
+    a.legend(loc="lower right")
+    a = ax[0, 1]
+    pes_um = (rec.target - rec.y_m) * 1e6
+    a.plot(t_ms, pes_um, lw=0.6)
+    for b in (-0.1, 0.1):
+        a.axhline(b * pitch * 1e6, color="r", lw=0.8, ls="--")
+    a.set_xlim(end_ms, t_ms[-1] if len(t_ms) else end_ms + 1)
+    follow = pes_um[t_ms >= end_ms]
+    lim = max(0.2, float(np.nanmax(np.abs(follow[len(follow) // 4:]))) * 1.2) if follow.size > 4 else 1.0
+    a.set_ylim(-lim, lim)
+    a.set(xlabel="t [ms]", ylabel="PES [um]", title="PES in track following (+/-10 % track pitch)")
+    a = ax[1, 0]
+    a.plot(t_ms, rec.u * 1e3, lw=0.6)
+    miss = pc["miss"][:n].astype(bool)
+    if miss.any():
+        a.plot(t_ms[miss], rec.u[miss] * 1e3, "rx", ms=4, label="deadline miss (held)")
+        a.legend()
+    a.set(xlabel="t [ms]", ylabel="current [mA]", title="VCM current as applied")
+    a = ax[1, 1]
+    tick = pc["tick_ns"][:n]
+    arr = pc["arrival_ns"][:n]
+    rtt = (arr - tick)[arr >= 0] / 1e3
+    late = (tick - pc["grid_ns"][:n]) / 1e3
+    period_us = 1e6 / scn.rate_hz
+    hi = max(period_us * 1.5, 1.0)
+    bins = np.linspace(0, hi, 120)
+    a.hist(np.clip(rtt, 0, hi), bins=bins, alpha=0.7, label="round trip")
+    a.hist(np.clip(late, 0, hi), bins=bins, alpha=0.7, label="tick lateness")
+    a.axvline(period_us, color="k", lw=0.8, ls="--", label=f"period {period_us:.1f} us")
+    a.set_yscale("log")
+    tm = s["timing"]
+    a.set(xlabel="us (clipped at 1.5 periods)", ylabel="samples",
+          title=f"timing: {tm['deadline_misses']} misses of {tm['samples']} "
+                f"({100 * tm['miss_rate']:.2f} %)" if s["mode"] == "realtime" else "timing (lockstep)")
+    a.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

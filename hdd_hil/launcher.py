@@ -1,0 +1,450 @@
+"""The launcher of the two-process run: ``hdd-hil run`` (docs/realtime.md).
+
+It chooses the bus once (``auto`` and friends, :func:`bridge.bus.open_bus`), starts
+the plant (``python -m rt_plant``) and the controller (``python -m rt_controller``)
+as separate OS processes on that bus (``BusChoice.spec``), waits for both READY
+heartbeats, sends RunControl START, waits for both to finish, reads their record
+files and merges them into one summary (:func:`summarize_run`).
+
+With ``bus_log`` it also listens to the bus for the whole run and writes every frame
+it saw with python-can's writers (:mod:`bridge.buslog`): candump ``.log``, ``.blf``
+or ``.asc``.  The listener drains its socket every 10 ms (a 4 MB receive buffer),
+not per frame, so that it costs the two servo processes as few context switches as
+possible; on a two-core machine it still competes with them for CPU.
+"""
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from bridge import codec
+from bridge.bus import BusChoice, open_bus
+from bridge.buslog import open_bus_log
+from hdd_hil import rtnode
+from hdd_hil.errors import UserError
+from hdd_hil.rt import summarize_us
+from rt_controller.scenario import Scenario, load_scenario
+from rt_controller.simulate import CONTROLLERS, Record, quantize_position_array, summarize
+
+MODES = ("realtime", "lockstep")
+
+
+class RunFailed(Exception):
+    """A node failed (or did not finish); ``summary`` holds what could be merged, if anything."""
+
+    def __init__(self, reason: str, summary: dict | None = None):
+        super().__init__(reason)
+        self.reason = reason
+        self.summary = summary
+
+
+@dataclass
+class RunRequest:
+    controller: str
+    scenario: str
+    mode: str = "realtime"
+    rate_hz: float | None = None
+    duration_s: float | None = None
+    bus: str = "auto"
+    bus_log: str | None = None
+    seed: int | None = None
+    plant: str | None = None
+    rt: bool = False
+    timeout_s: float = 2.0
+    spin_us: float = 200.0
+    ready_timeout_s: float = 60.0
+    #: a fixed wall-clock grid: the plant's own stalls count as misses too (no slip)
+    wall_clock: bool = False
+    plant_core: int | None = field(default_factory=lambda: rtnode.default_core("plant"))
+    controller_core: int | None = field(default_factory=lambda: rtnode.default_core("controller"))
+    #: extra command-line arguments for each node (e.g. telemetry options)
+    plant_args: list[str] = field(default_factory=list)
+    controller_args: list[str] = field(default_factory=list)
+
+
+@dataclass
+class RunResult:
+    summary: dict
+    scenario: Scenario
+    record: Record | None
+    plant: dict[str, np.ndarray]
+    plant_meta: dict
+    controller: dict[str, np.ndarray]
+    controller_meta: dict
+    bus: BusChoice
+    bus_log_frames: int | None = None
+
+
+@dataclass
+class _Node:
+    name: str
+    proc: subprocess.Popen
+    records: Path
+    stderr: Path
+
+    def last_line(self) -> str:
+        try:
+            lines = [ln for ln in self.stderr.read_text(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return ""
+        return lines[-1] if lines else ""
+
+    def describe_exit(self) -> str:
+        rc = self.proc.returncode
+        if rc is None:
+            return "still running"
+        if rc < 0:
+            try:
+                how = f"killed by {signal.Signals(-rc).name}"
+            except ValueError:
+                how = f"killed by signal {-rc}"
+        else:
+            how = f"exit {rc}"
+        line = self.last_line()
+        return f"{how}" + (f": {line}" if line else "")
+
+
+def _validate(req: RunRequest) -> Scenario:
+    if req.mode not in MODES:
+        raise UserError(f"--mode {req.mode!r}: choose one of {', '.join(MODES)}")
+    if req.controller.lower() not in CONTROLLERS:
+        raise UserError(f"--controller {req.controller!r}: choose one of {', '.join(CONTROLLERS)}")
+    if req.duration_s is not None and not req.duration_s > 0:
+        raise UserError(f"--duration {req.duration_s:g}: must be > 0 s")
+    if not req.timeout_s > 0:
+        raise UserError(f"--timeout {req.timeout_s:g}: must be > 0 s")
+    if req.seed is not None and not 0 <= req.seed < 2**32:
+        raise UserError(f"--seed {req.seed}: expected 0 .. 2**32-1")
+    return load_scenario(req.scenario, plant=req.plant, rate_hz=req.rate_hz, duration_s=req.duration_s)
+
+
+def _node_args(req: RunRequest, spec: str, records: Path, core: int | None) -> list[str]:
+    args = ["--scenario", req.scenario, "--bus", spec, "--records", str(records),
+            "--core", "none" if core is None else str(core), "--mode", req.mode,
+            "--timeout", repr(req.timeout_s), "--spin-us", repr(req.spin_us),
+            "--ready-timeout", repr(req.ready_timeout_s)]
+    if req.plant:
+        args += ["--plant", req.plant]
+    if req.rate_hz:
+        args += ["--rate", repr(req.rate_hz)]
+    if req.duration_s:
+        args += ["--duration", repr(req.duration_s)]
+    if req.rt:
+        args.append("--rt")
+    return args
+
+
+def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
+        on_start: Callable[[dict[str, _Node], BusChoice], None] | None = None,
+        keep_dir: str | Path | None = None) -> RunResult:
+    """Run both nodes and merge their records; :class:`RunFailed` when a node fails.
+
+    ``on_bus(choice)`` is called once the bus is chosen (the CLI prints the line);
+    ``on_start(nodes, choice)`` right after START was sent (tests use it to kill a node
+    or to put junk on the bus).  ``keep_dir``: keep the record files there.
+    """
+    scn = _validate(req)
+    writer = open_bus_log(req.bus_log) if req.bus_log else None   # fail on a bad suffix before starting
+    if writer is not None:
+        writer.stop()
+    bus, choice = open_bus(req.bus, node="launcher", receive_ids=None)
+    if on_bus is not None:
+        on_bus(choice)
+    work = Path(keep_dir) if keep_dir else Path(tempfile.mkdtemp(prefix="hdd-hil-run-"))
+    work.mkdir(parents=True, exist_ok=True)
+    frames: list[can.Message] | None = [] if req.bus_log else None
+    nodes: dict[str, _Node] = {}
+    t_start = time.monotonic()
+    try:
+        if frames is not None:
+            rtnode.enlarge_receive_buffer(bus)
+        for name, module, core, extra in (
+                ("controller", "rt_controller", req.controller_core,
+                 ["--controller", req.controller] + list(req.controller_args)),
+                ("plant", "rt_plant", req.plant_core,
+                 (["--seed", str(req.seed)] if req.seed is not None else [])
+                 + (["--wall-clock"] if req.wall_clock else []) + list(req.plant_args))):
+            records = work / f"{name}.npz"
+            stderr = work / f"{name}.stderr"
+            cmd = [sys.executable, "-m", module] + _node_args(req, choice.spec, records, core) + extra
+            with open(stderr, "wb") as err:
+                proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=err, stderr=err,
+                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+            nodes[name] = _Node(name, proc, records, stderr)
+        _await_ready(bus, nodes, req.ready_timeout_s, frames)
+        seed = scn.seed if req.seed is None else req.seed
+        bus.send(rtnode.run_control_frame(codec.RUN_START, seed))
+        if on_start is not None:
+            on_start(nodes, choice)
+        limit = 30.0 + 3.0 * scn.duration_s + req.timeout_s * 3 + (scn.n_steps * 2e-3 if req.mode == "lockstep" else 0)
+        if frames is None:
+            bus.shutdown()
+            bus = None
+        _await_exit(bus, nodes, limit, frames)
+    except BaseException:
+        for node in nodes.values():
+            if node.proc.poll() is None:
+                node.proc.kill()
+                node.proc.wait()
+        raise
+    finally:
+        if bus is not None:
+            bus.shutdown()
+    wall = time.monotonic() - t_start
+    n_logged = None
+    if req.bus_log and frames is not None:
+        with open_bus_log(req.bus_log) as w:
+            for m in frames:
+                m.channel = None
+                w(m)
+        n_logged = len(frames)
+    failures = [f"{n.name} {n.describe_exit()}" for n in nodes.values() if n.proc.returncode != 0]
+    loaded = {}
+    for name, node in nodes.items():
+        if node.records.exists():
+            try:
+                loaded[name] = rtnode.load_records(node.records)
+            except (OSError, ValueError, KeyError) as exc:
+                failures.append(f"{name} records unreadable ({exc})")
+    if not keep_dir:
+        shutil.rmtree(work, ignore_errors=True)
+    summary = None
+    result = None
+    if "plant" in loaded and "controller" not in loaded:    # the controller died: merge what the plant saw
+        from rt_controller.node import ControllerRecords
+
+        loaded["controller"] = (ControllerRecords(scn.n_steps).columns,
+                                {"status": "no records", "reason": nodes["controller"].describe_exit(),
+                                 "controller": req.controller.upper(), "counts": {}})
+    if "plant" in loaded and "controller" in loaded:
+        (pc, pm), (cc, cm) = loaded["plant"], loaded["controller"]
+        summary, record = summarize_run(scn, req, choice, pc, pm, cc, cm)
+        summary["details"]["wall_s"] = wall
+        if n_logged is not None:
+            summary["details"]["bus_log"] = {"path": str(req.bus_log), "frames": n_logged}
+        result = RunResult(summary, scn, record, pc, pm, cc, cm, choice, n_logged)
+    if failures:
+        raise RunFailed("; ".join(failures), summary)
+    if result is None:
+        raise RunFailed("no records from " + " and ".join(n for n in ("plant", "controller") if n not in loaded))
+    return result
+
+
+def _await_ready(bus: can.BusABC, nodes: dict[str, _Node], timeout_s: float,
+                 frames: list[can.Message] | None) -> None:
+    want = {codec.ID_HEARTBEAT_PLANT: "plant", codec.ID_HEARTBEAT_CONTROLLER: "controller"}
+    seen: set[str] = set()
+    deadline = time.monotonic() + timeout_s
+    while seen != set(nodes):
+        for node in nodes.values():
+            if node.proc.poll() is not None:
+                raise RunFailed(f"{node.name} {node.describe_exit()} before the start")
+        if time.monotonic() > deadline:
+            missing = ", ".join(sorted(set(nodes) - seen))
+            raise RunFailed(f"no READY heartbeat from {missing} within {timeout_s:g} s")
+        msg = bus.recv(0.05)
+        if msg is None:
+            continue
+        if frames is not None:
+            frames.append(msg)
+        if msg.arbitration_id in (codec.ID_POSITION_SAMPLE, codec.ID_CURRENT_COMMAND) and not msg.is_extended_id:
+            raise RunFailed(f"the bus is in use by another run (servo frames 0x{msg.arbitration_id:03X} before "
+                            "the start); choose another --bus, e.g. udp_multicast:239.74.163.2:PORT")
+        name = want.get(msg.arbitration_id)
+        if name and msg.dlc == codec.DLC and codec.decode_heartbeat(msg.data)[0] == codec.STATE_READY:
+            seen.add(name)
+
+
+def _await_exit(bus: can.BusABC | None, nodes: dict[str, _Node], limit_s: float,
+                frames: list[can.Message] | None) -> None:
+    deadline = time.monotonic() + limit_s
+    while any(n.proc.poll() is None for n in nodes.values()):
+        if time.monotonic() > deadline:
+            for n in nodes.values():
+                if n.proc.poll() is None:
+                    n.proc.kill()
+                    n.proc.wait()
+            raise RunFailed(f"the run did not finish within {limit_s:.0f} s; both nodes killed")
+        if frames is not None and bus is not None:
+            time.sleep(0.01)
+            _drain(bus, frames)
+        else:
+            time.sleep(0.05)
+    if frames is not None and bus is not None:
+        time.sleep(0.02)
+        _drain(bus, frames)
+
+
+def _drain(bus: can.BusABC, frames: list[can.Message]) -> None:
+    recv = bus.recv
+    while True:
+        m = recv(0)
+        if m is None:
+            return
+        frames.append(m)
+
+
+# ----------------------------------------------------------------------- merging
+def _us(values: np.ndarray) -> dict[str, float]:
+    s = summarize_us(values, unit="ns")
+    return {k: s[k] for k in ("p50", "p99", "p999", "max")}
+
+
+def build_record(scn: Scenario, pc: dict, pm: dict, cc: dict, cm: dict) -> Record:
+    """A :class:`rt_controller.simulate.Record` of the two-process run (samples 0 .. n_valid-1)."""
+    n = int(pm["n_valid"])
+    sl = slice(0, n)
+    theta = np.stack([cc[f"theta{i}"][sl] for i in range(4)], axis=1)
+    return Record(dt=scn.dt, t=np.arange(n) * scn.dt, y=pc["y"][sl], y_m=quantize_position_array(pc["y_m_raw"][sl]),
+                  y_d=pc["y_d"][sl], target=pc["target"][sl], u=pc["u"][sl], theta=theta, p=cc["p"][sl],
+                  mode=cc["mode"][sl].astype(float), rro=pc["rro"][sl], nrro=pc["nrro"][sl], f_d=pc["f_d"][sl],
+                  n_valid=n, diverged=bool(pm["diverged"]), clamps=int(cm.get("clamps", 0)),
+                  meta={"controller": cm.get("controller", "?"), "scenario": scn.name, "seed": pm["seed"],
+                        "rate_hz": scn.rate_hz, "delay_fraction": scn.delay_fraction,
+                        "trajectory_end_s": scn.trajectory().end_s})
+
+
+def _bursts(miss: np.ndarray) -> int:
+    """Number of maximal runs of consecutive deadline misses."""
+    if miss.size == 0:
+        return 0
+    m = miss.astype(np.int8)
+    return int(np.count_nonzero(np.diff(np.concatenate(([0], m))) == 1))
+
+
+def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, pm: dict, cc: dict,
+                  cm: dict) -> tuple[dict, Record | None]:
+    """The ``hdd-hil run --json`` document (docs/realtime.md) and the merged Record."""
+    n = int(pm.get("n_run", 0))
+    record = build_record(scn, pc, pm, cc, cm) if int(pm.get("n_valid", 0)) >= 2 else None
+    if record is not None:
+        sim = summarize(scn, record)
+    else:
+        sim = {"stable": False, "indices": {k: math.nan for k in ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")},
+               "pes": {}, "settle_time_s": math.nan}
+    pcnt, ccnt = pm.get("counts", {}), cm.get("counts", {})
+    sl = slice(0, n)
+    tick, grid, arr = pc["tick_ns"][sl], pc["grid_ns"][sl], pc["arrival_ns"][sl]
+    miss = pc["miss"][sl]
+    realtime = pm.get("mode") == "realtime"
+    ok = arr >= 0
+    rx_ok = cc["rx_ns"] >= 0
+    misses = int(np.count_nonzero(miss))
+    timing = {
+        "samples": n,
+        "deadline_misses": misses if realtime else 0,
+        "miss_rate": (misses / n if n else math.nan) if realtime else 0.0,
+        "tick_lateness_us": _us((tick - grid).astype(float)) if realtime else _us(np.zeros(0)),
+        "round_trip_us": _us((arr - tick)[ok].astype(float)),
+        "compute_us": _us((cc["enc_ns"] - cc["rx_ns"])[rx_ok].astype(float)),
+    }
+    frames = {
+        "pos_sent": int(pcnt.get("pos_sent", 0)),
+        "pos_received": int(ccnt.get("pos_received", 0)),
+        "cmd_sent": int(ccnt.get("cmd_sent", 0)),
+        "cmd_received": int(pcnt.get("cmd_received", 0)),
+        "stale": int(pcnt.get("stale", 0)) + int(ccnt.get("stale", 0)),
+        "bad": int(pcnt.get("bad", 0)) + int(ccnt.get("bad", 0)),
+    }
+    on_time = (pc["applied_seq"][sl] == np.arange(n))
+    tau = pc["tau"][sl]
+    tau = tau[np.isfinite(tau)]
+    details = {
+        "n_steps": int(pm.get("n_steps", scn.n_steps)),
+        "late_applied": int(pcnt.get("late_applied", 0)),
+        "superseded": int(pcnt.get("superseded", 0)),
+        "held_periods": int(pcnt.get("held", 0)),
+        "longest_hold_periods": int(pcnt.get("max_consecutive_held", 0)),
+        "miss_bursts": _bursts(miss) if realtime else 0,
+        "plant_slips": int(pcnt.get("slips", 0)),
+        "plant_slipped_ms": float(pcnt.get("slipped_us", 0.0)) / 1000,
+        "slip_threshold_us": pm.get("slip_us"),
+        "commands_after_end": int(pcnt.get("after_end", 0)),
+        "samples_lost": int(ccnt.get("lost", 0)),
+        "stale": {"plant": int(pcnt.get("stale", 0)), "controller": int(ccnt.get("stale", 0))},
+        "bad": {"plant": int(pcnt.get("bad", 0)), "controller": int(ccnt.get("bad", 0))},
+        "other_frames": int(pcnt.get("other", 0)) + int(ccnt.get("other", 0)),
+        "arrival_fraction": ({"p1": float(np.percentile(tau, 1)), "p50": float(np.percentile(tau, 50)),
+                              "p99": float(np.percentile(tau, 99))} if realtime and tau.size else None),
+        "plant_send_us": _us((pc["sent_ns"][sl] - tick).astype(float)),
+        "plant_step_us": _us((pc["done_ns"][sl] - arr)[on_time].astype(float)),
+        "controller_send_us": _us((cc["tx_ns"] - cc["enc_ns"])[rx_ok].astype(float)),
+        "publish_us": {"plant": _us(pc["pub_ns"][sl][pc["pub_ns"][sl] > 0].astype(float)),
+                       "controller": _us(cc["pub_ns"][cc["pub_ns"] > 0].astype(float))},
+        "settle_time_s": sim.get("settle_time_s", math.nan),
+        "diverged": bool(pm.get("diverged", False)),
+        "plant": {k: pm.get(k) for k in ("status", "reason", "core", "rt", "rcvbuf")},
+        "controller": {k: cm.get(k) for k in ("status", "reason", "core", "rt", "rcvbuf", "end")},
+    }
+    doc = {
+        "bus": {"interface": choice.interface, "channel": choice.channel, "reason": choice.reason},
+        "mode": pm.get("mode", req.mode),
+        "rate_hz": scn.rate_hz,
+        "controller": cm.get("controller", req.controller),
+        "scenario": scn.name,
+        "stable": bool(sim["stable"]) and n == int(pm.get("n_steps", scn.n_steps)),
+        "indices": sim["indices"],
+        "pes": sim["pes"],
+        "timing": timing,
+        "frames": frames,
+        "details": details,
+    }
+    return doc, record
+
+
+# ----------------------------------------------------------------------- table
+def _f(x: Any, fmt: str = "{:.1f}") -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return fmt.format(x)
+
+
+def format_table(doc: dict) -> str:
+    """The readable summary of :func:`summarize_run`'s document."""
+    t, fr, d = doc["timing"], doc["frames"], doc["details"]
+    idx, pes = doc["indices"], doc["pes"]
+    lines = [
+        f"run       {doc['mode']}: {doc['controller']} on {doc['scenario']} at {doc['rate_hz']:g} Hz, "
+        f"{t['samples']} of {d['n_steps']} samples, {'stable' if doc['stable'] else 'NOT stable'}"
+        + (" (diverged)" if d.get("diverged") else ""),
+        "indices   " + "  ".join(f"{k} {_f(idx.get(k), '{:.4g}')}" for k in ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")),
+    ]
+    if pes:
+        lines.append(f"PES       3 sigma {_f(pes.get('three_sigma_um'), '{:.4g}')} um "
+                     f"({_f(pes.get('three_sigma_pct_track'), '{:.3g}')} % of the track pitch), "
+                     f"mean {_f(pes.get('mean_um'), '{:.3g}')} um, RRO 3 sigma "
+                     f"{_f(pes.get('rro_three_sigma_um'), '{:.3g}')} um, NRRO 3 sigma "
+                     f"{_f(pes.get('nrro_three_sigma_um'), '{:.3g}')} um over {pes.get('revolutions', 0)} rev")
+    lines.append(f"timing    {'[us]':<14}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>10}")
+    for label, key in (("tick lateness", "tick_lateness_us"), ("round trip", "round_trip_us"),
+                       ("compute", "compute_us")):
+        s = t[key]
+        lines.append(f"          {label:<14}{_f(s['p50']):>9}{_f(s['p99']):>9}{_f(s['p999']):>9}{_f(s['max']):>10}")
+    if doc["mode"] == "realtime":
+        lines.append(f"deadlines {t['deadline_misses']} missed of {t['samples']} ({_f(100 * t['miss_rate'], '{:.3f}')} %) "
+                     f"in {d['miss_bursts']} bursts; {d['late_applied']} late commands applied, "
+                     f"{d['superseded']} superseded; longest hold {d['longest_hold_periods']} periods")
+        if d.get("plant_slips"):
+            lines.append(f"          the plant itself lost the CPU {d['plant_slips']} times "
+                         f"({_f(d['plant_slipped_ms'], '{:.1f}')} ms): its clock paused (--wall-clock to count "
+                         "these as misses)")
+    else:
+        lines.append("deadlines none in lockstep (each command awaited, applied at the fixed delay fraction)")
+    lines.append(f"frames    position {fr['pos_sent']} sent / {fr['pos_received']} received, command "
+                 f"{fr['cmd_sent']} sent / {fr['cmd_received']} received, {fr['stale']} stale, {fr['bad']} bad")
+    if d.get("bus_log"):
+        lines.append(f"bus log   {d['bus_log']['frames']} frames written to {d['bus_log']['path']}")
+    return "\n".join(lines)

@@ -1,0 +1,147 @@
+"""``hdd-hil replay FILE``: a recorded position stream fed to a controller offline.
+
+The bus log's PositionSample frames (0x110), in file order, are the stream: the
+16-bit sequence number is unwrapped into the sample index k (a frame not newer than
+the last one, modulo 2**16, is stale and skipped).  A fresh controller
+(:func:`rt_controller.simulate.make_controller`, as in ``simulate`` and ``run``)
+is stepped on each ``(y_m, k)``; its command, quantized as the bus quantizes it
+(:func:`bridge.codec.quantize_current`), is compared with the logged CurrentCommand
+(0x100) of the same sample.  A log of any run of the same controller on the same
+scenario replays exactly (the controller sees the same positions), whatever the
+timing of the run was: that checks a logged run, and shows what another controller
+would have commanded on the same measurements (open loop: its commands never
+reach the plant).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from bridge import codec
+from bridge.buslog import read_bus_log
+from hdd_hil.errors import UserError
+from rt_controller.scenario import load_scenario
+from rt_controller.simulate import make_controller
+
+
+def read_servo_stream(path: str | Path) -> dict:
+    """Positions and commands of a bus log, by unwrapped sample index."""
+    pos_k: list[int] = []
+    pos_y: list[float] = []
+    cmds: dict[int, float] = {}
+    stale = other = bad = 0
+    last_k, last16 = -1, 0xFFFF
+    cmd_seq: list[tuple[int, float]] = []
+    for msg in read_bus_log(path):
+        aid = msg.arbitration_id
+        if msg.is_extended_id:
+            bad += 1
+            continue
+        if aid == codec.ID_POSITION_SAMPLE:
+            if msg.dlc != codec.DLC:
+                bad += 1
+                continue
+            seq, y_m, _flags, _ctr = codec.decode_position_sample(bytes(msg.data))
+            if last_k < 0:                     # the first frame: k = its seq
+                last_k = seq
+            else:
+                d = (seq - last16) & 0xFFFF
+                if d == 0 or d >= 0x8000:
+                    stale += 1
+                    continue
+                last_k += d
+            last16 = seq
+            pos_k.append(last_k)
+            pos_y.append(y_m)
+        elif aid == codec.ID_CURRENT_COMMAND:
+            if msg.dlc != codec.DLC:
+                bad += 1
+                continue
+            seq, u, _mode, _status = codec.decode_current_command(bytes(msg.data))
+            cmd_seq.append((seq, u))
+        else:
+            other += 1
+    # commands by the sample they answer: the newest sample with that seq at or before
+    # the command's place is ambiguous only after 65536 samples; map seq -> k via the
+    # position stream (each seq's most recent k)
+    by_seq: dict[int, list[int]] = {}
+    for k in pos_k:
+        by_seq.setdefault(k & 0xFFFF, []).append(k)
+    used: dict[int, int] = {}
+    dup = 0
+    for seq, u in cmd_seq:
+        ks = by_seq.get(seq)
+        if not ks:
+            other += 1
+            continue
+        i = used.get(seq, 0)
+        if i >= len(ks):
+            dup += 1
+            continue
+        used[seq] = i + 1
+        cmds[ks[i]] = u
+    return {"k": np.array(pos_k, dtype=np.int64), "y_m": np.array(pos_y), "commands": cmds,
+            "stale": stale, "other": other, "bad": bad, "duplicate_commands": dup}
+
+
+def replay(path: str | Path, *, controller: str, scenario: str, rate_hz: float | None = None,
+           duration_s: float | None = None, plant: str | None = None) -> dict:
+    """Replay the log at ``path``; the report (keys in docs/realtime.md)."""
+    stream = read_servo_stream(path)
+    ks, ys, cmds = stream["k"], stream["y_m"], stream["commands"]
+    if ks.size == 0:
+        raise UserError(f"{path}: no PositionSample frames (id 0x{codec.ID_POSITION_SAMPLE:03X}) in the log")
+    scn = load_scenario(scenario, plant=plant, rate_hz=rate_hz, duration_s=duration_s)
+    if int(ks[-1]) >= scn.n_steps:
+        raise UserError(f"{path}: the log holds samples up to k = {int(ks[-1])}, the scenario {scn.name!r} only "
+                        f"{scn.n_steps} at {scn.rate_hz:g} Hz: pass --duration / --rate of the recorded run")
+    ctrl = make_controller(controller, scn, scn.trajectory())
+    q = codec.quantize_current
+    u_replay = np.empty(ks.size)
+    step = ctrl.step
+    for i in range(ks.size):
+        u_replay[i] = q(step(float(ys[i]), int(ks[i])))
+    logged = np.array([cmds.get(int(k), math.nan) for k in ks])
+    have = np.isfinite(logged)
+    diff = np.abs(u_replay[have] - logged[have])
+    mism = np.flatnonzero(u_replay[have] != logged[have])
+    return {
+        "file": str(path),
+        "controller": ctrl.name,
+        "scenario": scn.name,
+        "rate_hz": scn.rate_hz,
+        "samples": int(ks.size),
+        "first_k": int(ks[0]),
+        "last_k": int(ks[-1]),
+        "gaps": int(np.count_nonzero(np.diff(ks) != 1)) if ks.size > 1 else 0,
+        "commands_logged": len(cmds),
+        "compared": int(np.count_nonzero(have)),
+        "equal": int(np.count_nonzero(have)) - int(mism.size),
+        "max_abs_diff_a": float(diff.max()) if diff.size else math.nan,
+        "rms_diff_a": float(np.sqrt(np.mean(diff ** 2))) if diff.size else math.nan,
+        "first_mismatch_k": int(ks[have][mism[0]]) if mism.size else None,
+        "missing_commands": int(np.count_nonzero(~have)),
+        "stale_positions": stream["stale"],
+        "duplicate_commands": stream["duplicate_commands"],
+        "bad_frames": stream["bad"],
+        "other_frames": stream["other"],
+        "clamps": int(ctrl.clamps),
+    }
+
+
+def format_report(doc: dict) -> str:
+    same = doc["compared"] and doc["equal"] == doc["compared"]
+    lines = [
+        f"replay    {doc['file']}: {doc['samples']} position samples (k {doc['first_k']} .. {doc['last_k']}, "
+        f"{doc['gaps']} gaps, {doc['stale_positions']} stale) into {doc['controller']} on {doc['scenario']} "
+        f"at {doc['rate_hz']:g} Hz",
+        f"commands  {doc['compared']} compared with the log: {doc['equal']} equal"
+        + (" (the replay reproduces the logged commands exactly)" if same else
+           f", max |diff| {doc['max_abs_diff_a']:.4g} A, rms {doc['rms_diff_a']:.4g} A, first mismatch at "
+           f"k = {doc['first_mismatch_k']}"),
+        f"          {doc['missing_commands']} samples without a logged command; "
+        f"{doc['bad_frames']} bad and {doc['other_frames']} other frames skipped",
+    ]
+    return "\n".join(lines)

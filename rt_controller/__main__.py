@@ -1,0 +1,37 @@
+"""``python -m rt_controller``: the controller process (logic in :mod:`rt_controller.node`)."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from hdd_hil import rtnode
+from hdd_hil.errors import UserError
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m rt_controller",
+                                 description="Controller node of the two-process run.")
+    rtnode.add_common_args(ap, "controller")
+    ap.add_argument("--controller", default="idcarc", help="arc, dcarc, idcarc or msc (default idcarc)")
+    ap.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+                    help="accepted for symmetry with the plant; the controller behaves the same in both")
+    args = ap.parse_args(argv)
+    try:
+        from rt_controller.node import ControllerNode, ControllerOptions
+
+        opts = ControllerOptions(scenario=args.scenario, controller=args.controller, plant=args.plant,
+                                 rate_hz=args.rate, duration_s=args.duration, bus=args.bus, core=args.core,
+                                 rt=args.rt, spin_us=args.spin_us, timeout_s=args.timeout,
+                                 ready_timeout_s=args.ready_timeout, records=args.records,
+                                 publisher_factory=rtnode.load_publisher(args.publisher))
+        return ControllerNode(opts).run()
+    except (UserError, rtnode.NodeFailure) as exc:
+        rtnode.say("controller", f"error: {exc}")
+        return rtnode.EXIT_USAGE if isinstance(exc, UserError) else rtnode.EXIT_FAILED
+    except KeyboardInterrupt:
+        rtnode.say("controller", "interrupted")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,45 @@
+"""``python -m rt_plant``: the plant emulator process (logic in :mod:`rt_plant.emulator`)."""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+from hdd_hil import rtnode
+from hdd_hil.errors import UserError
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m rt_plant",
+                                 description="Plant emulator node of the two-process run (the clock master).")
+    rtnode.add_common_args(ap, "plant")
+    ap.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+                    help="realtime: ticks on the clock grid; lockstep: wait for each command (default realtime)")
+    ap.add_argument("--autostart", action="store_true",
+                    help="send RunControl START itself once the controller is READY (no launcher)")
+    ap.add_argument("--slip-us", type=float, metavar="US",
+                    help="a gap longer than this in the plant's own loop (it lost the CPU) pauses its virtual "
+                         "clock instead of counting against the controller (default: half a period)")
+    ap.add_argument("--wall-clock", action="store_true",
+                    help="never slip: a fixed wall-clock grid, every stall of either process counts")
+    args = ap.parse_args(argv)
+    try:
+        from rt_plant.emulator import PlantEmulator, PlantOptions
+
+        opts = PlantOptions(scenario=args.scenario, mode=args.mode, plant=args.plant, rate_hz=args.rate,
+                            duration_s=args.duration, seed=args.seed, bus=args.bus, core=args.core, rt=args.rt,
+                            spin_us=args.spin_us, timeout_s=args.timeout, ready_timeout_s=args.ready_timeout,
+                            records=args.records, autostart=args.autostart,
+                            slip_us=math.inf if args.wall_clock else args.slip_us,
+                            publisher_factory=rtnode.load_publisher(args.publisher))
+        return PlantEmulator(opts).run()
+    except (UserError, rtnode.NodeFailure) as exc:
+        rtnode.say("plant", f"error: {exc}")
+        return rtnode.EXIT_USAGE if isinstance(exc, UserError) else rtnode.EXIT_FAILED
+    except KeyboardInterrupt:
+        rtnode.say("plant", "interrupted")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,556 @@
+"""``hdd-hil review FILE.rrd [--vs OTHER.rrd] [--json] [--out DIR]``.
+
+Reads a recording back with rerun's own API (``rr.server.Server`` on 127.0.0.1
+-> dataset -> ``reader(index="sample")`` -> Arrow; no hand-written .rrd
+parsing), rebuilds the run's arrays on the sample index and recomputes:
+
+* the performance indices and PES statistics with ``rt_controller.simulate.summarize``
+  when the recording's metadata names a scenario that can be loaded (the same
+  code, PES window and settle-time rule as ``hdd-hil simulate``), otherwise with
+  ``rt_controller.indices.performance_indices`` / ``pes_statistics`` over the whole
+  record (``"analysis": "whole record"``);
+* timing statistics and histograms of tick lateness, round trip and compute time;
+* completeness: samples received per signal (non-null rows in the recording) vs
+  expected (the recorder's report), and the gaps the recorder wrote.
+
+JSON document (keys stable, see docs/telemetry.md): the ``simulate --json`` keys
+``controller, scenario, stable, seed, rate_hz, clamps, indices{L2_e, e_M, e_F,
+L2_u, L2_du, c_u}, pes{...}, settle_time_s, units`` (``diverged_at_s`` when
+unstable) with ``samples`` replaced by a per-signal dictionary
+``{"<node>/<group>/<channel>": {"received", "expected"}}``, plus
+``samples_analysed``, ``gaps`` (list), ``timing``, ``events``, ``analysis``,
+``recording``, ``rig``.  With ``--vs``: ``{"a": doc, "b": doc, "b_minus_a":
+{"indices": ..., "pes": ...}}``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hdd_hil.errors import UserError
+
+from . import layout
+
+INDEX_KEYS = ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")
+PES_KEYS = ("mean_um", "sigma_um", "three_sigma_um", "three_sigma_pct_track", "rro_three_sigma_um",
+            "nrro_three_sigma_um", "revolutions")
+TIMING_CHANNELS = ("tick_lateness", "round_trip", "compute_time")
+TIMING_EDGES_US = np.append(np.arange(0.0, 510.0, 10.0), np.inf)
+_SIGNAL_COL = re.compile(r"^/hdd/([^/]+)/([^/]+)/([^/]+)/([^/:]+):Scalars:scalars$")
+_META_COL = re.compile(r"^/hdd/([^/]+)/meta/([^/]+)/([^/:]+):TextDocument:text$")
+_RECORDER_COL = re.compile(r"^/hdd/([^/]+)/meta/recorder:TextDocument:text$")
+
+
+@dataclass
+class StreamData:
+    node: str
+    group: str
+    k: np.ndarray                                    # sample indices with any value, sorted
+    x: dict = field(default_factory=dict)            # channel -> float array aligned with k (nan = missing)
+    valid: dict = field(default_factory=dict)        # channel -> bool mask
+    doc: dict = field(default_factory=dict)          # the START document (+ period_s)
+
+    @property
+    def period(self) -> float | None:
+        p = self.doc.get("period_s")
+        return float(p) if p else None
+
+
+@dataclass
+class RigData:
+    rig: str
+    streams: dict = field(default_factory=dict)      # (node, group) -> StreamData
+    recorder: dict | None = None
+    events: list = field(default_factory=list)       # (k, level, text)
+
+
+# ----------------------------------------------------------------------------- reading
+def _first_text(table, name):
+    if name not in table.column_names:
+        return None
+    for v in table.column(name).to_pylist():
+        if v:
+            return v[0] if isinstance(v, list) else v
+    return None
+
+
+def _list_values(col):
+    """``list<double>`` column (one scalar per row) -> (float array, valid mask)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    col = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    valid = col.is_valid().to_numpy(zero_copy_only=False)
+    lengths = pc.fill_null(pc.list_value_length(col), 0).to_numpy(zero_copy_only=False)
+    ok = valid & (lengths > 0)
+    vals = np.full(len(col), np.nan)
+    if ok.any():
+        elem = pc.list_element(col.filter(pa.array(ok)), 0).to_numpy(zero_copy_only=False)
+        vals[ok] = elem
+    return vals, ok
+
+
+def load_recording(path, rig: str | None = None) -> dict[str, RigData]:
+    """The telemetry of ``path`` per rig, read through ``rr.server.Server``."""
+    from .viewer import analytics_off_in_process
+
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"{path}: no such recording")
+    analytics_off_in_process()
+    import rerun as rr
+
+    rigs: dict[str, RigData] = {}
+    try:
+        server = rr.server.Server(host="127.0.0.1", datasets={"recording": [str(p)]})
+    except Exception as exc:             # not an .rrd, or an unreadable one
+        raise UserError(f"{path}: not a readable rerun recording: {exc}") from None
+    with server:
+        ds = server.client().get_dataset("recording")
+        static = ds.reader(index=None).to_arrow_table()
+        for name in static.column_names:
+            m = _META_COL.match(name)
+            if m and (rig is None or m.group(1) == rig):
+                rd = rigs.setdefault(m.group(1), RigData(m.group(1)))
+                txt = _first_text(static, name)
+                try:
+                    doc = json.loads(txt) if txt else {}
+                except ValueError:
+                    doc = {}
+                rd.streams[(m.group(2), m.group(3))] = StreamData(m.group(2), m.group(3), np.zeros(0, np.int64),
+                                                                   doc=doc)
+            m = _RECORDER_COL.match(name)
+            if m and (rig is None or m.group(1) == rig):
+                rd = rigs.setdefault(m.group(1), RigData(m.group(1)))
+                try:
+                    rd.recorder = json.loads(_first_text(static, name) or "null")
+                except ValueError:
+                    rd.recorder = None
+        names = ds.reader(index="sample").schema().names
+        cols: dict[tuple, list] = {}
+        for name in names:
+            m = _SIGNAL_COL.match(name)
+            if m and m.group(2) not in ("derived", "meta") and (rig is None or m.group(1) == rig):
+                cols.setdefault((m.group(1), m.group(2), m.group(3)), []).append((m.group(4), name))
+        for (r, node, group), chans in cols.items():
+            rd = rigs.setdefault(r, RigData(r))
+            sel = ds.filter_contents([f"/hdd/{r}/{node}/{group}/**"])
+            t = sel.reader(index="sample").select("sample", *[f'"{c}"' for _, c in chans]).to_arrow_table()
+            k = t.column("sample").to_numpy(zero_copy_only=False).astype(np.int64)
+            order = np.argsort(k, kind="stable")
+            sd = rd.streams.get((node, group)) or StreamData(node, group, k)
+            sd.k = k[order]
+            for ch, cname in chans:
+                v, ok = _list_values(t.column(cname))
+                sd.x[ch], sd.valid[ch] = v[order], ok[order]
+            keep = np.zeros(len(sd.k), bool)
+            for ok in sd.valid.values():
+                keep |= ok
+            if not keep.all():
+                sd.k = sd.k[keep]
+                sd.x = {c: v[keep] for c, v in sd.x.items()}
+                sd.valid = {c: v[keep] for c, v in sd.valid.items()}
+            rd.streams[(node, group)] = sd
+        for r, rd in rigs.items():
+            ev_col = f"/hdd/{r}/events"
+            if f"{ev_col}:TextLog:text" not in names:
+                continue
+            t = ds.filter_contents([ev_col]).reader(index="sample").select(
+                "sample", f'"{ev_col}:TextLog:level"', f'"{ev_col}:TextLog:text"').to_arrow_table()
+            for kk, lv, tx in zip(t.column("sample").to_pylist(), t.column(f"{ev_col}:TextLog:level").to_pylist(),
+                                  t.column(f"{ev_col}:TextLog:text").to_pylist()):
+                for i, text in enumerate(tx or []):
+                    rd.events.append((kk, (lv or ["INFO"])[min(i, len(lv or [""]) - 1)] if lv else "INFO", text))
+    if rig is not None and rig not in rigs:
+        raise UserError(f"{path}: no rig {rig!r} in this recording")
+    if not rigs:
+        raise UserError(f"{path}: no hdd-hil telemetry in this recording")
+    return rigs
+
+
+# ----------------------------------------------------------------------------- analysis
+def _nan_doc():
+    return ({k: math.nan for k in INDEX_KEYS},
+            {k: (0 if k == "revolutions" else math.nan) for k in PES_KEYS})
+
+
+def _aligned(rd: RigData):
+    """Plant and controller arrays on their common sample indices."""
+    plant = rd.streams.get(("plant", "plant"))
+    ctrl = rd.streams.get(("controller", "controller"))
+    if plant is None or ctrl is None or not len(plant.k) or not len(ctrl.k):
+        return None
+    need_p = [c for c in ("measured_position", "reference") if c in plant.x]
+    if len(need_p) < 2 or "current" not in ctrl.x:
+        return None
+    okp = plant.valid["measured_position"] & plant.valid["reference"]
+    okc = ctrl.valid["current"]
+    k, ip, ic = np.intersect1d(plant.k[okp], ctrl.k[okc], assume_unique=True, return_indices=True)
+    P = {c: v[okp][ip] for c, v in plant.x.items()}
+    C = {c: v[okc][ic] for c, v in ctrl.x.items()}
+    return k, P, C
+
+
+def _meta(rd: RigData) -> dict:
+    meta: dict = {}
+    for key in (("plant", "timing"), ("controller", "timing"), ("plant", "plant"), ("controller", "controller")):
+        sd = rd.streams.get(key)
+        if sd is not None:
+            meta.update(sd.doc.get("meta") or {})
+    return meta
+
+
+def _period(rd: RigData, meta: dict) -> float | None:
+    for sd in rd.streams.values():
+        if sd.period:
+            return sd.period
+    for st in (rd.recorder or {}).get("streams", []):
+        if st.get("period_s"):
+            return float(st["period_s"])
+    if meta.get("rate_hz"):
+        return 1.0 / float(meta["rate_hz"])
+    return None
+
+
+def timing_stats(rd: RigData) -> dict:
+    out: dict = {}
+    for (node, group), sd in sorted(rd.streams.items()):
+        if group != "timing":
+            continue
+        d: dict = {}
+        for ch in TIMING_CHANNELS:
+            if ch not in sd.x:
+                continue
+            v = sd.x[ch][sd.valid[ch]] * 1e6
+            v = v[np.isfinite(v)]
+            if not len(v):
+                continue
+            counts = np.histogram(np.clip(v, 0.0, 505.0), bins=TIMING_EDGES_US)[0]
+            d[ch] = {"n": int(len(v)), "mean_us": float(np.mean(v)), "p50_us": float(np.percentile(v, 50)),
+                     "p90_us": float(np.percentile(v, 90)), "p99_us": float(np.percentile(v, 99)),
+                     "p999_us": float(np.percentile(v, 99.9)), "max_us": float(np.max(v)),
+                     "hist": {"edges_us": [float(e) for e in TIMING_EDGES_US[:-1]] + ["inf"],
+                              "counts": [int(c) for c in counts]}}
+        if "deadline_misses" in sd.x and sd.valid["deadline_misses"].any():
+            d["deadline_misses"] = int(np.nanmax(sd.x["deadline_misses"][sd.valid["deadline_misses"]]))
+        out[node] = d
+    return out
+
+
+def _samples(rd: RigData) -> dict:
+    exp = {}
+    for s in (rd.recorder or {}).get("streams", []):
+        exp[(s["node"], s["group"])] = s.get("expected_samples")
+    out = {}
+    for (node, group), sd in sorted(rd.streams.items()):
+        for ch in sd.doc.get("channels") or list(sd.x):
+            out[f"{node}/{group}/{ch}"] = {"received": int(sd.valid[ch].sum()) if ch in sd.valid else 0,
+                                           "expected": exp.get((node, group))}
+    return out
+
+
+def _gaps(rd: RigData) -> list:
+    if rd.recorder is not None:
+        gaps = []
+        for s in rd.recorder.get("streams", []):
+            for g in s.get("gaps", []):
+                gaps.append({"stream": f"{s['node']}/{s['group']}", **g})
+        return gaps
+    gaps = []                            # no recorder report (recording cut short): holes in the index
+    for (node, group), sd in sorted(rd.streams.items()):
+        if len(sd.k) > 1:
+            d = np.diff(sd.k)
+            for i in np.flatnonzero(d > 1):
+                gaps.append({"stream": f"{node}/{group}", "from_sample": int(sd.k[i] + 1),
+                             "to_sample": int(sd.k[i + 1]), "missing_samples": int(d[i] - 1),
+                             "missing_blocks": None, "source": "index holes"})
+    return gaps
+
+
+def _scenario(meta: dict):
+    name = meta.get("scenario")
+    if not name:
+        return None, "no scenario in the recording's metadata"
+    from rt_controller.scenario import load_scenario
+    try:
+        return load_scenario(str(name), rate_hz=meta.get("rate_hz") or None,
+                             duration_s=meta.get("duration_s") or None), None
+    except UserError as exc:
+        return None, str(exc)
+
+
+def analyze(rd: RigData, recording: str = "") -> dict:
+    """The review document of one rig (module doc)."""
+    from rt_controller.indices import pes_statistics, performance_indices
+    from rt_controller.simulate import DIVERGE_M, Record, summarize
+
+    meta = _meta(rd)
+    period = _period(rd, meta)
+    units = {"L2_e": "m", "e_M": "m", "e_F": "m", "L2_u": "A", "L2_du": "A", "c_u": "1",
+             "pes": "um and % of track pitch", "settle_time_s": "s (from seek start, within 10 % of track pitch)"}
+    doc = {"controller": meta.get("controller"), "scenario": meta.get("scenario"), "stable": None,
+           "seed": meta.get("seed"), "rate_hz": (1.0 / period) if period else meta.get("rate_hz"),
+           "clamps": meta.get("clamps")}
+    idx_nan, pes_nan = _nan_doc()
+    al = _aligned(rd)
+    analysis = "no plant + controller data"
+    if al is not None and len(al[0]) and period:
+        k, P, C = al
+        n = len(k)
+        if k[0] != 0 or (n > 1 and np.any(np.diff(k) != 1)):
+            analysis_note = f"; samples {int(k[0])}..{int(k[-1])} with {int(k[-1] - k[0] + 1 - n)} missing"
+        else:
+            analysis_note = ""
+        y_m, y_d = P["measured_position"], P["reference"]
+        target = P.get("target")
+        if target is None and "pes" in P:
+            target = P["pes"] + y_m
+        e = y_m - y_d
+        bad = ~(np.abs(e) <= DIVERGE_M)
+        diverged = bool(bad.any())
+        n_valid = int(np.argmax(bad)) + 1 if diverged else n
+        scn, why = _scenario(meta)
+        if scn is not None and target is not None:
+            sl = slice(0, n_valid)
+            z = np.zeros(n)
+            theta = np.stack([C.get(f"theta_hat_{i}", z) for i in range(4)], axis=1)
+            rec = Record(dt=period, t=(k * period)[sl], y=P.get("true_position", z)[sl], y_m=y_m[sl], y_d=y_d[sl],
+                         target=target[sl], u=C["current"][sl], theta=theta[sl], p=C.get("p", z)[sl],
+                         mode=C.get("mode", z)[sl], rro=P.get("rro", z)[sl], nrro=P.get("nrro", z)[sl],
+                         f_d=P.get("disturbance", z)[sl], n_valid=n_valid, diverged=diverged,
+                         clamps=meta.get("clamps") or 0,
+                         meta={"controller": meta.get("controller"), "scenario": scn.name, "seed": meta.get("seed"),
+                               "rate_hz": 1.0 / period, "delay_fraction": scn.delay_fraction,
+                               "trajectory_end_s": scn.trajectory().end_s})
+            s = summarize(scn, rec)
+            s.pop("samples", None)
+            s["controller"] = meta.get("controller") or s.get("controller")
+            s["clamps"] = meta.get("clamps")
+            s["seed"] = meta.get("seed")
+            doc.update(s)
+            doc["rate_hz"] = 1.0 / period
+            analysis = f"simulate.summarize with scenario {scn.name!r}" + analysis_note
+        else:
+            doc["stable"] = not diverged
+            if diverged:
+                doc.update(indices=idx_nan, pes=pes_nan, settle_time_s=math.nan,
+                           diverged_at_s=float(n_valid * period))
+            else:
+                idx = performance_indices(e, C["current"], period)
+                pes_nan_copy = dict(pes_nan)
+                pes = pes_nan_copy
+                spr = meta.get("samples_per_rev")
+                pitch = meta.get("track_pitch_m")
+                pes_sig = (target - y_m) if target is not None else None
+                if pes_sig is not None and spr and pitch and n > 1:
+                    ps = pes_statistics(pes_sig, float(spr), float(pitch))
+                    pes = {kk: ps[kk] for kk in PES_KEYS}
+                doc.update(indices={kk: float(idx[kk]) for kk in INDEX_KEYS}, pes=pes, settle_time_s=math.nan)
+            analysis = f"whole record ({why or 'no target channel'})" + analysis_note
+        doc["samples_analysed"] = n_valid
+    else:
+        doc.update(indices=idx_nan, pes=pes_nan, settle_time_s=math.nan, samples_analysed=0)
+    doc.setdefault("units", units)
+    doc["samples"] = _samples(rd)
+    doc["gaps"] = _gaps(rd)
+    doc["timing"] = timing_stats(rd)
+    levels: dict = {}
+    for _, lv, _t in rd.events:
+        levels[lv] = levels.get(lv, 0) + 1
+    doc["events"] = {"count": len(rd.events), "by_level": levels,
+                     "first": [{"sample": kk, "level": lv, "text": tx} for kk, lv, tx in rd.events[:50]]}
+    doc["analysis"] = analysis
+    doc["recording"] = str(recording)
+    doc["rig"] = rd.rig
+    if rd.recorder is not None:
+        doc["complete"] = all(s.get("complete") for s in rd.recorder.get("streams", []) if s["rig"] == rd.rig)
+    else:
+        doc["complete"] = None
+    return doc
+
+
+def review_file(path, rig: str | None = None) -> tuple[dict, RigData]:
+    rigs = load_recording(path, rig)
+    if rig is None and len(rigs) > 1:
+        raise UserError(f"{path}: the recording holds rigs {', '.join(sorted(rigs))}: choose one with --rig")
+    rd = rigs[rig] if rig else next(iter(rigs.values()))
+    return analyze(rd, str(path)), rd
+
+
+def diff_docs(a: dict, b: dict) -> dict:
+    def sub(x, y):
+        try:
+            return float(y) - float(x)
+        except (TypeError, ValueError):
+            return None
+    return {"indices": {k: sub(a["indices"].get(k), b["indices"].get(k)) for k in INDEX_KEYS},
+            "pes": {k: sub(a["pes"].get(k), b["pes"].get(k)) for k in PES_KEYS}}
+
+
+# ----------------------------------------------------------------------------- report
+def _fmt(v, spec=".4g"):
+    if v is None:
+        return "-"
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return str(v)
+    return "nan" if not math.isfinite(f) else format(f, spec)
+
+
+def _label(doc: dict) -> str:
+    return f"{doc.get('controller') or '?'} / {doc.get('scenario') or '?'} ({Path(doc['recording']).name})"
+
+
+def plot_pes(rds: list, docs: list, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    for rd, doc in zip(rds, docs):
+        lab = _label(doc)
+        plant = rd.streams.get(("plant", "plant"))
+        ctrl = rd.streams.get(("controller", "controller"))
+        per = _period(rd, _meta(rd)) or 1.0
+        if plant is not None and "pes" in plant.x:
+            ok = plant.valid["pes"]
+            axes[0].plot(plant.k[ok] * per, plant.x["pes"][ok] * 1e9, lw=0.7, label=lab)
+            if "reference" in plant.x and "measured_position" in plant.x:
+                axes[1].plot(plant.k * per, plant.x["measured_position"] * 1e6, lw=0.7, label=f"position, {lab}")
+        if ctrl is not None and "current" in ctrl.x:
+            ok = ctrl.valid["current"]
+            axes[2].plot(ctrl.k[ok] * per, ctrl.x["current"][ok], lw=0.7, label=lab)
+    rd0 = rds[0]
+    plant0 = rd0.streams.get(("plant", "plant"))
+    pitch = float(_meta(rd0).get("track_pitch_m") or 1e-6)
+    axes[0].axhline(0.1 * pitch * 1e9, color="0.5", ls="--", lw=0.8, label="+/-10 % track pitch")
+    axes[0].axhline(-0.1 * pitch * 1e9, color="0.5", ls="--", lw=0.8)
+    if plant0 is not None and "reference" in plant0.x:
+        per0 = _period(rd0, _meta(rd0)) or 1.0
+        axes[1].plot(plant0.k * per0, plant0.x["reference"] * 1e6, "k--", lw=0.8, label="reference")
+    axes[0].set_ylabel("PES [nm]")
+    axes[1].set_ylabel("position [um]")
+    axes[2].set_ylabel("current [A]")
+    axes[2].set_xlabel("servo time [s]")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    axes[0].set_title("PES, reference vs position, current")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_timing(docs: list, path: Path) -> bool:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [(node, ch) for doc in docs for node, d in doc["timing"].items() for ch in TIMING_CHANNELS if ch in d]
+    panels = sorted(set(panels))
+    if not panels:
+        return False
+    fig, axes = plt.subplots(len(panels), 1, figsize=(9, 2.2 * len(panels)), squeeze=False)
+    for ax, (node, ch) in zip(axes[:, 0], panels):
+        for doc in docs:
+            d = doc["timing"].get(node, {}).get(ch)
+            if not d:
+                continue
+            edges = np.array([float(e) for e in d["hist"]["edges_us"][:-1]] + [510.0])
+            ax.stairs(np.maximum(d["hist"]["counts"], 0.8), edges, label=f"{_label(doc)}: p99 {d['p99_us']:.1f} us")
+        ax.set_yscale("log")
+        ax.set_ylabel("count")
+        ax.set_title(f"{node}: {ch} [us] (last bin: >= 500 us)", fontsize=9)
+        ax.legend(fontsize=7)
+        ax.grid(True, alpha=0.3)
+    axes[-1, 0].set_xlabel("microseconds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def markdown(docs: list, figures: list) -> str:
+    cols = [_label(d) for d in docs]
+    out = ["# Recording review", ""]
+    for d in docs:
+        out.append(f"- `{d['recording']}` rig `{d['rig']}`: controller **{d.get('controller')}**, scenario "
+                   f"**{d.get('scenario')}**, stable {d.get('stable')}, {d.get('samples_analysed')} samples analysed "
+                   f"({d['analysis']}); recording complete: {d.get('complete')}")
+    out += ["", "## Performance indices", "", "| index | unit | " + " | ".join(cols) + " |",
+            "|---|---|" + "---|" * len(cols)]
+    for k in INDEX_KEYS:
+        out.append(f"| {k} | {docs[0]['units'].get(k, '')} | " + " | ".join(_fmt(d["indices"].get(k)) for d in docs) + " |")
+    out += ["", "## PES statistics", "", "| statistic | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for k in PES_KEYS:
+        out.append(f"| {k} | " + " | ".join(_fmt(d["pes"].get(k)) for d in docs) + " |")
+    out.append("| settle_time_s | " + " | ".join(_fmt(d.get("settle_time_s")) for d in docs) + " |")
+    out += ["", "## Timing", "", "| node / signal | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    rows = sorted({(n, c) for d in docs for n, t in d["timing"].items() for c in t if c in TIMING_CHANNELS})
+    for n, c in rows:
+        cells = []
+        for d in docs:
+            s = d["timing"].get(n, {}).get(c)
+            cells.append("-" if not s else f"p50 {s['p50_us']:.1f} / p99 {s['p99_us']:.1f} / max {s['max_us']:.1f} us")
+        out.append(f"| {n} {c} | " + " | ".join(cells) + " |")
+    for n in sorted({n for d in docs for n in d["timing"]}):
+        out.append(f"| {n} deadline misses | " + " | ".join(str(d["timing"].get(n, {}).get("deadline_misses", "-"))
+                                                           for d in docs) + " |")
+    out += ["", "## Completeness", ""]
+    for d in docs:
+        tot_rx = sum(v["received"] for v in d["samples"].values())
+        exp = [v["expected"] for v in d["samples"].values()]
+        tot_exp = sum(exp) if exp and all(e is not None for e in exp) else None
+        out.append(f"- {_label(d)}: {tot_rx} channel-samples received"
+                   + (f" of {tot_exp} expected" if tot_exp is not None else "") + f"; {len(d['gaps'])} gap(s)")
+        for g in d["gaps"][:20]:
+            out.append(f"  - gap in {g['stream']}: samples {g.get('from_sample')}..{g.get('to_sample')}, "
+                       f"{g.get('missing_blocks')} block(s), {g.get('missing_samples')} sample(s)")
+        if d["events"]["count"]:
+            out.append(f"  - {d['events']['count']} event(s): "
+                       + ", ".join(f"{k} {v}" for k, v in sorted(d["events"]["by_level"].items())))
+    if figures:
+        out += ["", "## Figures", ""] + [f"![{f.stem}]({f.name})" for f in figures]
+    return "\n".join(out) + "\n"
+
+
+def write_report(docs: list, rds: list, out_dir) -> list:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    figs = []
+    suffix = "_vs" if len(docs) > 1 else ""
+    p = out / f"pes{suffix}.png"
+    plot_pes(rds, docs, p)
+    figs.append(p)
+    p = out / f"timing{suffix}.png"
+    if plot_timing(docs, p):
+        figs.append(p)
+    md = out / "report.md"
+    md.write_text(markdown(docs, figs))
+    return [md] + figs
+
+
+def review_main(args) -> int:
+    from hdd_hil.cli import print_json
+
+    doc_a, rd_a = review_file(args.file, args.rig)
+    docs, rds = [doc_a], [rd_a]
+    if args.vs:
+        doc_b, rd_b = review_file(args.vs, args.rig)
+        docs.append(doc_b)
+        rds.append(rd_b)
+    files = write_report(docs, rds, args.out) if args.out else []
+    if args.json:
+        print_json({"a": docs[0], "b": docs[1], "b_minus_a": diff_docs(docs[0], docs[1])} if args.vs else docs[0])
+        return 0
+    print(markdown(docs, []).rstrip())
+    for f in files:
+        print(f"written: {f}")
+    return 0
