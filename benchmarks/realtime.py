@@ -47,11 +47,21 @@ from hdd_hil import floor
 from hdd_hil.rt import pin_to_core
 core, dur, period = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
 pin_to_core(core)
-r = floor.measure_busy_loop(dur, period_us=period)
+mult = [2 ** i for i in range(15)]                    # gaps longer than 1, 2, 4, ... 16384 periods
+r = floor.measure_busy_loop(dur, thresholds_us=[m * period for m in mult], period_us=period)
+counts = [r["gaps"][floor._key(m * period)] for m in mult]
+# periods a loop spinning on this core could not run: a gap g in (m T, 2 m T] covers at least
+# m of them (lower bound from the histogram); the five worst gaps are known exactly
+lost = sum((counts[i] - (counts[i + 1] if i + 1 < len(mult) else 0)) * m for i, m in enumerate(mult))
+worst = sorted(r["worst_gaps_us"], reverse=True)
+for g in worst:
+    if g > period:
+        lost += int(g // period) - max(m for m in mult if m * period < g)
 print(json.dumps({"core": core, "gaps_per_s_over_period": r["gaps_per_s_over_period"],
                   "gaps_over_period": r["gaps_over_period"], "duration_s": r["duration_s"],
-                  "gaps_per_s": r["gaps_per_s"], "max_gap_us": r["max_gap_us"],
-                  "worst_gaps_us": r["worst_gaps_us"]}))
+                  "gaps_per_s": {k: v for k, v in r["gaps_per_s"].items()}, "max_gap_us": r["max_gap_us"],
+                  "worst_gaps_us": worst, "periods_lost": lost,
+                  "periods_lost_per_s": lost / r["duration_s"]}))
 """
 
 
@@ -144,7 +154,8 @@ def measure_floor(duration_s: float, period_us: float) -> dict:
     rates = [c["gaps_per_s_over_period"] for c in per_core]
     return {"period_us": period_us, "per_core": per_core,
             "gaps_per_s_over_period_max": max(rates), "gaps_per_s_over_period_mean": sum(rates) / len(rates),
-            "controller_core_gaps_per_s": per_core[-1]["gaps_per_s_over_period"]}
+            "controller_core_gaps_per_s": per_core[-1]["gaps_per_s_over_period"],
+            "controller_core_periods_lost_per_s": per_core[-1]["periods_lost_per_s"]}
 
 
 def one_rate(rate: float, args) -> dict:
@@ -200,8 +211,20 @@ def _one_rate(rate: float, args) -> dict:
         "floor_gap_rate_per_period": floor_rate / rate,
         "miss_ratio_to_floor": misses_per_s / floor_rate if floor_rate else math.inf,
         "burst_ratio_to_floor": bursts_per_s / floor_rate if floor_rate else math.inf,
+        "floor_periods_lost_per_s": fl["controller_core_periods_lost_per_s"],
+        "floor_lost_fraction": fl["controller_core_periods_lost_per_s"] / rate,
+        "controller_stalls": d.get("controller_stalls"),
+        "loop_wall_s": d.get("loop_wall_s"),
+        "controller_stalled_fraction": (d.get("controller_stalled_ms", 0.0) / 1000 / d["loop_wall_s"])
+        if d.get("loop_wall_s") else math.nan,
+        "plant_slipped_fraction": (d.get("plant_slipped_ms", 0.0) / 1000 / d["loop_wall_s"])
+        if d.get("loop_wall_s") else math.nan,
+        "miss_ratio_to_floor_periods": (misses_per_s / fl["controller_core_periods_lost_per_s"]
+                                        if fl["controller_core_periods_lost_per_s"] else math.inf),
         "frames": s["frames"],
     })
+    row["miss_ratio_to_controller_stalls"] = (row["miss_rate"] / row["controller_stalled_fraction"]
+                                              if row["controller_stalled_fraction"] else math.inf)
     return row
 
 
@@ -210,40 +233,47 @@ def _f(x, fmt="{:.1f}"):
 
 
 def table(rows: list[dict]) -> str:
-    head = (f"{'rate':>8} {'samples':>13} {'rtt p50':>8} {'p99':>8} {'p99.9':>8} {'max':>9} {'comp p50':>8} "
-            f"{'miss %':>7} {'miss/s':>7} {'burst/s':>7} {'slips':>6} | {'floor/s':>7} {'floor %':>7} "
-            f"{'ratio':>6} {'b.ratio':>7} | {'cyc p50':>7} {'p99':>6} {'p99.9':>7}")
+    head = (f"{'rate':>6} {'samples':>13} {'rtt p50':>7} {'p99':>7} {'p99.9':>8} {'max':>7} {'comp':>5} "
+            f"{'miss%':>6} {'burst/s':>7} | {'gap/s':>5} {'gap%':>5} {'ratio':>6} {'b.rat':>5} {'lost%':>6} "
+            f"{'p.rat':>5} | {'c.stall%':>8} {'s.rat':>5} {'slip%':>6} | {'cyc50':>5} {'cyc99':>5} {'cyc999':>6} | other")
     lines = [head, "-" * len(head)]
     for r in rows:
         ct = r.get("cyclictest") or {}
         ok = ct.get("ok")
         if "samples" not in r:
-            lines.append(f"{r['rate_hz']:8.0f}  run failed without records: {r['failure']}")
+            lines.append(f"{r['rate_hz']:6.0f}  run failed without records: {r['failure']}")
             continue
         rt = r["round_trip_us"]
+        pct = lambda x: _f(100 * x if x is not None else None, "{:.2f}")  # noqa: E731
         lines.append(
-            f"{r['rate_hz']:8.0f} {r['samples']:>6}/{r['planned']:<6} {_f(rt['p50']):>8} {_f(rt['p99']):>8} "
-            f"{_f(rt['p999']):>8} {_f(rt['max'], '{:.0f}'):>9} {_f(r['compute_us']['p50']):>8} "
-            f"{_f(100 * r['miss_rate'], '{:.3f}'):>7} {_f(r['misses_per_s'], '{:.0f}'):>7} "
-            f"{_f(r['miss_bursts_per_s'], '{:.0f}'):>7} {_f(r['plant_slips'], '{:.0f}'):>6} | "
-            f"{_f(r['floor_gaps_per_s'], '{:.0f}'):>7} {_f(100 * r['floor_gap_rate_per_period'], '{:.3f}'):>7} "
-            f"{_f(r['miss_ratio_to_floor'], '{:.2f}'):>6} {_f(r['burst_ratio_to_floor'], '{:.2f}'):>7} | "
-            f"{_f(ct.get('p50_us') if ok else None, '{:.0f}'):>7} {_f(ct.get('p99_us') if ok else None, '{:.0f}'):>6} "
-            f"{_f(ct.get('p999_us') if ok else None, '{:.0f}'):>7}"
-            + f"   other procs {max(r['foreign_floor']['cores'], r['foreign_run']['cores']):.2f} cores"
+            f"{r['rate_hz']:6.0f} {r['samples']:>6}/{r['planned']:<6} {_f(rt['p50']):>7} {_f(rt['p99']):>7} "
+            f"{_f(rt['p999']):>8} {_f(rt['max'] / 1000, '{:.1f}ms'):>7} {_f(r['compute_us']['p50']):>5} "
+            f"{pct(r['miss_rate']):>6} {_f(r['miss_bursts_per_s'], '{:.0f}'):>7} | "
+            f"{_f(r['floor_gaps_per_s'], '{:.0f}'):>5} {pct(r['floor_gap_rate_per_period']):>5} "
+            f"{_f(r['miss_ratio_to_floor'], '{:.2f}'):>6} {_f(r['burst_ratio_to_floor'], '{:.2f}'):>5} "
+            f"{pct(r['floor_lost_fraction']):>6} {_f(r['miss_ratio_to_floor_periods'], '{:.2f}'):>5} | "
+            f"{pct(r['controller_stalled_fraction']):>8} {_f(r['miss_ratio_to_controller_stalls'], '{:.2f}'):>5} "
+            f"{pct(r['plant_slipped_fraction']):>6} | "
+            f"{_f(ct.get('p50_us') if ok else None, '{:.0f}'):>5} {_f(ct.get('p99_us') if ok else None, '{:.0f}'):>5} "
+            f"{_f(ct.get('p999_us') if ok else None, '{:.0f}'):>6} | "
+            f"{max(r['foreign_floor']['cores'], r['foreign_run']['cores']):.2f} cores"
             + (f"   FAILED: {r['failure']}" if r.get("failure") else "")
             + ("   (diverged)" if r.get("diverged") else ""))
-    lines.append("")
-    lines.append("rtt = round trip at the plant (sample send -> command received), us; comp = controller compute "
-                 "(decode + step + encode), us;")
-    lines.append("miss % = deadline misses per period; burst = a run of consecutive misses; slips = periods in "
-                 "which the plant itself lost the CPU (its clock paused);")
-    lines.append("floor/s = busy-loop gaps longer than one period per second on the controller's core (both cores "
-                 "spinning), floor % = the same per period;")
-    lines.append("ratio = (misses/s) / (floor gaps/s) = miss % / floor %; b.ratio = the same for bursts; "
-                 "cyc = cyclictest latency at the period, us;")
-    lines.append("other procs = CPU used by processes outside this benchmark during the floor or the run "
-                 "(the worse of the two), in cores.")
+    lines += [
+        "",
+        "rtt: round trip at the plant (sample send -> command received), us; comp: controller decode + step + "
+        "encode, us (p50);",
+        "miss%: deadline misses per period; burst/s: runs of consecutive misses per second;",
+        "floor (busy loop on the controller's core, both cores spinning, just before the run): gap/s = gaps longer "
+        "than one period per second,",
+        "  gap% = the same per period, ratio = miss% / gap% (= misses/s / gaps/s), b.rat = bursts/s / gaps/s,",
+        "  lost% = periods covered by the floor's gaps (a gap g covers g/T), p.rat = miss% / lost%;",
+        "in the run itself (share of the loop's wall time): c.stall% = the controller process lost the CPU while "
+        "waiting (gaps > T/2),",
+        "  s.rat = miss% / c.stall%; slip% = the plant process lost the CPU (its clock paused meanwhile);",
+        "cyc: cyclictest latency at the period (SCHED_FIFO, sleeping), us; other: CPU used by processes outside "
+        "this benchmark (cores).",
+    ]
     for r in rows:
         if r["rate_hz"] == 20000 and "samples" in r:
             ok_rtt = r["round_trip_us"]["p50"] <= 30
@@ -251,7 +281,9 @@ def table(rows: list[dict]) -> str:
             lines.append(f"targets at 20 kHz: median round trip {_f(r['round_trip_us']['p50'])} us <= 30: "
                          f"{'met' if ok_rtt else 'NOT met'}; miss rate / floor gap rate "
                          f"{_f(r['miss_ratio_to_floor'], '{:.2f}')} <= 1.5: {'met' if ok_miss else 'NOT met'} "
-                         f"(bursts: {_f(r['burst_ratio_to_floor'], '{:.2f}')})")
+                         f"(bursts / gaps {_f(r['burst_ratio_to_floor'], '{:.2f}')}; misses / periods the floor "
+                         f"lost {_f(r['miss_ratio_to_floor_periods'], '{:.2f}')}; misses / the controller's own "
+                         f"stalls in the run {_f(r['miss_ratio_to_controller_stalls'], '{:.2f}')})")
     return "\n".join(lines)
 
 
@@ -260,7 +292,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rates", default="10000,20000,26400", help="comma-separated servo rates in Hz")
     ap.add_argument("--duration", type=float, default=5.0, help="seconds per measurement (default 5)")
     ap.add_argument("--controller", default="idcarc")
-    ap.add_argument("--scenario", default="runout", help="scenario (default runout: track following)")
+    ap.add_argument("--scenario", default="timing",
+                    help="scenario (default timing: a hold that cannot run away during a machine stall)")
     ap.add_argument("--timeout", type=float, default=5.0, help="node silence timeout (default 5 s)")
     ap.add_argument("--rt", action="store_true", help="--rt for both nodes")
     ap.add_argument("--wall-clock", action="store_true", help="the plant's own stalls count as misses too")

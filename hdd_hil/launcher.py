@@ -8,9 +8,12 @@ files and merges them into one summary (:func:`summarize_run`).
 
 With ``bus_log`` it also listens to the bus for the whole run and writes every frame
 it saw with python-can's writers (:mod:`bridge.buslog`): candump ``.log``, ``.blf``
-or ``.asc``.  The listener drains its socket every 10 ms (a 4 MB receive buffer),
-not per frame, so that it costs the two servo processes as few context switches as
-possible; on a two-core machine it still competes with them for CPU.
+or ``.asc``.  The listener is a thread at SCHED_IDLE: it runs only when a core has
+nothing else to do, so it does not take CPU from the two servo processes (on two
+cores they spin on both); the frames wait in a socket receive buffer sized for the
+whole run (as root; capped at 512 MB) and are read when the cores are free, at the
+latest after the run.  Frames the buffer could not hold are counted
+(``details.bus_log.missing``: servo frames sent but not logged).
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -169,8 +173,8 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
     nodes: dict[str, _Node] = {}
     t_start = time.monotonic()
     try:
-        if frames is not None:
-            rtnode.enlarge_receive_buffer(bus)
+        if frames is not None:   # room for every frame of the run (~1 kB each on udp_multicast)
+            rtnode.enlarge_receive_buffer(bus, int(min(512 << 20, max(8 << 20, 1536 * (2 * scn.n_steps + 1000)))))
         for name, module, core, extra in (
                 ("controller", "rt_controller", req.controller_core,
                  ["--controller", req.controller] + list(req.controller_args)),
@@ -190,10 +194,18 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
         if on_start is not None:
             on_start(nodes, choice)
         limit = 30.0 + 3.0 * scn.duration_s + req.timeout_s * 3 + (scn.n_steps * 2e-3 if req.mode == "lockstep" else 0)
+        listener = None
         if frames is None:
             bus.shutdown()
             bus = None
-        _await_exit(bus, nodes, limit, frames)
+        else:
+            listener = _Listener(bus, frames)
+            listener.start()
+        try:
+            _await_exit(nodes, limit)
+        finally:
+            if listener is not None:
+                listener.finish()
     except BaseException:
         for node in nodes.values():
             if node.proc.poll() is None:
@@ -234,7 +246,11 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
         summary, record = summarize_run(scn, req, choice, pc, pm, cc, cm)
         summary["details"]["wall_s"] = wall
         if n_logged is not None:
-            summary["details"]["bus_log"] = {"path": str(req.bus_log), "frames": n_logged}
+            logged_pos = sum(1 for m in frames if m.arbitration_id == codec.ID_POSITION_SAMPLE)
+            logged_cmd = sum(1 for m in frames if m.arbitration_id == codec.ID_CURRENT_COMMAND)
+            fr = summary["frames"]
+            missing = max(0, fr["pos_sent"] - logged_pos) + max(0, fr["cmd_sent"] - logged_cmd)
+            summary["details"]["bus_log"] = {"path": str(req.bus_log), "frames": n_logged, "missing": missing}
         result = RunResult(summary, scn, record, pc, pm, cc, cm, choice, n_logged)
     if failures:
         raise RunFailed("; ".join(failures), summary)
@@ -268,8 +284,7 @@ def _await_ready(bus: can.BusABC, nodes: dict[str, _Node], timeout_s: float,
             seen.add(name)
 
 
-def _await_exit(bus: can.BusABC | None, nodes: dict[str, _Node], limit_s: float,
-                frames: list[can.Message] | None) -> None:
+def _await_exit(nodes: dict[str, _Node], limit_s: float) -> None:
     deadline = time.monotonic() + limit_s
     while any(n.proc.poll() is None for n in nodes.values()):
         if time.monotonic() > deadline:
@@ -278,23 +293,35 @@ def _await_exit(bus: can.BusABC | None, nodes: dict[str, _Node], limit_s: float,
                     n.proc.kill()
                     n.proc.wait()
             raise RunFailed(f"the run did not finish within {limit_s:.0f} s; both nodes killed")
-        if frames is not None and bus is not None:
-            time.sleep(0.01)
-            _drain(bus, frames)
-        else:
-            time.sleep(0.05)
-    if frames is not None and bus is not None:
-        time.sleep(0.02)
-        _drain(bus, frames)
+        time.sleep(0.05)
 
 
-def _drain(bus: can.BusABC, frames: list[can.Message]) -> None:
-    recv = bus.recv
-    while True:
-        m = recv(0)
-        if m is None:
-            return
-        frames.append(m)
+class _Listener(threading.Thread):
+    """Reads every frame into ``frames`` at SCHED_IDLE (see the module docstring)."""
+
+    def __init__(self, bus: can.BusABC, frames: list[can.Message]):
+        super().__init__(name="bus-log", daemon=True)
+        self.bus, self.frames = bus, frames
+        self.stop = threading.Event()
+        self.policy = "SCHED_OTHER"
+
+    def run(self) -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))   # this thread only
+            self.policy = "SCHED_IDLE"
+        except (OSError, AttributeError):
+            pass
+        recv, append = self.bus.recv, self.frames.append
+        while not self.stop.is_set():
+            m = recv(0.05)
+            if m is not None:
+                append(m)
+        while (m := recv(0.05)) is not None:      # the rest, now that the nodes are done
+            append(m)
+
+    def finish(self) -> None:
+        self.stop.set()
+        self.join()
 
 
 # ----------------------------------------------------------------------- merging
@@ -369,6 +396,9 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
         "held_periods": int(pcnt.get("held", 0)),
         "longest_hold_periods": int(pcnt.get("max_consecutive_held", 0)),
         "miss_bursts": _bursts(miss) if realtime else 0,
+        "loop_wall_s": ((pm["t_end_ns"] - pm["t0_ns"]) / 1e9 if pm.get("t_end_ns") and pm.get("t0_ns") else None),
+        "controller_stalls": int(ccnt.get("stalls", 0)),
+        "controller_stalled_ms": float(ccnt.get("stalled_us", 0.0)) / 1000,
         "plant_slips": int(pcnt.get("slips", 0)),
         "plant_slipped_ms": float(pcnt.get("slipped_us", 0.0)) / 1000,
         "slip_threshold_us": pm.get("slip_us"),
@@ -446,5 +476,7 @@ def format_table(doc: dict) -> str:
     lines.append(f"frames    position {fr['pos_sent']} sent / {fr['pos_received']} received, command "
                  f"{fr['cmd_sent']} sent / {fr['cmd_received']} received, {fr['stale']} stale, {fr['bad']} bad")
     if d.get("bus_log"):
-        lines.append(f"bus log   {d['bus_log']['frames']} frames written to {d['bus_log']['path']}")
+        bl = d["bus_log"]
+        lines.append(f"bus log   {bl['frames']} frames written to {bl['path']}"
+                     + (f"; {bl['missing']} servo frames MISSING (the receive buffer overflowed)" if bl["missing"] else ""))
     return "\n".join(lines)

@@ -63,18 +63,20 @@ class ControllerRecords:
     ``rx_ns``  when ``recv`` returned sample k   ``enc_ns`` when the command was encoded
     ``tx_ns``  when ``send`` returned            (compute = enc - rx, send = tx - enc)
     ``pub_ns`` telemetry publisher cost after sample k (0: none)
+    ``stall_ns`` time this process lost the CPU (gaps over half a period between two
+    clock reads) while it waited for sample k: the machine's floor, measured in the run
     ``u`` command as computed [A] (before the bus quantization); ``p``, ``mode``,
     ``theta0`` .. ``theta3`` the controller's telemetry after the step; ``y_m`` the
     position it received; ``flags`` the sample's flags.  -1 / NaN: sample never seen.
     """
 
-    INT_COLUMNS = ("rx_ns", "enc_ns", "tx_ns", "pub_ns", "mode", "flags")
+    INT_COLUMNS = ("rx_ns", "enc_ns", "tx_ns", "pub_ns", "stall_ns", "mode", "flags")
     FLOAT_COLUMNS = ("u", "p", "y_m", "theta0", "theta1", "theta2", "theta3")
 
     def __init__(self, n: int):
         self.n = n
         for name in self.INT_COLUMNS:
-            setattr(self, name, filled(n, np.int64, 0 if name == "pub_ns" else -1))
+            setattr(self, name, filled(n, np.int64, 0 if name in ("pub_ns", "stall_ns") else -1))
         for name in self.FLOAT_COLUMNS:
             setattr(self, name, filled(n, np.float64, math.nan))
 
@@ -189,21 +191,31 @@ class ControllerNode:
         classify = rtnode.classify
         c = self.counts
 
+        stall_thr = T_ns // 2
+        stall = stalls = 0
+        A_stall = rec.stall_ns
         clamps = ctrl.clamps
         last_k = -1
         last16 = 0xFFFF
         rx = stale = lost = 0
         carry = first
-        t_last = clock()
+        t_last = t_p = clock()
         wake = 0
         reason = None
         while True:
             if carry is None:
                 if may_sleep and wake > clock():
                     sleep_until(wake)
+                    t_p = clock()
                 msg = recv(0)
+                t = clock()
+                g = t - t_p
+                t_p = t
+                if g > stall_thr:          # this process lost the CPU while waiting
+                    stall += g
+                    stalls += 1
                 if msg is None:
-                    if clock() - t_last > silence_ns:
+                    if t - t_last > silence_ns:
                         if last_k == n - 1:
                             self.meta["end"] = "no STOP seen; the last sample was answered"
                         else:
@@ -213,8 +225,9 @@ class ControllerNode:
                     continue
             else:
                 msg, carry = carry, None
+                t = clock()
             if msg.arbitration_id == POS and msg.dlc == DLC8 and not msg.is_extended_id:
-                t_rx = clock()
+                t_rx = t
                 seq, ym, flags, _ctr = dec(msg.data)
                 d = (seq - last16) & 0xFFFF
                 if d == 0 or d >= 0x8000 or last_k + d >= n:
@@ -250,6 +263,8 @@ class ControllerNode:
                 A_t1[k] = th[1]
                 A_t2[k] = th[2]
                 A_t3[k] = th[3]
+                A_stall[k] = stall
+                stall = 0
                 if rx >= hb_next:
                     hb_next += hb_every
                     send(rtnode.heartbeat_frame(NODE_CONTROLLER, STATE_RUNNING, self.sleeper.rt, 0, self.t_boot))
@@ -258,6 +273,7 @@ class ControllerNode:
                     tp = clock()
                     pub(k)
                     A_pub[k] = clock() - tp
+                t_p = clock()
             elif msg.arbitration_id == RUN and msg.dlc == DLC8 and not msg.is_extended_id:
                 cmd = codec.decode_run_control(msg.data)[0]
                 if cmd == RUN_STOP:
@@ -267,7 +283,9 @@ class ControllerNode:
                     c["other"] += 1
             else:
                 c[classify(msg, CONSUMES)] += 1
-        c.update(pos_received=c["stale"] + stale + rx, cmd_sent=rx, stale=c["stale"] + stale, lost=lost)
+        c.update(pos_received=c["stale"] + stale + rx, cmd_sent=rx, stale=c["stale"] + stale, lost=lost,
+                 stalls=stalls, stalled_us=float(A_stall.sum()) / 1000)
+        self.meta["stall_threshold_us"] = stall_thr / 1000
         self.meta["last_k"] = last_k
         self.meta["answered"] = rx
         return reason

@@ -147,6 +147,9 @@ class PlantEmulator:
         self.bus = None
         self.publisher = None
         self._carry = None
+        #: the loops' clock (CLOCK_MONOTONIC ns); replaceable, with ``bus`` and ``waiter``,
+        #: to drive a loop in simulated time (tests/test_runner.py)
+        self.clock = clock_ns
 
     # ------------------------------------------------------------------ process
     def run(self) -> int:
@@ -283,7 +286,7 @@ class PlantEmulator:
         enc, dec, quant = encode_position_sample, decode_current_command, quantize_position
         step = self.plant.step
         wait = self.waiter.wait_until
-        clock = clock_ns
+        clock = self.clock
         pub = self.publisher
         CMD, DLC8, RUN = ID_CURRENT_COMMAND, DLC, ID_RUN_CONTROL
         LIM = DIVERGE_M
@@ -472,7 +475,7 @@ class PlantEmulator:
         out = rtnode.frame(codec.ID_POSITION_SAMPLE, bytes(DLC))
         enc, dec, quant = encode_position_sample, decode_current_command, quantize_position
         step = self.plant.step
-        clock = clock_ns
+        clock = self.clock
         pub = self.publisher
         CMD, DLC8, RUN = ID_CURRENT_COMMAND, DLC, ID_RUN_CONTROL
         LIM = DIVERGE_M

@@ -10,13 +10,17 @@
   to 127.0.0.1;
 * :mod:`telemetry.blueprint`: the rerun blueprint;
 * :mod:`telemetry.review`: ``hdd-hil review``: indices and PES statistics
-  recomputed from a recording.
+  recomputed from a recording;
+* :mod:`telemetry.hooks`: ``publisher_factory`` hooks for the two-process runner;
+* :mod:`telemetry.synthetic`: the simulation published as the two nodes would
+  (tests, benchmarks, demos).
 
 Importing this package imports neither zenoh nor rerun.
 """
 from __future__ import annotations
 
 from .publisher import GroupWriter, Publisher, default_block
-from .zenoh_session import DEFAULT_PORT, make_config, open_session
+from .zenoh_session import DEFAULT_PORT, close_session, make_config, open_session
 
-__all__ = ["Publisher", "GroupWriter", "default_block", "open_session", "make_config", "DEFAULT_PORT"]
+__all__ = ["Publisher", "GroupWriter", "default_block", "open_session", "close_session", "make_config",
+           "DEFAULT_PORT"]

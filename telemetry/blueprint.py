@@ -3,7 +3,8 @@
 Entity paths (one scalar series per channel)::
 
     /hdd/<rig>/<node>/<group>/<channel>     e.g. /hdd/rig0/plant/plant/pes
-    /hdd/<rig>/derived/pes_band/upper|lower  +/-10 % of the track pitch (m), beside PES
+    /hdd/<rig>/derived/nm/pes|rro|nrro       PES and runouts in nanometres (display copies)
+    /hdd/<rig>/derived/pes_band/upper|lower  +/-10 % of the track pitch, nm, beside PES
     /hdd/<rig>/derived/hist/<node>/<channel> timing histograms (BarChart, microseconds)
     /hdd/<rig>/events                        text log: gaps, mode switches, miss bursts,
                                              faults, stream start / end
@@ -31,6 +32,13 @@ def events_path(rig: str) -> str:
 
 def band_path(rig: str, which: str) -> str:
     return f"{ROOT}/{rig}/derived/pes_band/{which}"
+
+
+def nm_path(rig: str, channel: str) -> str:
+    return f"{ROOT}/{rig}/derived/nm/{channel}"
+
+
+NM_CHANNELS = ("pes", "rro", "nrro")
 
 
 def hist_path(rig: str, node: str, channel: str) -> str:
@@ -68,10 +76,10 @@ def rig_container(rig: str):
     import rerun.blueprint as rrb
 
     r = f"{ROOT}/{rig}"
-    pes = rrb.TimeSeriesView(name="PES (+/-10 % track pitch)", origin=r,
-                             contents=[f"{r}/plant/plant/pes", f"{r}/derived/pes_band/**"])
-    runout = rrb.TimeSeriesView(name="runout", origin=r,
-                                contents=[f"{r}/plant/plant/rro", f"{r}/plant/plant/nrro"])
+    pes = rrb.TimeSeriesView(name="PES [nm] (+/-10 % track pitch)", origin=r,
+                             contents=[f"{r}/derived/nm/pes", f"{r}/derived/pes_band/**"])
+    runout = rrb.TimeSeriesView(name="runout [nm]", origin=r,
+                                contents=[f"{r}/derived/nm/rro", f"{r}/derived/nm/nrro"])
     pos = rrb.TimeSeriesView(name="reference vs position", origin=r,
                              contents=[f"{r}/plant/plant/reference", f"{r}/plant/plant/measured_position",
                                        f"{r}/plant/plant/true_position", f"{r}/plant/plant/target"])

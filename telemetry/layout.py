@@ -93,6 +93,7 @@ GROUPS: dict[str, tuple[int, tuple[tuple[str, str], ...]]] = {
         ("disturbance", "A"),         # force disturbance f_d, in current units
         ("reference", "m"),           # y_d: reference trajectory
         ("target", "m"),              # target track position
+        ("applied_current", "A"),     # the command in force in period k, as the plant applied it
     )),
     "controller": (2, (
         ("current", "A"),             # command sent (clamped, quantized)

@@ -2,7 +2,7 @@
 
 Usage in a process main (plant emulator or controller node)::
 
-    from telemetry import open_session, Publisher
+    from telemetry import close_session, open_session, Publisher
 
     session = open_session()                                 # loopback peer, no multicast
     pub = Publisher(session, rig="rig0", node="controller",
@@ -17,6 +17,7 @@ Usage in a process main (plant emulator or controller node)::
         rec_ctrl(k, u, th0, th1, th2, th3, p, e, mode)       # then record (O(1), no allocation)
         rec_time(k, lateness_s, rtt_s, compute_s, misses)
     pub.close()                                              # flush tails + end-of-stream markers
+    close_session(session)                                   # (after 0.2 s: let them leave first)
     print(pub.summary_line())                                # cost per sample for the run summary
 
 ``record(k, *values)`` writes one row into a preallocated block buffer with one
@@ -196,9 +197,11 @@ class GroupWriter:
         layout.pack_header_into(msg, 0, kind, self._rig, self._node, self.group_id, self.n_channels, seq,
                                 first, self.period, 0)
         msg[HEADER_SIZE:] = body
-        if self._pub is not None:
-            try:
-                self._pub.put(msg)
+        session = self._owner.session
+        if session is not None:
+            try:                         # START / END must not be dropped: blocking is fine here
+                import zenoh
+                session.put(self.key, msg, congestion_control=zenoh.CongestionControl.BLOCK)
             except Exception:
                 self.put_errors += 1
 

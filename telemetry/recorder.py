@@ -21,7 +21,6 @@ SIGINT / SIGTERM.
 """
 from __future__ import annotations
 
-import collections
 import json
 import math
 import signal
@@ -35,11 +34,12 @@ import numpy as np
 
 from . import blueprint as bp
 from . import layout
-from .viewer import LOCALHOST, WebViewer, analytics_off_in_process, free_port, spawn_native_viewer
+from .viewer import LOCALHOST, WebViewer, analytics_off_in_process, free_port, spawn_native_viewer, wait_port
 
 HIST_EDGES_US = np.append(np.arange(0.0, 505.0, 5.0), np.inf)   # 5 us bins to 500 us, then overflow
 HIST_CENTERS_US = np.append(HIST_EDGES_US[:-2] + 2.5, 502.5)
 MAX_EVENTS_PER_FLUSH = 20
+FIFO_CAPACITY = 1 << 16          # messages (blocks) buffered between zenoh and the recorder
 
 
 @dataclass
@@ -109,7 +109,7 @@ class Recorder:
     """
 
     def __init__(self, session, *, out=None, rig: str | None = None, serve: bool = False, spawn: bool = False,
-                 web_port: int | None = None, grpc_port: int | None = None, flush_samples: int = 4096,
+                 web_port: int | None = None, grpc_port: int | None = None, flush_samples: int = 16384,
                  flush_s: float = 0.1, recording_id: str | None = None, application_id: str = "hdd-hil",
                  log=None, viewer_log=None):
         analytics_off_in_process()
@@ -126,7 +126,6 @@ class Recorder:
         self.events_logged = 0
         self.bad_messages = 0
         self.rigs: list[str] = []
-        self._q: collections.deque = collections.deque()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._last_rx = None
@@ -135,6 +134,7 @@ class Recorder:
         self.viewer_proc = None
         self.grpc_url = None
         self.messages = 0
+        self.sink_errors: list[str] = []
 
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id or str(uuid.uuid4()))
         sinks = []
@@ -147,20 +147,32 @@ class Recorder:
             self.grpc_url = server.uri
         if spawn:
             self.viewer_proc, url = spawn_native_viewer(log=viewer_log)
-            sinks.append(rr.GrpcSink(url))
+            port = int(url.rsplit(":", 1)[1].split("/")[0])
+            if wait_port(port, 20.0, proc=self.viewer_proc):
+                sinks.append(rr.GrpcSink(url))
+            else:
+                if self.out or serve:
+                    self.log("recorder: the native viewer did not start (no display?); recording goes on without it")
+                if self.viewer_proc.poll() is None:
+                    self.viewer_proc.terminate()
+                self.viewer_proc = None
         if not sinks:
             from hdd_hil.errors import UserError
+            if spawn:
+                raise UserError("record --spawn: the native viewer did not start (no display?); "
+                                "use --serve for the web viewer or --out FILE.rrd")
             raise UserError("record: nothing to do: give --out FILE.rrd, --serve or --spawn")
         self.rec.set_sinks(*sinks, default_blueprint=bp.make_blueprint([self.rig_filter] if self.rig_filter else []))
         if serve:
             self.web = WebViewer(self.grpc_url, web_port, log=viewer_log)
         self.selector = layout.rig_selector(self.rig_filter)
-        self._sub = session.declare_subscriber(self.selector, self._on_sample)
-
-    # ------------------------------------------------------------ zenoh thread
-    def _on_sample(self, sample) -> None:
-        self._q.append((str(sample.key_expr), sample.payload.to_bytes()))
-        self._wake.set()
+        # A FIFO channel on the Rust side: zenoh's receiving thread never waits for
+        # the GIL (a Python callback would, while this thread logs to rerun), so the
+        # TCP links drain at once and the publishers' queues never fill.
+        self._sub = None
+        if session is not None:
+            import zenoh
+            self._sub = session.declare_subscriber(self.selector, zenoh.handlers.FifoChannel(FIFO_CAPACITY))
 
     def stop(self) -> None:
         self._stop.set()
@@ -175,9 +187,9 @@ class Recorder:
             ready(self)
         reason = "stopped"
         while True:
-            self._wake.wait(0.02)
-            self._wake.clear()
-            self._drain()
+            if not self._drain():
+                self._wake.wait(0.005)
+                self._wake.clear()
             now = time.monotonic()
             for st in self.streams.values():
                 if st.pending_n and (st.pending_n >= self.flush_samples or now - st.last_flush >= self.flush_s):
@@ -198,28 +210,53 @@ class Recorder:
                     and now - self._last_change >= linger_s):
                 reason = "end of stream"
                 break
+        while self._drain():
+            pass
         try:
-            self._sub.undeclare()
+            if self._sub is not None:
+                self._sub.undeclare()
         except Exception:
             pass
-        self._drain()
         for st in self.streams.values():
             self._flush(st)
         report = self._finish(reason, time.monotonic() - t_start)
         return report
 
-    def _drain(self) -> None:
-        q = self._q
-        while q:
-            key, msg = q.popleft()
-            self.messages += 1
-            self._last_rx = time.monotonic()
-            try:
-                self._process(key, msg)
-            except layout.LayoutError as exc:
-                self.bad_messages += 1
-                if self.bad_messages <= 5:
-                    self.log(f"recorder: {key}: not a telemetry block: {exc}")
+    def _drain(self, max_messages: int = 2000) -> int:
+        """Decode what has arrived (at most ``max_messages``, then let the caller
+        flush); returns the number of messages handled."""
+        if self._sub is None:
+            return 0
+        try_recv = self._sub.try_recv
+        done = 0
+        while done < max_messages:
+            sample = try_recv()
+            if sample is None:
+                break
+            done += 1
+            self.feed(str(sample.key_expr), sample.payload.to_bytes())
+        return done
+
+    def feed(self, key: str, msg: bytes) -> None:
+        """Handle one message as if it had arrived on ``key`` (offline ingest, benchmarks)."""
+        self.messages += 1
+        self._last_rx = time.monotonic()
+        try:
+            self._process(key, msg)
+        except layout.LayoutError as exc:
+            self.bad_messages += 1
+            if self.bad_messages <= 5:
+                self.log(f"recorder: {key}: not a telemetry block: {exc}")
+        if self.flush_samples:
+            for st in self.streams.values():
+                if st.pending_n >= self.flush_samples:
+                    self._flush(st)
+
+    def finish(self, reason: str = "offline") -> dict:
+        """Flush everything and write the report (for :meth:`feed` users; :meth:`run` does it itself)."""
+        for st in self.streams.values():
+            self._flush(st)
+        return self._finish(reason, 0.0)
 
     # ------------------------------------------------------------ decoding
     def _stream(self, key: str, h: layout.Header) -> Stream:
@@ -263,8 +300,12 @@ class Recorder:
         if st.group == "plant":
             for which in ("upper", "lower"):
                 self.rec.log(bp.band_path(st.rig, which),
-                             rr.SeriesLines(names=f"PES {'+' if which == 'upper' else '-'}10 % track",
+                             rr.SeriesLines(names=f"{'+' if which == 'upper' else '-'}10 % track pitch [nm]",
                                             colors=bp.BAND_COLOR, widths=1.0), static=True)
+            for ch in bp.NM_CHANNELS:
+                name, color = bp.STYLE[ch]
+                self.rec.log(bp.nm_path(st.rig, ch), rr.SeriesLines(names=f"{name} [nm]", colors=color,
+                                                                    widths=1.5), static=True)
 
     def _event(self, rig: str, k: int | None, period: float, text: str, level: str = "INFO") -> None:
         rr = self.rr
@@ -359,10 +400,14 @@ class Recorder:
             self.rec.send_columns(bp.signal_path(st.rig, st.node, st.group, ch), indexes=idx,
                                   columns=rr.Scalars.columns(scalars=np.ascontiguousarray(x[:, j])))
         if st.group == "plant":
-            pitch = float(st.meta.get("track_pitch_m") or 1e-6)
+            for ch in bp.NM_CHANNELS:
+                if ch in st.channels:
+                    self.rec.send_columns(bp.nm_path(st.rig, ch), indexes=idx,
+                                          columns=rr.Scalars.columns(scalars=x[:, st.channels.index(ch)] * 1e9))
+            pitch_nm = 1e9 * float(st.meta.get("track_pitch_m") or 1e-6)
             kk = np.array([k[0], k[-1]], dtype=np.int64)
             bidx = [rr.TimeColumn("sample", sequence=kk), rr.TimeColumn("servo_time", duration=kk * period)]
-            for which, v in (("upper", 0.1 * pitch), ("lower", -0.1 * pitch)):
+            for which, v in (("upper", 0.1 * pitch_nm), ("lower", -0.1 * pitch_nm)):
                 self.rec.send_columns(bp.band_path(st.rig, which), indexes=bidx,
                                       columns=rr.Scalars.columns(scalars=np.array([v, v])))
         self._derive_events(st, k, x, period)
@@ -422,6 +467,7 @@ class Recorder:
             "gaps": sum(len(s["gaps"]) for s in streams),
             "complete": bool(streams) and all(s["complete"] for s in streams),
             "web_url": self.web.url if self.web else None,
+            "sink_errors": self.sink_errors,
         }
         for rig in self.rigs:
             mine = [s for s in streams if s["rig"] == rig]
@@ -430,13 +476,21 @@ class Recorder:
             self._event(rig, None, 1.0, "recording closed: " + "; ".join(
                 f"{s['node']}/{s['group']} {s['received_samples']}/{s['expected_samples']}" for s in mine),
                 "INFO" if all(s["complete"] for s in mine) else "WARN")
-        self.rec.flush()
+        self._safe_flush()
+        report["sink_errors"] = self.sink_errors
         return report
+
+    def _safe_flush(self, timeout_s: float = 60.0) -> None:
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+        except RuntimeError as exc:      # e.g. a viewer that went away; the other sinks are flushed
+            self.sink_errors.append(str(exc))
+            self.log(f"recorder: {exc}")
 
     def close(self) -> None:
         """Close the sinks (finishes the .rrd) and stop the viewers this recorder started."""
         try:
-            self.rec.flush()
+            self._safe_flush()
         finally:
             self.rec.disconnect()
             if self.web is not None:

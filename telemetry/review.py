@@ -190,6 +190,8 @@ def _aligned(rd: RigData):
     if len(need_p) < 2 or "current" not in ctrl.x:
         return None
     okp = plant.valid["measured_position"] & plant.valid["reference"]
+    if "applied_current" in plant.valid:
+        okp = okp & plant.valid["applied_current"]
     okc = ctrl.valid["current"]
     k, ip, ic = np.intersect1d(plant.k[okp], ctrl.k[okc], assume_unique=True, return_indices=True)
     P = {c: v[okp][ip] for c, v in plant.x.items()}
@@ -312,6 +314,9 @@ def analyze(rd: RigData, recording: str = "") -> dict:
         if target is None and "pes" in P:
             target = P["pes"] + y_m
         e = y_m - y_d
+        # the indices use the command as applied (the plant's view, as the launcher's summary
+        # does); the controller's own command when the plant did not publish it
+        u = P["applied_current"] if "applied_current" in P else C["current"]
         bad = ~(np.abs(e) <= DIVERGE_M)
         diverged = bool(bad.any())
         n_valid = int(np.argmax(bad)) + 1 if diverged else n
@@ -321,7 +326,7 @@ def analyze(rd: RigData, recording: str = "") -> dict:
             z = np.zeros(n)
             theta = np.stack([C.get(f"theta_hat_{i}", z) for i in range(4)], axis=1)
             rec = Record(dt=period, t=(k * period)[sl], y=P.get("true_position", z)[sl], y_m=y_m[sl], y_d=y_d[sl],
-                         target=target[sl], u=C["current"][sl], theta=theta[sl], p=C.get("p", z)[sl],
+                         target=target[sl], u=u[sl], theta=theta[sl], p=C.get("p", z)[sl],
                          mode=C.get("mode", z)[sl], rro=P.get("rro", z)[sl], nrro=P.get("nrro", z)[sl],
                          f_d=P.get("disturbance", z)[sl], n_valid=n_valid, diverged=diverged,
                          clamps=meta.get("clamps") or 0,
@@ -342,7 +347,7 @@ def analyze(rd: RigData, recording: str = "") -> dict:
                 doc.update(indices=idx_nan, pes=pes_nan, settle_time_s=math.nan,
                            diverged_at_s=float(n_valid * period))
             else:
-                idx = performance_indices(e, C["current"], period)
+                idx = performance_indices(e, u, period)
                 pes_nan_copy = dict(pes_nan)
                 pes = pes_nan_copy
                 spr = meta.get("samples_per_rev")

@@ -44,7 +44,7 @@ def node_arrays(scn, rec, node: str, timing_seed: int = 7) -> dict:
     misses = np.cumsum(rng.random(n) < 0.0005).astype(float)
     if node == "plant":
         pes = rec.target - rec.y_m
-        g = np.column_stack([rec.y, rec.y_m, pes, rec.rro, rec.nrro, rec.f_d, rec.y_d, rec.target])
+        g = np.column_stack([rec.y, rec.y_m, pes, rec.rro, rec.nrro, rec.f_d, rec.y_d, rec.target, rec.u])
         t = np.column_stack([lat, np.abs(rng.normal(60e-6, 15e-6, n)), np.abs(rng.normal(4e-6, 1e-6, n)), misses])
         return {"plant": g, "timing": t}
     th = np.asarray(rec.theta).reshape(n, 4)
@@ -91,6 +91,7 @@ def publish(session, rig: str, node: str, arrays: dict, period: float, *, meta: 
             if wait > 0:
                 time.sleep(wait)
     pub.close()
+    pub.publish_s = time.monotonic() - t0
     return pub
 
 
@@ -133,6 +134,7 @@ def main(argv=None) -> int:
                               drop={g: v for g, v in drop.items() if g in arrays}, wait_s=args.wait)
                 stats[node] = pub.stats()
                 stats[node]["matched"] = pub.matched
+                stats[node]["publish_s"] = pub.publish_s
         finally:
             time.sleep(0.2)                  # let zenoh drain the last messages before closing
             session.close()

@@ -115,6 +115,9 @@ def make_config(*, mode: str = "peer", role: str = "node", listen=None, connect=
     # Preallocate the transmission batches: with the default lazy allocation the
     # first put after an idle period (one block every few ms) costs tens of us more.
     c.insert_json5("transport/link/tx/queue/allocation/mode", '"init"')
+    # Telemetry blocks go out at the DATA priority: 16 batches of up to 64 KB queue
+    # about a second of a 20 kHz node's blocks before congestion control drops any.
+    c.insert_json5("transport/link/tx/queue/size/data", "16")
     return c
 
 
@@ -128,7 +131,20 @@ def open_session(*, mode: str = "peer", role: str = "node", listen=None, connect
         return zenoh.open(cfg)
     except zenoh.ZError as exc:
         msg = str(exc).split(" at /", 1)[0]
+        if "Address already in use" in msg:
+            msg += " (another recorder or router on this port? choose one with --zenoh-port)"
         raise UserError(f"zenoh: cannot open a {mode} session: {msg}") from None
+
+
+def close_session(session, linger_s: float = 0.2) -> None:
+    """Close ``session`` after ``linger_s`` seconds, so that the last blocks and the
+    end-of-stream markers queued by :meth:`Publisher.close` leave first."""
+    import time
+
+    if session is None:
+        return
+    time.sleep(linger_s)
+    session.close()
 
 
 def add_cli_options(parser) -> None:

@@ -84,15 +84,16 @@ def test_run_json_keys_via_cli(capsys) -> None:
 
 # ------------------------------------------------------------------ realtime: consistent report
 def test_realtime_10khz_report_is_consistent() -> None:
-    res = run(RunRequest(controller="idcarc", scenario="runout", rate_hz=10_000, duration_s=1.0,
+    # scenario timing: a hold without disturbances (the command stays 0), so that a long stall
+    # of the machine cannot make the head run away and end the run early
+    res = run(RunRequest(controller="idcarc", scenario="timing", rate_hz=10_000, duration_s=1.0,
                          bus=bus_spec(), timeout_s=5.0))
     s, d = res.summary, res.summary["details"]
     t, fr = s["timing"], s["frames"]
     pc = res.plant
     n = t["samples"]
     assert s["mode"] == "realtime" and s["rate_hz"] == 10_000
-    assert 0 < n <= 10_000
-    assert n == 10_000 or d["diverged"]          # only a divergence (a VM stall in a seek) ends it early
+    assert n == 10_000 and not d["diverged"] and s["stable"]
     # counts add up
     assert fr["pos_sent"] == n
     assert fr["pos_received"] + d["samples_lost"] <= fr["pos_sent"]
@@ -232,82 +233,124 @@ def test_a_bus_in_use_by_another_run_is_refused() -> None:
 
 
 # ------------------------------------------------------------------ the plant's timing model
-def test_plant_timing_model_with_a_scripted_controller(tmp_path) -> None:
-    """The plant alone (python -m rt_plant --autostart) against a scripted controller in
-    this process, at 5 kHz. Per ten samples: k%10 == 3 unanswered (held); 5 answered only
-    after sample 6 arrived, then 6 on time (5 is superseded); 8 answered after sample 9
-    arrived and 9 not at all (8 applies late in period 9); 1 answered, then again
-    (duplicate) and with seq k-2 (out of order): both stale."""
-    import subprocess
-    import sys
+class SimWorld:
+    """Simulated time for the plant's realtime loop: a clock that advances 1 us per read,
+    a waiter that jumps to the deadline, and a bus on which a scripted controller answers
+    each PositionSample k with ``script(k) -> [(delay_us, seq), ...]``."""
 
-    from hdd_hil.rtnode import load_records
+    def __init__(self, script, stalls=None):
+        import heapq
 
-    spec = bus_spec()
-    records = tmp_path / "plant.npz"
-    bus, _ = open_bus(spec, node="scripted-controller", receive_ids=None)
-    proc = subprocess.Popen([sys.executable, "-m", "rt_plant", "--scenario", "runout", "--rate", "5000",
-                             "--duration", "0.2", "--bus", spec, "--autostart", "--records", str(records),
-                             "--timeout", "1"], stderr=subprocess.PIPE, text=True)
+        self.heapq = heapq
+        self.now = 0
+        self.script = script
+        self.stalls = dict(stalls or {})      # sample k -> us the plant loses right after sending it
+        self.pending_stall = 0
+        self.queue: list = []
+        self.order = 0
+        self.rt, self.rt_message, self.late_on_entry = False, "simulated", 0
 
-    def cmd(seq):
-        bus.send(can.Message(arbitration_id=codec.ID_CURRENT_COMMAND, is_extended_id=False,
-                             data=codec.encode_current_command(seq, 0.0)))
+    def clock(self) -> int:
+        self.now += 1000 + self.pending_stall
+        self.pending_stall = 0
+        return self.now
 
-    try:
-        deadline = time.monotonic() + 30
-        next_hb = 0.0
-        started = False
-        while time.monotonic() < deadline:
-            if not started and time.monotonic() >= next_hb:
-                bus.send(can.Message(arbitration_id=codec.ID_HEARTBEAT_CONTROLLER, is_extended_id=False,
-                                     data=codec.encode_heartbeat(codec.STATE_READY, 0, 0, 0)))
-                next_hb = time.monotonic() + 0.1
-            msg = bus.recv(0.001 if not started else 0)
-            if msg is None:
-                continue
-            if msg.arbitration_id == codec.ID_RUN_CONTROL:
-                command = codec.decode_run_control(msg.data)[0]
-                started = started or command == codec.RUN_START
-                if command == codec.RUN_STOP:
-                    break
-                continue
-            if msg.arbitration_id != codec.ID_POSITION_SAMPLE:
-                continue
-            k = codec.decode_position_sample(msg.data)[0]
-            r = k % 10
-            if r in (6, 9):
-                cmd(k - 1)               # the late answer to sample 5 (8), once sample 6 (9) arrived
-            if r in (3, 5, 8, 9):
-                continue                 # 3, 9: never answered; 5, 8: answered with the next sample
-            cmd(k)
-            if r == 1:
-                cmd(k)                   # duplicate
-                cmd(k - 2)               # out of order
-    finally:
-        bus.shutdown()
-        out = proc.communicate(timeout=30)[1]
-    assert proc.returncode == 0, out
-    cols, meta = load_records(records)
-    n = meta["n_run"]
-    assert n == 1000
-    app, miss, arrp = cols["applied_seq"][:n], cols["miss"][:n], cols["arrival_period"][:n]
-    ks = np.arange(n)
-    r = ks % 10
-    # never answered: always a miss
-    assert np.all(miss[r == 3] == 1)
-    assert np.all(miss[r == 9] == 1)
-    ok = 0
-    for c0 in range(0, n - 10, 10):
-        k = ks[c0:c0 + 10]
-        good = (app[c0 + 3] == -1 and miss[c0 + 5] == 1 and app[c0 + 5] == -1 and arrp[c0 + 5] == c0 + 6
-                and app[c0 + 6] == c0 + 6 and app[c0 + 9] == c0 + 8 and arrp[c0 + 8] == c0 + 9
-                and all(app[j] == j for j in k[[0, 1, 2, 4, 6, 7]]))
-        ok += good
-    cycles = (n - 10) // 10 + 1
-    assert ok >= 0.8 * cycles, f"only {ok} of {cycles} cycles as scripted"
-    c = meta["counts"]
-    assert c["misses"] == c["late_applied"] + c["held"]
-    assert c["cmd_received"] == c["on_time"] + c["late_applied"] + c["superseded"] + c["stale"] + c["after_end"]
-    assert c["stale"] >= 1.6 * cycles            # two per cycle when on time
-    assert c["superseded"] >= 0.8 * cycles and c["late_applied"] >= 0.8 * cycles
+    def wait_until(self, deadline: int) -> int:
+        self.now = max(self.now, deadline)
+        return self.now
+
+    def recv(self, timeout=None):
+        if self.queue and self.queue[0][0] <= self.now:
+            return self.heapq.heappop(self.queue)[2]
+        return None
+
+    def send(self, msg) -> None:
+        if msg.arbitration_id != codec.ID_POSITION_SAMPLE:
+            return
+        k = codec.decode_position_sample(bytes(msg.data))[0]
+        self.pending_stall = self.stalls.get(k, 0) * 1000
+        for delay_us, seq in self.script(k):
+            self.order += 1
+            frame = can.Message(arbitration_id=codec.ID_CURRENT_COMMAND, is_extended_id=False,
+                                data=codec.encode_current_command(seq, 1e-6 * (seq % 7)))
+            self.heapq.heappush(self.queue, (self.now + self.pending_stall + int(delay_us * 1000), self.order, frame))
+
+
+def _scripted(k: int):
+    """At 10 kHz (T = 100 us), per ten samples: 3 and 9 never answered; 5 answered 110 us
+    late (in period 6, before 6's own answer); 8 answered 150 us late (in period 9);
+    1 answered, then a duplicate and an out-of-order seq k-2; the others after 20 us."""
+    r = k % 10
+    if r in (3, 9):
+        return []
+    if r == 5:
+        return [(110, k)]
+    if r == 8:
+        return [(150, k)]
+    if r == 1:
+        return [(20, k), (25, k), (30, k - 2)]
+    return [(20, k)]
+
+
+def _sim_plant(script, stalls=None, wall_clock=False, duration_s=0.01, timeout_s=2.0):
+    from rt_plant.emulator import PlantEmulator, PlantOptions
+
+    emu = PlantEmulator(PlantOptions(scenario="runout", rate_hz=10_000, duration_s=duration_s, timeout_s=timeout_s,
+                                     slip_us=math.inf if wall_clock else None))
+    world = SimWorld(script, stalls)
+    emu.bus, emu.waiter, emu.clock = world, world, world.clock
+    reason = emu._loop_realtime()
+    return emu, reason
+
+
+def test_plant_timing_model_in_simulated_time() -> None:
+    emu, reason = _sim_plant(_scripted)
+    assert reason is None
+    rec, c = emu.rec, emu.counts
+    n = emu.meta["n_run"]
+    assert n == 100
+    k = np.arange(n)
+    r = k % 10
+    app, miss, arrp, tau = rec.applied_seq, rec.miss, rec.arrival_period, rec.tau
+    normal = np.isin(r, (0, 1, 2, 4, 6, 7))
+    # on time: applied at once, in its own period, at its arrival fraction (20 us + the loop's 1-us reads)
+    assert np.all(app[normal] == k[normal]) and np.all(miss[normal] == 0)
+    assert np.all((tau[normal] > 0.2) & (tau[normal] < 0.3))
+    # never answered: held
+    assert np.all(app[r == 3] == -1) and np.all(miss[r == 3] == 1)
+    # 5: late, arrives in period 6 before 6's answer, superseded by it
+    assert np.all(app[r == 5] == -1) and np.all(miss[r == 5] == 1) and np.all(arrp[r == 5] == k[r == 5] + 1)
+    # 8: late, applied in period 9 from its arrival (50 us into it), 9 itself never answered
+    assert np.all(app[r == 9] == k[r == 9] - 1) and np.all(miss[r == 9] == 1)
+    assert np.all((tau[r == 9] > 0.5) & (tau[r == 9] < 0.6)) and np.all(arrp[r == 8] == k[r == 8] + 1)
+    # the current in force follows what was applied (the script sends 1e-6 * (seq % 7) A)
+    held_from = {int(j): (emu.rec.u[j - 1] if j else 0.0) for j in k[app == -1]}
+    for j in k:
+        want = held_from[int(j)] if app[j] == -1 else codec.quantize_current(1e-6 * (app[j] % 7))
+        assert rec.u[j] == pytest.approx(want, abs=0), j
+    cycles = n // 10
+    assert c["misses"] == 4 * cycles and c["late_applied"] == cycles and c["held"] == 3 * cycles
+    assert c["superseded"] == cycles and c["stale"] == 2 * cycles
+    assert c["on_time"] == 6 * cycles
+    assert c["slips"] == 0
+
+
+def test_plant_stall_slips_its_clock_instead_of_missing() -> None:
+    always = lambda k: [(20, k)]  # noqa: E731
+    emu, reason = _sim_plant(always, stalls={42: 500})
+    assert reason is None
+    rec, c = emu.rec, emu.counts
+    assert c["misses"] == 0 and c["slips"] == 1
+    assert rec.slip_ns[42] >= 500_000 and rec.slip_ns.sum() == rec.slip_ns[42]
+    assert rec.applied_seq[42] == 42
+    # with a fixed wall-clock grid the same stall costs the periods it covered
+    emu, reason = _sim_plant(always, stalls={42: 500}, wall_clock=True)
+    assert reason is None
+    assert emu.counts["slips"] == 0 and emu.counts["misses"] >= 4
+    assert emu.rec.miss[42] == 1
+
+
+def test_plant_gives_up_on_a_silent_controller() -> None:
+    emu, reason = _sim_plant(lambda k: [(20, k)] if k < 30 else [], duration_s=0.1, timeout_s=0.002)
+    assert reason is not None and "no command from the controller for 20 periods" in reason
+    assert emu.meta["n_run"] == 50

@@ -80,6 +80,9 @@ class _FakeSession:
     def declare_publisher(self, key, **kw):
         return _FakeZPub(key, self.sent)
 
+    def put(self, key, payload, **kw):          # START / END go out with congestion control BLOCK
+        self.sent.append((key, bytes(payload)))
+
 
 def _decode(sent):
     out = []
@@ -129,7 +132,7 @@ def test_publisher_drop_and_record_array():
     s = _FakeSession()
     pub = Publisher(s, "r", "plant", {"plant": None}, block=16, period=1e-4)
     w = pub.writer("plant")
-    a = np.random.default_rng(2).normal(size=(100, 8))
+    a = np.random.default_rng(2).normal(size=(100, len(layout.channels_of("plant"))))
     w.record_array(0, a[:40])
     w.drop_next_blocks(1)
     w.record_array(40, a[40:])
@@ -285,8 +288,7 @@ def test_record_without_output_is_one_line_error():
     assert r.stderr.strip().startswith("hdd-hil: error:") and len(r.stderr.strip().splitlines()) == 1
 
 
-def test_record_refuses_non_loopback_default_style(tmp_path):
-    # --zenoh-listen names an endpoint, so it is allowed; a rig name with a slash is not
+def test_record_rejects_a_bad_rig_name(tmp_path):
     r = _cli("record", "--out", str(tmp_path / "x.rrd"), "--rig", "a/b")
     assert r.returncode == 2 and "rig" in r.stderr
 
@@ -310,3 +312,59 @@ def test_analytics_config_written_and_env_points_at_it(tmp_path, monkeypatch):
     out = subprocess.run([viewer.rerun_executable(), "analytics", "config"], env=env, capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0 and json.loads(out.stdout)["analytics_enabled"] is False
+
+
+# ------------------------------------------------------------------ runner hooks
+def test_runner_hooks_publish_the_node_records():
+    emulator = pytest.importorskip("rt_plant.emulator")
+    node = pytest.importorskip("rt_controller.node")
+    from rt_controller.simulate import quantize_position_array
+    from telemetry.hooks import controller_hook_factory, plant_hook_factory
+    from telemetry.synthetic import simulate
+
+    scn, sim, _ = simulate("runout", "idcarc", duration_s=0.02)
+    n = sim.n_valid
+    pr = emulator.PlantRecords(n)
+    pr.y[:], pr.y_m_raw[:], pr.rro[:], pr.nrro[:], pr.f_d[:] = sim.y, sim.y_m, sim.rro, sim.nrro, sim.f_d
+    pr.y_d[:], pr.target[:], pr.u[:] = sim.y_d, sim.target, sim.u
+    pr.grid_ns[:] = np.arange(n) * 50_000
+    pr.tick_ns[:] = pr.grid_ns + 3_000
+    pr.arrival_ns[:] = pr.tick_ns + 40_000
+    pr.done_ns[:] = pr.tick_ns + 5_000
+    pr.miss[[10, 11, 200]] = 1
+    cr = node.ControllerRecords(n)
+    cr.u[:], cr.p[:], cr.y_m[:], cr.mode[:] = sim.u, sim.p, sim.y_m, sim.mode.astype(np.int64)
+    for i in range(4):
+        getattr(cr, f"theta{i}")[:] = sim.theta[:, i]
+    cr.rx_ns[:] = np.arange(n) * 50_000
+    cr.enc_ns[:] = cr.rx_ns + 20_000
+    s = _FakeSession()
+    hp = plant_hook_factory(rig="rig0", scenario=scn, session=s, block=64, wait_s=0)(pr, {})
+    hc = controller_hook_factory(rig="rig0", scenario=scn, session=s, block=64, wait_s=0)(cr, {"controller": "IDCARC",
+                                                                                               "clamps": 3})
+    for k in range(n):
+        hp(k)
+        hc(k)
+    hp.close()
+    hc.close()
+    got = {}
+    ends = {}
+    for key, h, body in _decode(s.sent):
+        if h.kind == layout.KIND_DATA:
+            got.setdefault(key, []).append(body)
+        elif h.kind == layout.KIND_END:
+            ends[key] = body
+    P = np.concatenate(got["hdd/rig0/plant/plant"])
+    assert P.shape == (n, len(layout.channels_of("plant")))
+    assert np.array_equal(P[:, 1], quantize_position_array(sim.y_m))
+    assert np.array_equal(P[:, 2], sim.target - quantize_position_array(sim.y_m))
+    assert np.array_equal(P[:, 8], sim.u)
+    T = np.concatenate(got["hdd/rig0/plant/timing"])
+    assert np.allclose(T[:, 0], 3e-6) and np.allclose(T[:, 1], 40e-6) and np.allclose(T[:, 2], 5e-6)
+    assert T[9, 3] == 0 and T[11, 3] == 2 and T[-1, 3] == 3
+    C = np.concatenate(got["hdd/rig0/controller/controller"])
+    assert np.array_equal(C[:, 0], sim.u) and np.array_equal(C[:, 3], sim.theta[:, 2])
+    assert np.allclose(C[:, 6], sim.y_m - sim.y_d, atol=1e-18)
+    assert ends["hdd/rig0/controller/controller"]["meta"]["clamps"] == 3
+    assert ends["hdd/rig0/plant/plant"]["samples"] == n
+    assert ends["hdd/rig0/controller/controller"]["meta"]["controller"] == "IDCARC"

@@ -63,7 +63,7 @@ def test_two_node_run_is_recorded_completely(runs):
     out, report, results = runs["idcarc"]
     n = results[0]["n"]
     assert n > 5000
-    assert report["complete"] and report["gaps"] == 0 and report["reason"] == "end of stream"
+    assert report["complete"] and report["gaps"] == 0 and report["reason"] == "end of stream", json.dumps(report)[:3000]
     keys = sorted(s["key"] for s in report["streams"])
     assert keys == ["hdd/rig0/controller/controller", "hdd/rig0/controller/timing",
                     "hdd/rig0/plant/plant", "hdd/rig0/plant/timing"]
