@@ -54,6 +54,8 @@ def main(argv: list[str]) -> int:
     ensure_venv()
     env = dict(os.environ)
     if what == "test":
+        # Debian packages for the browser, timing and vcan-VM tests (root only; idempotent)
+        subprocess.run(["sh", str(ROOT / "tools" / "system-deps.sh")], cwd=ROOT)
         cmd = [str(PY), "-m", "pytest", *rest]
     elif what == "demo":
         cmd = [str(VENV / "bin" / "hdd-hil"), "demo", *rest]

@@ -182,13 +182,20 @@ def cmd_robust(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    """The README's main job: the plant report (Bode plot), then the realtime two-process
+    run of IDCARC on the ``demo`` scenario (2600-track seek, then track following with
+    runout) over ``--bus`` (default auto)."""
     from pathlib import Path
+
+    from .cli_run import cmd_demo as run_demo
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    ns = argparse.Namespace(plant="idcarc_paper", rate=None, freq=None, json=False,
-                            plot=str(out / "bode_idcarc_paper.png"))
-    return cmd_frf(ns)
+    print("== the plant ==")
+    cmd_frf(argparse.Namespace(plant="idcarc_paper", rate=None, freq=None, json=False,
+                               plot=str(out / "bode_idcarc_paper.png")))
+    print("\n== realtime two-process run: IDCARC, 2600-track seek then track following with runout ==")
+    return run_demo(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -232,8 +239,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the JSON document")
     p.set_defaults(func=cmd_robust)
 
-    p = sub.add_parser("demo", help="the main job: report on the paper plant (README)")
+    p = sub.add_parser("demo", help="the main job: plant report + realtime two-process run (README)")
     p.add_argument("--out", default="out", help="directory for plots (default out/)")
+    p.add_argument("--bus", default="auto", help="bus: auto | socketcan:vcan0 | udp_multicast:GROUP[:PORT] | IF:CH")
+    p.add_argument("--rt", action="store_true", help="ask for SCHED_FIFO while sleeping (warns when refused)")
+    p.add_argument("--json", action="store_true", help="print the run's JSON summary")
     p.set_defaults(func=cmd_demo)
     __import__("hdd_hil.cli_run", fromlist=["register"]).register(sub)  # run, replay (hdd_hil/cli_run.py)
     __import__("hdd_hil.cli_telemetry", fromlist=["register"]).register(sub)  # record, review (telemetry)
