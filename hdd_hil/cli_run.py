@@ -54,6 +54,7 @@ def register(sub) -> None:
     p.add_argument("--timeout", type=_positive, default=2.0, metavar="S",
                    help="a node gives up when its peer is silent this long (default 2 s)")
     p.add_argument("--json", action="store_true", help="print the JSON summary")
+    add_telemetry_arguments(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("replay", help="feed a bus log's position stream to a controller offline",
@@ -69,13 +70,69 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_replay)
 
 
+def add_telemetry_arguments(p) -> None:
+    """``--record``, ``--serve``, ``--spawn``, ``--telemetry``, ``--rig`` and the zenoh options
+    of ``hdd-hil run`` (docs/telemetry.md)."""
+    from telemetry.zenoh_session import MODES
+
+    g = p.add_argument_group("telemetry (docs/telemetry.md; without these no zenoh session is opened)")
+    g.add_argument("--record", metavar="FILE.rrd",
+                   help="start the recorder before the nodes, publish from both, save the recording here and "
+                        "report its completeness")
+    g.add_argument("--serve", action="store_true",
+                   help="with the recorder: a live web viewer on 127.0.0.1 (its address is printed)")
+    g.add_argument("--spawn", action="store_true", help="with the recorder: stream to a native rerun viewer")
+    g.add_argument("--web-port", type=int, metavar="PORT", help="port of the --serve web viewer (default: free)")
+    g.add_argument("--telemetry", action="store_true",
+                   help="publish only (no recorder: run `hdd-hil record` yourself)")
+    g.add_argument("--rig", metavar="NAME", help="rig name in the key expressions hdd/<rig>/... (default rig0)")
+    g.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append", default=None,
+                   help="every zenoh session (nodes, recorder) connects here (repeatable): a router or peers; "
+                        "replaces the loopback default")
+    g.add_argument("--zenoh-listen", metavar="ENDPOINT", action="append", default=None,
+                   help="the recorder listens here (repeatable; replaces tcp/127.0.0.1:PORT); the nodes connect "
+                        "to it")
+    g.add_argument("--zenoh-port", metavar="PORT", type=int, default=None,
+                   help="the recorder's port of the loopback defaults (default 7450)")
+    g.add_argument("--zenoh-mode", choices=[m for m in MODES if m != "router"], default="peer",
+                   help="zenoh mode of the nodes' and the recorder's sessions (default peer; a router is a "
+                        "process of its own: python -m telemetry.zenoh_session)")
+    g.add_argument("--telemetry-wait", type=float, default=2.0, metavar="S",
+                   help="each node waits up to S s for the recorder's subscription before READY (default 2)")
+    g.add_argument("--telemetry-inline", action="store_true",
+                   help="build and send the blocks inside the servo loops (default: one sidecar process per "
+                        "node; for comparison)")
+
+
+def telemetry_options(args):
+    """The :class:`~hdd_hil.launcher.TelemetryOptions` of the parsed arguments (None: no telemetry)."""
+    from .launcher import TelemetryOptions
+
+    named = bool(args.zenoh_connect or args.zenoh_listen or args.zenoh_port is not None or args.rig
+                 or args.telemetry_inline)
+    want = bool(args.record or args.serve or args.spawn or args.telemetry)
+    if not want:
+        if named or args.web_port is not None:
+            raise UserError("--rig, --web-port, --telemetry-inline and the --zenoh-* options need --record "
+                            "(or --serve, --spawn) or --telemetry")
+        return None
+    if args.web_port is not None and not args.serve:
+        raise UserError("--web-port needs --serve")
+    if not args.telemetry_wait >= 0:
+        raise UserError(f"--telemetry-wait {args.telemetry_wait:g}: expected >= 0 s")
+    return TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=args.rig or "rig0",
+                            connect=list(args.zenoh_connect or []), listen=list(args.zenoh_listen or []),
+                            port=args.zenoh_port, mode=args.zenoh_mode, web_port=args.web_port,
+                            wait_s=args.telemetry_wait, inline=args.telemetry_inline)
+
+
 def _request(args):
     from .launcher import RunRequest
 
     return RunRequest(controller=args.controller, scenario=args.scenario, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, bus=args.bus, bus_log=args.bus_log, seed=args.seed,
                       plant=args.plant, rt=args.rt, timeout_s=args.timeout,
-                      wall_clock=args.wall_clock)
+                      wall_clock=args.wall_clock, telemetry=telemetry_options(args))
 
 
 def _run_and_print(req, as_json: bool):
@@ -83,11 +140,21 @@ def _run_and_print(req, as_json: bool):
     from .cli import print_json
     from .launcher import RunFailed, format_table, run
 
+    info = sys.stderr if as_json else sys.stdout
+
     def on_bus(choice):
-        print(f"bus: {choice.reason}", file=sys.stderr if as_json else sys.stdout, flush=True)
+        print(f"bus: {choice.reason}", file=info, flush=True)
+
+    def on_recorder(ready):
+        t = req.telemetry
+        what = f"writing {t.record}" if t.record else "no file"
+        print(f"telemetry: recorder ready (pid {ready.get('pid')}), subscribed to {ready.get('selector')}, {what}",
+              file=info, flush=True)
+        if ready.get("web_url"):
+            print(f"telemetry: live web viewer at {ready['web_url']}", file=info, flush=True)
 
     try:
-        result = run(req, on_bus=on_bus)
+        result = run(req, on_bus=on_bus, on_recorder=on_recorder)
     except RunFailed as exc:
         if exc.summary is not None:
             print_json(exc.summary) if as_json else print(format_table(exc.summary))

@@ -44,6 +44,14 @@ from rt_controller.scenario import Scenario, load_scenario
 from rt_controller.simulate import CONTROLLERS, Record, quantize_position_array, summarize
 
 MODES = ("realtime", "lockstep")
+#: the recorder's signal streams of one rig: plant/plant, plant/timing, controller/controller, controller/timing
+RIG_STREAMS = 4
+#: the launcher's recorder: niceness, and how often it logs to rerun (each flush costs a few ms
+#: of CPU per stream, taken from the servo cores on a two-core machine): 1 s when nobody
+#: watches, 250 ms for a live viewer
+RECORDER_NICE = 10
+RECORDER_FLUSH_MS = 1000
+RECORDER_FLUSH_MS_LIVE = 250
 
 
 class RunFailed(Exception):
@@ -53,6 +61,42 @@ class RunFailed(Exception):
         super().__init__(reason)
         self.reason = reason
         self.summary = summary
+
+
+@dataclass
+class TelemetryOptions:
+    """Telemetry of a run (docs/telemetry.md): both nodes publish through zenoh; with
+    ``record``, ``serve`` or ``spawn`` the launcher also runs the recorder process
+    (``python -m telemetry``), started and ready before the nodes, and waits for its
+    completeness report after them.
+
+    Zenoh endpoints: ``connect`` goes to every session (the nodes and the recorder: a
+    router, or peers on other machines); ``listen`` is the recorder's (it is the hub the
+    nodes connect to; the nodes then connect to these endpoints, wildcard hosts replaced
+    by 127.0.0.1, unless ``connect`` is given) and needs a recorder.  ``port``: the hub
+    port of the loopback defaults."""
+
+    record: str | None = None
+    serve: bool = False
+    spawn: bool = False
+    rig: str = "rig0"
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    port: int | None = None
+    mode: str = "peer"
+    web_port: int | None = None
+    #: each node waits up to this long for the recorder's subscription before READY
+    wait_s: float = 2.0
+    block: int | None = None
+    #: build and publish the blocks inside the servo loops (default: a sidecar process per
+    #: node reads the records from shared memory; telemetry/sidecar.py)
+    inline: bool = False
+    #: how long to wait for the recorder's end-of-stream report after the nodes exit
+    report_timeout_s: float = 60.0
+
+    @property
+    def recorder(self) -> bool:
+        return bool(self.record or self.serve or self.spawn)
 
 
 @dataclass
@@ -77,6 +121,8 @@ class RunRequest:
     #: extra command-line arguments for each node (e.g. telemetry options)
     plant_args: list[str] = field(default_factory=list)
     controller_args: list[str] = field(default_factory=list)
+    #: None: no telemetry at all (no zenoh session anywhere)
+    telemetry: TelemetryOptions | None = None
 
 
 @dataclass
@@ -90,6 +136,9 @@ class RunResult:
     controller_meta: dict
     bus: BusChoice
     bus_log_frames: int | None = None
+    #: the recorder's completeness report (``--record``), its ready document
+    recorder_report: dict | None = None
+    recorder_ready: dict | None = None
 
 
 @dataclass
@@ -132,7 +181,106 @@ def _validate(req: RunRequest) -> Scenario:
         raise UserError(f"--timeout {req.timeout_s:g}: must be > 0 s")
     if req.seed is not None and not 0 <= req.seed < 2**32:
         raise UserError(f"--seed {req.seed}: expected 0 .. 2**32-1")
+    if req.telemetry is not None:
+        _validate_telemetry(req.telemetry)
     return load_scenario(req.scenario, plant=req.plant, rate_hz=req.rate_hz, duration_s=req.duration_s)
+
+
+def _validate_telemetry(t: TelemetryOptions) -> None:
+    from telemetry import layout
+    from telemetry.zenoh_session import MODES as ZMODES, check_endpoints
+
+    try:
+        layout.check_name("rig", t.rig)
+    except ValueError as exc:
+        raise UserError(f"--rig: {exc}") from None
+    if t.mode not in ZMODES or t.mode == "router":
+        raise UserError(f"--zenoh-mode {t.mode!r}: choose peer or client (a router is a process of its own: "
+                        "python -m telemetry.zenoh_session)")
+    if t.port is not None and not 0 < t.port < 65536:
+        raise UserError(f"--zenoh-port {t.port}: expected 1..65535")
+    check_endpoints(t.connect, True, "connect")       # syntax; named by the user, so remote is allowed
+    check_endpoints(t.listen, True, "listen")
+    if t.listen and not t.recorder:
+        raise UserError("--zenoh-listen names the recorder's endpoints: it needs --record (or --serve / "
+                        "--spawn); without a recorder the nodes only connect (--zenoh-connect)")
+    if t.record:
+        d = Path(t.record).expanduser().resolve().parent
+        if not d.is_dir():
+            raise UserError(f"--record {t.record}: directory {d} does not exist")
+        if Path(t.record).suffix != ".rrd":
+            raise UserError(f"--record {t.record}: expected a .rrd file name")
+
+
+def _wildcard_to_loopback(endpoint: str) -> str:
+    """``tcp/0.0.0.0:7447`` -> ``tcp/127.0.0.1:7447`` (where the nodes reach a recorder that
+    listens on every interface)."""
+    proto, _, rest = endpoint.partition("/")
+    for wild, local in (("0.0.0.0", "127.0.0.1"), ("[::]", "[::1]")):
+        if rest.startswith(wild + ":"):
+            return f"{proto}/{local}{rest[len(wild):]}"
+    return endpoint
+
+
+def _zenoh_args(t: TelemetryOptions, who: str) -> list[str]:
+    """The zenoh options for the recorder (``who="recorder"``) or a node."""
+    args = ["--zenoh-mode", t.mode]
+    if t.port is not None:
+        args += ["--zenoh-port", str(t.port)]
+    connect = list(t.connect)
+    if who == "recorder":
+        for ep in t.listen:
+            args += ["--zenoh-listen", ep]
+    elif not connect and t.listen:
+        connect = [_wildcard_to_loopback(ep) for ep in t.listen]
+    for ep in connect:
+        args += ["--zenoh-connect", ep]
+    return args
+
+
+def _telemetry_node_args(t: TelemetryOptions) -> list[str]:
+    args = ["--telemetry", "--rig", t.rig, "--telemetry-wait", repr(float(t.wait_s))]
+    if t.block:
+        args += ["--telemetry-block", str(t.block)]
+    if t.inline:
+        args.append("--telemetry-inline")
+    return args + _zenoh_args(t, "node")
+
+
+def _start_recorder(t: TelemetryOptions, work: Path, timeout_s: float, servo_cores=()):
+    """The recorder process, subscribed (its ready document) before the nodes start."""
+    from telemetry.recorder import RecorderProcess
+
+    out = open(work / "recorder.stdout", "wb")
+    err = open(work / "recorder.stderr", "wb")
+    try:
+        rp = RecorderProcess(str(Path(t.record).expanduser()) if t.record else None, serve=t.serve, spawn=t.spawn,
+                             rig=t.rig, expect_streams=RIG_STREAMS, timeout_s=timeout_s, web_port=t.web_port,
+                             zenoh_args=_zenoh_args(t, "recorder"), workdir=str(work), stdout=out, stderr=err,
+                             extra_args=["--flush-ms", str(RECORDER_FLUSH_MS_LIVE if (t.serve or t.spawn)
+                                                           else RECORDER_FLUSH_MS)])
+    finally:
+        out.close()
+        err.close()
+    # below the servo processes, and off their cores when there are others: it yields to
+    # them, buffering (set at once: the threads it starts later inherit both)
+    try:
+        os.setpriority(os.PRIO_PROCESS, rp.proc.pid, RECORDER_NICE)
+    except (OSError, AttributeError):
+        pass
+    try:
+        spare = os.sched_getaffinity(0) - {c for c in servo_cores if c is not None}
+        if spare and spare != os.sched_getaffinity(0):
+            os.sched_setaffinity(rp.proc.pid, spare)
+    except (OSError, AttributeError):
+        pass
+    try:
+        ready = rp.wait_ready(60.0)
+    except RuntimeError as exc:
+        rp.stop(5.0)
+        lines = [ln for ln in (work / "recorder.stderr").read_text(errors="replace").splitlines() if ln.strip()]
+        raise RunFailed(f"telemetry recorder: {exc}" + (f": {lines[-1]}" if lines else "")) from None
+    return rp, ready
 
 
 def _node_args(req: RunRequest, spec: str, records: Path, core: int | None) -> list[str]:
@@ -148,17 +296,22 @@ def _node_args(req: RunRequest, spec: str, records: Path, core: int | None) -> l
         args += ["--duration", repr(req.duration_s)]
     if req.rt:
         args.append("--rt")
+    if req.telemetry is not None:
+        args += _telemetry_node_args(req.telemetry)
     return args
 
 
 def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
         on_start: Callable[[dict[str, _Node], BusChoice], None] | None = None,
+        on_recorder: Callable[[dict], None] | None = None,
         keep_dir: str | Path | None = None) -> RunResult:
     """Run both nodes and merge their records; :class:`RunFailed` when a node fails.
 
     ``on_bus(choice)`` is called once the bus is chosen (the CLI prints the line);
-    ``on_start(nodes, choice)`` right after START was sent (tests use it to kill a node
-    or to put junk on the bus).  ``keep_dir``: keep the record files there.
+    ``on_recorder(ready)`` once the telemetry recorder is subscribed, before the nodes
+    start (``ready["web_url"]`` with ``serve``); ``on_start(nodes, choice)`` right after
+    START was sent (tests use it to kill a node or to put junk on the bus).
+    ``keep_dir``: keep the record files there.
     """
     scn = _validate(req)
     writer = open_bus_log(req.bus_log) if req.bus_log else None   # fail on a bad suffix before starting
@@ -171,8 +324,16 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
     work.mkdir(parents=True, exist_ok=True)
     frames: list[can.Message] | None = [] if req.bus_log else None
     nodes: dict[str, _Node] = {}
+    tel = req.telemetry
+    recorder = ready = report = None
     t_start = time.monotonic()
     try:
+        if tel is not None and tel.recorder:
+            # idle timeout: covers the nodes' start-up; the launcher stops it itself after the run
+            recorder, ready = _start_recorder(tel, work, req.ready_timeout_s + 30.0 + tel.wait_s,
+                                              (req.plant_core, req.controller_core))
+            if on_recorder is not None:
+                on_recorder(ready)
         if frames is not None:   # room for every frame of the run (~1 kB each on udp_multicast)
             rtnode.enlarge_receive_buffer(bus, int(min(512 << 20, max(8 << 20, 1536 * (2 * scn.n_steps + 1000)))))
         for name, module, core, extra in (
@@ -211,11 +372,15 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
             if node.proc.poll() is None:
                 node.proc.kill()
                 node.proc.wait()
+        if recorder is not None:
+            recorder.stop(10.0)          # closes the .rrd with what it got
         raise
     finally:
         if bus is not None:
             bus.shutdown()
     wall = time.monotonic() - t_start
+    if recorder is not None:
+        report = _finish_recorder(recorder, nodes, tel)
     n_logged = None
     if req.bus_log and frames is not None:
         with open_bus_log(req.bus_log) as w:
@@ -231,6 +396,8 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
                 loaded[name] = rtnode.load_records(node.records)
             except (OSError, ValueError, KeyError) as exc:
                 failures.append(f"{name} records unreadable ({exc})")
+    if recorder is not None and report is None:
+        failures.append("telemetry recorder: no report (" + _recorder_exit(recorder, work) + ")")
     if not keep_dir:
         shutil.rmtree(work, ignore_errors=True)
     summary = None
@@ -251,12 +418,35 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
             fr = summary["frames"]
             missing = max(0, fr["pos_sent"] - logged_pos) + max(0, fr["cmd_sent"] - logged_cmd)
             summary["details"]["bus_log"] = {"path": str(req.bus_log), "frames": n_logged, "missing": missing}
-        result = RunResult(summary, scn, record, pc, pm, cc, cm, choice, n_logged)
+        if tel is not None:
+            summary["telemetry"] = summarize_telemetry(tel, pc, pm, cc, cm, report, ready)
+        result = RunResult(summary, scn, record, pc, pm, cc, cm, choice, n_logged, report, ready)
     if failures:
         raise RunFailed("; ".join(failures), summary)
     if result is None:
         raise RunFailed("no records from " + " and ".join(n for n in ("plant", "controller") if n not in loaded))
     return result
+
+
+def _finish_recorder(rp, nodes: dict[str, _Node], tel: TelemetryOptions) -> dict | None:
+    """The recorder's report: it stops by itself once the four streams sent their end
+    markers; when a node failed (no end marker will come) it is stopped after a short grace."""
+    if all(n.proc.returncode == 0 for n in nodes.values()):
+        return rp.wait(tel.report_timeout_s)
+    try:
+        rp.proc.wait(timeout=2.0)
+    except subprocess.TimeoutExpired:
+        pass
+    return rp.stop(20.0)
+
+
+def _recorder_exit(rp, work: Path) -> str:
+    rc = rp.proc.returncode
+    try:
+        lines = [ln for ln in (work / "recorder.stderr").read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        lines = []
+    return f"exit {rc}" + (f": {lines[-1]}" if lines else "")
 
 
 def _await_ready(bus: can.BusABC, nodes: dict[str, _Node], timeout_s: float,
@@ -435,6 +625,81 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
     return doc, record
 
 
+def _loop_cost(pub_ns: np.ndarray, mask: np.ndarray) -> tuple[float | None, dict]:
+    """Mean cost of ``hook(k)`` per servo sample [ns] as the loop measured it (``pub_ns``,
+    the calls that built and sent a block included) and the per-call percentiles [us]."""
+    v = pub_ns[mask].astype(float)
+    if not v.size:
+        return None, _us(np.zeros(0))
+    return float(v.mean()), _us(v)
+
+
+def summarize_telemetry(tel: TelemetryOptions, pc: dict, pm: dict, cc: dict, cm: dict, report: dict | None,
+                        ready: dict | None) -> dict:
+    """The ``"telemetry"`` part of the run summary (docs/telemetry.md).
+
+    ``ns_per_sample``: per node, the loop's own measurement of the telemetry hook per
+    servo sample (``pub_ns``, amortised over the run: the one call in a block's worth that
+    builds and sends the block included, with ``offload="inline"``); ``call_us``: its
+    per-call percentiles; ``offload``: ``sidecar`` (the default: a process per node builds
+    and sends the blocks, :mod:`telemetry.sidecar`; ``sidecar_cpu_s`` the CPU it spent on
+    them during the run) or ``inline``; ``nodes``: each node's publisher figures
+    (``hook.stats()``: ``ns_per_sample`` there is per published group row, packing and
+    puts only, wherever they ran).  With a recorder: ``complete``,
+    ``gaps``, ``streams`` (blocks and samples per stream) and ``samples``
+    (``{"<node>/<group>/<channel>": {"received", "expected"}}``, as ``hdd-hil review``)."""
+    n = int(pm.get("n_run", 0))
+    plant_mask = np.zeros(len(pc["pub_ns"]), dtype=bool)
+    plant_mask[:n] = True
+    ctrl_mask = cc["rx_ns"] >= 0
+    nodes = {"plant": pm.get("telemetry"), "controller": cm.get("telemetry")}
+    per, call = {}, {}
+    for name, col, mask in (("plant", pc["pub_ns"], plant_mask), ("controller", cc["pub_ns"], ctrl_mask)):
+        per[name], call[name] = _loop_cost(col, mask)
+    stats = [v for v in nodes.values() if isinstance(v, dict)]
+    doc = {
+        "rig": tel.rig,
+        "offload": "inline" if tel.inline else "sidecar",
+        "ns_per_sample": per,
+        "call_us": call,
+        "target_ns_per_sample": 2000.0,
+        "sidecar_cpu_s": ({name: (v or {}).get("pump_cpu_s") for name, v in nodes.items()}
+                          if not tel.inline else None),
+        "blocks": sum(int(v.get("blocks") or 0) for v in stats),
+        "put_errors": sum(int(v.get("put_errors") or 0) for v in stats),
+        "nodes": nodes,
+        "recording": str(tel.record) if tel.record else None,
+        "web_url": (ready or {}).get("web_url"),
+        "recorder": None,
+        "complete": None,
+        "gaps": None,
+        "streams": {},
+        "samples": {},
+    }
+    if report is not None:
+        from telemetry import layout
+
+        doc["recorder"] = {k: report.get(k) for k in ("reason", "elapsed_s", "messages", "bad_messages",
+                                                       "sink_errors")}
+        streams = [st for st in report.get("streams", []) if st.get("rig") == tel.rig]
+        doc["gaps"] = sum(len(st.get("gaps", [])) for st in streams)
+        want = {("plant", "plant"), ("plant", "timing"), ("controller", "controller"), ("controller", "timing")}
+        seen = {(st["node"], st["group"]) for st in streams}
+        doc["complete"] = bool(streams) and want <= seen and all(st.get("complete") for st in streams)
+        for st in streams:
+            doc["streams"][f"{st['node']}/{st['group']}"] = {
+                k: st.get(k) for k in ("received_samples", "expected_samples", "received_blocks", "expected_blocks",
+                                       "lost_blocks", "gaps", "complete")}
+            chans = st.get("channels") or (layout.channels_of(st["group"]) if st["group"] in layout.GROUPS else ())
+            for ch in chans:
+                doc["samples"][f"{st['node']}/{st['group']}/{ch}"] = {"received": st.get("received_samples"),
+                                                                      "expected": st.get("expected_samples")}
+        for node, group in sorted(want - seen):
+            doc["streams"][f"{node}/{group}"] = {"received_samples": 0, "expected_samples": None,
+                                                 "complete": False}
+    return doc
+
+
 # ----------------------------------------------------------------------- table
 def _f(x: Any, fmt: str = "{:.1f}") -> str:
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
@@ -475,8 +740,37 @@ def format_table(doc: dict) -> str:
         lines.append("deadlines none in lockstep (each command awaited, applied at the fixed delay fraction)")
     lines.append(f"frames    position {fr['pos_sent']} sent / {fr['pos_received']} received, command "
                  f"{fr['cmd_sent']} sent / {fr['cmd_received']} received, {fr['stale']} stale, {fr['bad']} bad")
+    if doc.get("telemetry"):
+        lines += _telemetry_lines(doc["telemetry"])
     if d.get("bus_log"):
         bl = d["bus_log"]
         lines.append(f"bus log   {bl['frames']} frames written to {bl['path']}"
                      + (f"; {bl['missing']} servo frames MISSING (the receive buffer overflowed)" if bl["missing"] else ""))
     return "\n".join(lines)
+
+
+def _telemetry_lines(tm: dict) -> list[str]:
+    per, call = tm["ns_per_sample"], tm["call_us"]
+
+    def node(name: str) -> str:
+        v = per.get(name)
+        c = call.get(name) or {}
+        return (f"{name} {_f(v / 1000 if v is not None else None, '{:.2f}')} us"
+                f" (p99 {_f(c.get('p99'))}, max {_f(c.get('max'))})")
+    side = tm.get("sidecar_cpu_s") or {}
+    how = ("blocks built and sent inside the loops" if tm.get("offload") == "inline" else
+           "blocks built and sent by the sidecars: "
+           + ", ".join(f"{k} {_f(v, '{:.2f}')} s CPU" for k, v in side.items()))
+    lines = [f"telemetry rig {tm['rig']}: {node('plant')}, {node('controller')} per sample in the loop "
+             f"(target <= {tm['target_ns_per_sample'] / 1000:g} us amortised)",
+             f"          {tm['blocks']} blocks, {tm['put_errors']} put errors; {how}"]
+    if tm.get("recorder") is not None:
+        what = tm["recording"] or "(no file)"
+        state = "complete" if tm["complete"] else "NOT complete"
+        lines.append(f"recording {what}: {state}, {tm['gaps']} gap(s); received/expected "
+                     + ", ".join(f"{k} {v.get('received_samples')}/{_f(v.get('expected_samples'), '{}')}"
+                                 for k, v in sorted(tm["streams"].items())))
+    if tm.get("web_url"):
+        lines.append(f"viewer    {tm['web_url']} (served while the recorder ran; a page opened then keeps "
+                     "what it got" + (f"; afterwards: rerun {tm['recording']}" if tm.get("recording") else "") + ")")
+    return lines

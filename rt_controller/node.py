@@ -135,9 +135,9 @@ class ControllerNode:
             self.meta["status"] = "failed"
             self.meta["reason"] = str(exc)
         finally:
+            self.meta["clamps"] = int(self.ctrl.clamps)     # before the publisher's END markers carry it
             if self.publisher is not None and hasattr(self.publisher, "close"):
                 self.publisher.close()
-            self.meta["clamps"] = int(self.ctrl.clamps)
             if o.records:
                 self.meta["counts"] = dict(self.counts)
                 rtnode.save_records(o.records, self.rec.columns, self.meta)

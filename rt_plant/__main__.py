@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 
 from hdd_hil import rtnode
@@ -22,9 +23,17 @@ def main(argv: list[str] | None = None) -> int:
                          "clock instead of counting against the controller (default: half a period)")
     ap.add_argument("--wall-clock", action="store_true",
                     help="never slip: a fixed wall-clock grid, every stall of either process counts")
+    from telemetry.hooks import add_node_options
+
+    add_node_options(ap)
     args = ap.parse_args(argv)
+    allowed = os.sched_getaffinity(0)           # before the node pins itself (zenoh's threads go elsewhere)
     try:
         from rt_plant.emulator import PlantEmulator, PlantOptions
+        from telemetry.hooks import factory_from_args, telemetry_requested
+
+        if telemetry_requested(args) and args.publisher:
+            raise UserError("--telemetry and --publisher: choose one")
 
         opts = PlantOptions(scenario=args.scenario, mode=args.mode, plant=args.plant, rate_hz=args.rate,
                             duration_s=args.duration, seed=args.seed, bus=args.bus, core=args.core, rt=args.rt,
@@ -32,7 +41,11 @@ def main(argv: list[str] | None = None) -> int:
                             records=args.records, autostart=args.autostart,
                             slip_us=math.inf if args.wall_clock else args.slip_us,
                             publisher_factory=rtnode.load_publisher(args.publisher))
-        return PlantEmulator(opts).run()
+        emu = PlantEmulator(opts)
+        if telemetry_requested(args):
+            opts.publisher_factory = factory_from_args(args, "plant", emu.scn, meta={"seed": emu.seed},
+                                                       allowed_cpus=allowed)
+        return emu.run()
     except (UserError, rtnode.NodeFailure) as exc:
         rtnode.say("plant", f"error: {exc}")
         return rtnode.EXIT_USAGE if isinstance(exc, UserError) else rtnode.EXIT_FAILED

@@ -239,8 +239,12 @@ def timing_stats(rd: RigData) -> dict:
                      "p999_us": float(np.percentile(v, 99.9)), "max_us": float(np.max(v)),
                      "hist": {"edges_us": [float(e) for e in TIMING_EDGES_US[:-1]] + ["inf"],
                               "counts": [int(c) for c in counts]}}
-        if "deadline_misses" in sd.x and sd.valid["deadline_misses"].any():
-            d["deadline_misses"] = int(np.nanmax(sd.x["deadline_misses"][sd.valid["deadline_misses"]]))
+        if "deadline_misses" in sd.x:
+            # NaN where the node does not measure it (the controller's timing: the plant's to count)
+            dm = sd.x["deadline_misses"][sd.valid["deadline_misses"]]
+            dm = dm[np.isfinite(dm)]
+            if dm.size:
+                d["deadline_misses"] = int(dm.max())
         out[node] = d
     return out
 

@@ -168,13 +168,15 @@ def test_junk_frames_counted_and_ignored() -> None:
         finally:
             bus.shutdown()
 
-    res = run(RunRequest(controller="idcarc", scenario="set1", mode="lockstep", bus=bus_spec()), on_start=inject)
+    # 0.1 s (1993 samples) so the run outlasts the injection even on a loaded machine
+    res = run(RunRequest(controller="idcarc", scenario="set1", mode="lockstep", bus=bus_spec(),
+                         duration_s=0.1), on_start=inject)
     d = res.summary["details"]
     # plant: unknown + extended + wrong-DLC command; controller: unknown + extended + wrong-DLC sample
     assert d["bad"] == {"plant": 9, "controller": 9}
     assert res.summary["frames"]["bad"] == 18
     # and ignored: the run is still exactly the offline simulation
-    scn = load_scenario("set1")
+    scn = load_scenario("set1", duration_s=0.1)
     ref = run_closed_loop(scn, "idcarc")
     assert np.array_equal(res.record.u, ref.u) and np.array_equal(res.record.y_m, ref.y_m)
 
