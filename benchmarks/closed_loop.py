@@ -5,7 +5,8 @@
 
 * single: plant + controller (+ quantization, recording) steps per second of
   ``run_closed_loop`` on set2 (target >= 100 000 steps/s);
-* batch: ``run_closed_loop`` over N perturbed plants stepped together; run-steps per
+* batch: ``run_closed_loop`` over N perturbed plants stepped together, recording what
+  the indices need (as ``hdd-hil robust`` does); run-steps per
   second = N x steps / wall time, with the one-off set-up (plant sampling, ZOH of every
   section of every plant, noise generation) reported apart (target >= 5 000 000 with
   N = 1000).
@@ -54,7 +55,7 @@ def main() -> int:
                   horizon=scn.n_steps + 2).reset(run_seeds(scn, a.runs))
             setup = time.perf_counter() - t0
             t0 = time.perf_counter()
-            run_closed_loop(scn, c, params=params, seeds=run_seeds(scn, a.runs))
+            run_closed_loop(scn, c, params=params, seeds=run_seeds(scn, a.runs), full_record=False)
             total = time.perf_counter() - t0
             setups.append(setup)
             rates.append(a.runs * scn.n_steps / max(total - setup, 1e-9))

@@ -42,10 +42,15 @@ class FloatOps:
     logical_not = staticmethod(_not_float)
 
 
+def _clip_array(x, lo, hi):
+    # two ufuncs: np.clip's Python-level wrapper costs ~5 us per call
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 class ArrayOps:
     """The same operations on numpy arrays (a batch)."""
 
-    clip = staticmethod(np.clip)
+    clip = staticmethod(_clip_array)
     copysign = staticmethod(np.copysign)
     exp = staticmethod(np.exp)
     sign = staticmethod(np.sign)

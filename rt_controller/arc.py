@@ -116,6 +116,8 @@ class ARC:
             if not design.theta_min[i] <= th0[i] <= design.theta_max[i]:
                 raise UserError(f"gains: theta0[{i}] = {th0[i]:g} lies outside the plant's bounds "
                                 f"[{design.theta_min[i]:g}, {design.theta_max[i]:g}] (paper-notes item 2)")
+        # per parameter: (index, Gamma_i, theta_min_i, theta_max_i)
+        self._channels = tuple((i, gains.gamma[i], design.theta_min[i], design.theta_max[i]) for i in range(4))
         # |theta_M| = |theta_max - theta_min| for the Remark's smooth robust term
         self._theta_M = math.sqrt(sum((hi - lo) ** 2 for lo, hi in zip(design.theta_min, design.theta_max)))
         self.reset()
@@ -145,20 +147,20 @@ class ARC:
         else:
             x2eq_d = ydd_d - g.k1 * de                          # x2eq' = y_d'' - k1 e'
             phi = (-x2eq_d, -x2, -ops.sign(x2), 1.0)            # phi, eq. (9)
-        lo, hi = self.design.theta_min, self.design.theta_max
         th = self.theta_hat
         u_a = 0.0
         k_pi = g.k_pi
-        for i in range(4):
-            if g.gamma[i] == 0.0:                               # not adapted (paper: Gamma2 = 0)
+        where, clip = ops.where, ops.clip
+        for i, gamma_i, lo, hi in self._channels:
+            if gamma_i == 0.0:                                  # not adapted (paper: Gamma2 = 0)
                 u_a = u_a - phi[i] * th[i]
                 continue
-            gt = g.gamma[i] * phi[i] * p                        # Gamma tau, tau = phi p (12)/(13)
+            th_i = th[i]
+            gt = gamma_i * phi[i] * p                           # Gamma tau, tau = phi p (12)/(13)
             # discontinuous projection, eq. (7): no motion out of the bounds
-            gt = ops.where(((th[i] >= hi[i]) & (gt > 0)) | ((th[i] <= lo[i]) & (gt < 0)), 0.0, gt)
-            th_eff = th[i] + k_pi * gt                           # eq. (21), PI reading (k = 0: DCARC/ARC)
-            u_a = u_a - phi[i] * th_eff                         # u_a = -phi^T theta, (10)/(13)
-            th[i] = ops.clip(th[i] + dt * gt, lo[i], hi[i])     # eq. (6) + P1 of (8)
+            gt = where(((th_i >= hi) & (gt > 0)) | ((th_i <= lo) & (gt < 0)), 0.0, gt)
+            u_a = u_a - phi[i] * (th_i + k_pi * gt)             # u_a = -phi^T theta_eff, (10)/(13)/(21)
+            th[i] = clip(th_i + dt * gt, lo, hi)                # eq. (6) + P1 of (8)
         if g.robust == "ks":
             u_s = -g.k_s * p                                    # u_s = -k_s p (Sec. IV.B)
         else:

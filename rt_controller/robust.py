@@ -59,7 +59,8 @@ def run_seeds(scn: Scenario, n: int) -> list[int]:
 
 def robust_run(scn: Scenario, controller: str, n: int, seed: int = 0, progress=None) -> tuple[Record, PlantParams]:
     params = sample_params(scn, n, seed)
-    rec = run_closed_loop(scn, controller, params=params, seeds=run_seeds(scn, n), progress=progress)
+    rec = run_closed_loop(scn, controller, params=params, seeds=run_seeds(scn, n), progress=progress,
+                          full_record=False)
     return rec, params
 
 

@@ -32,11 +32,13 @@ DIVERGE_M = 1e-2          # |e| beyond 10 mm (10 000 tracks, ~ the actuator stro
 
 
 def quantize_position_array(y):
-    return np.clip(np.round(y / POSITION_LSB_M), INT32_MIN, INT32_MAX) * POSITION_LSB_M
+    """bridge.codec.quantize_position for an array (round half to even, saturate)."""
+    return np.minimum(np.maximum(np.round(y / POSITION_LSB_M), INT32_MIN), INT32_MAX) * POSITION_LSB_M
 
 
 def quantize_current_array(u):
-    return np.clip(np.round(u / CURRENT_LSB_A), INT32_MIN, INT32_MAX) * CURRENT_LSB_A
+    """bridge.codec.quantize_current for an array (round half to even, saturate)."""
+    return np.minimum(np.maximum(np.round(u / CURRENT_LSB_A), INT32_MIN), INT32_MAX) * CURRENT_LSB_A
 
 
 def make_controller(name: str, scn: Scenario, trajectory, gains=None, n_runs: int | None = None,
@@ -87,8 +89,12 @@ class Record:
 
 def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, gains=None,
                     robust: str | None = None, params: PlantParams | None = None,
-                    seeds=None, progress=None) -> Record:
-    """Simulate ``controller`` on ``scn``; a batch when ``params.n_runs`` is set."""
+                    seeds=None, progress=None, full_record: bool = True) -> Record:
+    """Simulate ``controller`` on ``scn``; a batch when ``params.n_runs`` is set.
+
+    ``full_record=False`` keeps only what the indices need (y_m, u; the other columns
+    stay zero): the robust run's choice, a third faster for 1000 runs.
+    """
     n_runs = params.n_runs if params is not None else None
     traj = scn.trajectory()
     plant = Plant(scn.plant, scn.dt, scn.disturbance, params=params, delay_fraction=scn.delay_fraction,
@@ -120,19 +126,20 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
             yd = at(k * dt)[0]
             y_d[k] = yd
             target[k] = target_at(k * dt)
-            rec["y"][k] = y
             rec["y_m"][k] = y_m
             rec["u"][k] = u
-            rec["p"][k] = ctrl.p
-            rec["mode"][k] = ctrl.mode
-            rec["rro"][k] = s[2]
-            rec["nrro"][k] = s[3]
-            rec["f_d"][k] = s[4]
-            if batch:
-                for i in range(4):
-                    theta[k, i] = ctrl.theta_hat[i]
-            else:
-                theta[k] = ctrl.theta_hat
+            if full_record:
+                rec["y"][k] = y
+                rec["p"][k] = ctrl.p
+                rec["mode"][k] = ctrl.mode
+                rec["rro"][k] = s[2]
+                rec["nrro"][k] = s[3]
+                rec["f_d"][k] = s[4]
+                if batch:
+                    for i in range(4):
+                        theta[k, i] = ctrl.theta_hat[i]
+                else:
+                    theta[k] = ctrl.theta_hat
             if batch:
                 bad = ~np.isfinite(y_m) | (np.abs(y_m - yd) > DIVERGE_M)
                 diverged |= bad

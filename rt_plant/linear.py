@@ -111,35 +111,34 @@ class SplitGamma:
     """
 
     def __init__(self, alpha0: list[float], alpha1: list[float]):
-        self.cases = []
-        for a0, a1 in zip(alpha0, alpha1):
+        self.resonant = []        # (index, pole sigma + j omega, 1/alpha0, sigma/omega, 1/omega)
+        self.rigid = []           # (index, a) for 1/(s (s + a)), a >= 0
+        for i, (a0, a1) in enumerate(zip(alpha0, alpha1)):
             disc = a1 * a1 - 4.0 * a0
             if a0 == 0.0:
-                self.cases.append((False, complex(-a1), a1, 0.0, 0.0))
+                self.rigid.append((i, float(a1)))
             elif disc < 0:
                 sigma, omega = -a1 / 2.0, math.sqrt(-disc) / 2.0
-                self.cases.append((True, complex(sigma, omega), 1.0 / a0, sigma / omega, 1.0 / omega))
+                self.resonant.append((i, complex(sigma, omega), 1.0 / a0, sigma / omega, 1.0 / omega))
             else:
                 raise ValueError("SplitGamma: a block with real poles away from the origin "
                                  f"(alpha0={a0}, alpha1={a1}) is not supported")
 
     def eval(self, s: float, g1: list, g2: list) -> None:
-        cexp, expm1 = cmath.exp, math.expm1
-        i = 0
-        for resonant, lam, c1, c2, c3 in self.cases:
-            if resonant:
-                q = cexp(lam * s)
-                qi = q.imag
-                g1[i] = (1.0 - q.real + qi * c2) * c1
-                g2[i] = qi * c3
-            elif c1 > 0.0:            # rigid body with viscous pole at -a, c1 = a
-                h = -expm1(-c1 * s) / c1
+        cexp = cmath.exp
+        for i, lam, c1, c2, c3 in self.resonant:
+            q = cexp(lam * s)
+            qi = q.imag
+            g1[i] = (1.0 - q.real + qi * c2) * c1
+            g2[i] = qi * c3
+        for i, a in self.rigid:
+            if a > 0.0:               # rigid body with viscous pole at -a
+                h = -math.expm1(-a * s) / a
                 g2[i] = h
-                g1[i] = (s - h) / c1
+                g1[i] = (s - h) / a
             else:                     # double integrator
                 g2[i] = s
                 g1[i] = 0.5 * s * s
-            i += 1
 
 
 def discrete_response(P, G, n0, n1, f_hz, T) -> np.ndarray:

@@ -132,6 +132,8 @@ class Plant:
         self._h_stale = False   # True while h1, h2 hold a per-step tau's H, not the fixed one
         self._c = [(conv(np.broadcast_to(p.n0[b], self._shape())),
                     conv(np.broadcast_to(p.n1[b], self._shape()))) for b in range(nb)]
+        # per block, for the loop in step(): Phi, Gamma and the output row (n0, n1)
+        self._blocks = [self._coef[b] + self._c[b] for b in range(nb)]
         rb = p.rigid
         n0r, n1r = self._c[rb]
         # rigid-body velocity y_r' = n0 x2 + n1 x2', x2' = -alpha1 x2 (+ w, not counted)
@@ -143,6 +145,7 @@ class Plant:
         self._split = SplitGamma([float(v) for v in p.alpha0], [float(v) for v in p.alpha1]) \
             if self.n_runs is None else None
         self._nrro = nrro_filters(self.dist.nrro, self.dt)
+        self._nrro_c = [(f[6], f[7]) for f in self._nrro]
         self._hyst = bool(np.any(np.asarray(p.hyst_fc) > 0))
         if self._hyst and not np.all(np.asarray(p.hyst_fc) > 0):
             raise ValueError("hysteresis f_c must be > 0 for every plant of a batch, or 0 for all")
@@ -215,8 +218,11 @@ class Plant:
             for h, a, ph in self._rro:
                 rro += a * math.sin(h * self._w_s * t + ph)
         nrro = 0.0
-        for (_, _, _, _, _, _, c1, c2), z1, z2 in zip(self._nrro, self.z1, self.z2):
-            nrro = nrro + c1 * z1 + c2 * z2
+        z1, z2 = self.z1, self.z2
+        i = 0
+        for c1, c2 in self._nrro_c:
+            nrro = nrro + c1 * z1[i] + c2 * z2[i]
+            i += 1
         noise = self.dist.sensor_noise_m * self.noise_sensor[k] if self.noise_sensor is not None else 0.0
         y = self.y
         return y, y + rro + nrro + noise, rro, nrro, f_d, noise
@@ -268,12 +274,11 @@ class Plant:
         y = 0.0
         h1, h2 = self.h1, self.h2
         b = 0
-        for P11, P12, P21, P22, G1, G2 in self._coef:
+        for P11, P12, P21, P22, G1, G2, n0, n1 in self._blocks:
             a, c = x1[b], x2[b]
             a, c = P11 * a + P12 * c + G1 * w + h1[b] * du, P21 * a + P22 * c + G2 * w + h2[b] * du
             x1[b] = a
             x2[b] = c
-            n0, n1 = self._c[b]
             y = y + n0 * a + n1 * c
             b += 1
         if self._hyst:   # Dahl model, exact over this period's rigid-body displacement dx
