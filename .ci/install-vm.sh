@@ -6,28 +6,4 @@
 #   busybox-static      the initramfs's shell and tools
 # (The harness writes the initramfs cpio itself: no cpio package needed.)
 set -eu
-PKGS="qemu-system-x86 linux-image-amd64 busybox-static"
-missing=""
-for p in $PKGS; do
-    if ! dpkg-query -W -f '${Status}\n' "$p" 2>/dev/null | grep -q '^install ok installed$'; then
-        missing="$missing $p"
-    fi
-done
-if [ -z "$missing" ]; then
-    echo "install-vm: already installed:$(printf ' %s' $PKGS)"
-    exit 0
-fi
-if [ "$(id -u)" != 0 ]; then
-    echo "install-vm: need root to apt-get install$missing" >&2
-    exit 1
-fi
-echo "install-vm: installing$missing"
-export DEBIAN_FRONTEND=noninteractive
-# a fresh package index only when the cached one cannot find the packages
-# shellcheck disable=SC2086
-if ! apt-get install -y --no-install-recommends $missing; then
-    apt-get update
-    # shellcheck disable=SC2086
-    apt-get install -y --no-install-recommends $missing
-fi
-echo "install-vm: done"
+exec sh "$(dirname "$0")/../tools/apt-ensure.sh" install-vm qemu-system-x86 linux-image-amd64 busybox-static

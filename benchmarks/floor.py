@@ -26,18 +26,10 @@ except ImportError:  # run from a checkout without installing
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from hdd_hil import floor, rt  # noqa: E402
+from hdd_hil.cli import jsonable  # noqa: E402
 from hdd_hil.errors import UserError  # noqa: E402
 
 
-def _clean(x):
-    """JSON without NaN/Infinity: non-finite floats become None."""
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    return x
 
 
 def _spins(text: str) -> list[float]:
@@ -169,7 +161,7 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(_clean(r), indent=2))
+        print(json.dumps(jsonable(r), indent=2))
     else:
         print_text(r)
     return 0

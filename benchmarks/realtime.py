@@ -36,6 +36,7 @@ except ImportError:  # run from a checkout without installing
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from hdd_hil import floor  # noqa: E402
+from hdd_hil.cli import jsonable  # noqa: E402
 from hdd_hil.errors import UserError  # noqa: E402
 from hdd_hil.launcher import RunFailed, RunRequest, run  # noqa: E402
 
@@ -65,14 +66,6 @@ print(json.dumps({"core": core, "gaps_per_s_over_period": r["gaps_per_s_over_per
 """
 
 
-def _clean(x):
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    return x
 
 
 def _port() -> int:
@@ -318,7 +311,7 @@ def main(argv=None) -> int:
         print(f"realtime.py: error: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(_clean(rows), indent=2))
+        print(json.dumps(jsonable(rows), indent=2))
     else:
         print(table(rows))
     return 0

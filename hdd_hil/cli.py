@@ -14,20 +14,21 @@ import sys
 from .errors import UserError
 
 
-def _jsonable(o):
+def jsonable(o):
+    """``o`` made JSON-safe: non-finite floats -> None, numpy scalars -> Python."""
     if isinstance(o, float) and not math.isfinite(o):
         return None
     if isinstance(o, dict):
-        return {k: _jsonable(v) for k, v in o.items()}
+        return {k: jsonable(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
+        return [jsonable(v) for v in o]
     if hasattr(o, "item") and callable(o.item):
-        return _jsonable(o.item())
+        return jsonable(o.item())
     return o
 
 
 def print_json(doc) -> None:
-    print(json.dumps(_jsonable(doc), indent=2, allow_nan=False))
+    print(json.dumps(jsonable(doc), indent=2, allow_nan=False))
 
 
 def positive_float(text: str) -> float:

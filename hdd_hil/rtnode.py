@@ -29,6 +29,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -95,6 +96,45 @@ def add_common_args(ap: argparse.ArgumentParser, node: str) -> None:
     ap.add_argument("--publisher", metavar="MODULE:FACTORY",
                     help="telemetry publisher factory, called as FACTORY(records, meta) -> "
                          "callable(k) (with an optional close()); see docs/realtime.md")
+
+
+@dataclass
+class NodeOptions:
+    """What both node processes take (the plant and controller options add their own)."""
+
+    scenario: str
+    plant: str | None = None
+    rate_hz: float | None = None
+    duration_s: float | None = None
+    bus: str = "auto"
+    core: int | None = None
+    rt: bool = False
+    spin_us: float = 200.0
+    timeout_s: float = 2.0
+    ready_timeout_s: float = 60.0
+    records: str | None = None
+    publisher_factory: object = None
+
+
+def common_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The :class:`NodeOptions` fields from the arguments of :func:`add_common_args`."""
+    return dict(scenario=args.scenario, plant=args.plant, rate_hz=args.rate, duration_s=args.duration,
+                bus=args.bus, core=args.core, rt=args.rt, spin_us=args.spin_us, timeout_s=args.timeout,
+                ready_timeout_s=args.ready_timeout, records=args.records,
+                publisher_factory=load_publisher(args.publisher))
+
+
+def run_main(node: str, body: Callable[[], int]) -> int:
+    """A node main's error handling: a user mistake or a node failure is one line and an
+    exit status, never a traceback."""
+    try:
+        return body()
+    except (UserError, NodeFailure) as exc:
+        say(node, f"error: {exc}")
+        return EXIT_USAGE if isinstance(exc, UserError) else EXIT_FAILED
+    except KeyboardInterrupt:
+        say(node, "interrupted")
+        return 130
 
 
 def load_publisher(spec: str | None) -> Callable | None:

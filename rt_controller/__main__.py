@@ -21,29 +21,21 @@ def main(argv: list[str] | None = None) -> int:
     add_node_options(ap)
     args = ap.parse_args(argv)
     allowed = os.sched_getaffinity(0)           # before the node pins itself (zenoh's threads go elsewhere)
-    try:
+
+    def body() -> int:
         from rt_controller.node import ControllerNode, ControllerOptions
         from telemetry.hooks import factory_from_args, telemetry_requested
 
         if telemetry_requested(args) and args.publisher:
             raise UserError("--telemetry and --publisher: choose one")
-
-        opts = ControllerOptions(scenario=args.scenario, controller=args.controller, plant=args.plant,
-                                 rate_hz=args.rate, duration_s=args.duration, bus=args.bus, core=args.core,
-                                 rt=args.rt, spin_us=args.spin_us, timeout_s=args.timeout,
-                                 ready_timeout_s=args.ready_timeout, records=args.records,
-                                 publisher_factory=rtnode.load_publisher(args.publisher))
+        opts = ControllerOptions(**rtnode.common_options(args), controller=args.controller)
         node = ControllerNode(opts)
         if telemetry_requested(args):
             # the controller's name as the node reports it (meta "controller", e.g. IDCARC)
             opts.publisher_factory = factory_from_args(args, "controller", node.scn, allowed_cpus=allowed)
         return node.run()
-    except (UserError, rtnode.NodeFailure) as exc:
-        rtnode.say("controller", f"error: {exc}")
-        return rtnode.EXIT_USAGE if isinstance(exc, UserError) else rtnode.EXIT_FAILED
-    except KeyboardInterrupt:
-        rtnode.say("controller", "interrupted")
-        return 130
+
+    return rtnode.run_main("controller", body)
 
 
 if __name__ == "__main__":

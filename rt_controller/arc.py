@@ -39,11 +39,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from pathlib import Path
+
+import numpy as np
+
 from hdd_hil.config import Table, load_toml
 from hdd_hil.errors import UserError
 from hdd_hil.ops import ops_for
-
-from pathlib import Path
 
 GAINS_DIR = Path(__file__).parent / "gains"
 
@@ -123,14 +125,14 @@ class ARC:
         self.reset()
 
     def reset(self) -> None:
-        z = 0.0 if self.n_runs is None else __import__("numpy").zeros(self.n_runs)
+        z = 0.0 if self.n_runs is None else np.zeros(self.n_runs)
         self.theta_hat = [z + v for v in self.g.theta0]
         self.y_prev = z + self.traj.at(0.0)[0]
         self.p = z
         self.e = z                                              # e at k-1 (y(0) = y_d(0))
         self.u = z
         self.mode = MODE_SEEK
-        self.clamps = 0 if self.n_runs is None else __import__("numpy").zeros(self.n_runs, int)
+        self.clamps = 0 if self.n_runs is None else np.zeros(self.n_runs, int)
 
     def step(self, y, k: int):
         ops, g, dt = self._ops, self.g, self.dt

@@ -99,7 +99,7 @@ class MSC:
         target = self.traj.target_at(t)
         if target != self.target:                              # a new seek: back to PTOS
             self.target = target
-            self.following = self.following & False
+            self.following = self.following & False             # every run back to PTOS (bool or array)
         v = (y - self.y_prev) / dt                             # backward-difference velocity
         self.y_prev = y
         e_r = target - y                                       # remaining distance

@@ -41,20 +41,8 @@ CONSUMES = frozenset({ID_RUN_CONTROL, ID_POSITION_SAMPLE})
 
 
 @dataclass
-class ControllerOptions:
-    scenario: str
+class ControllerOptions(rtnode.NodeOptions):
     controller: str = "idcarc"
-    plant: str | None = None
-    rate_hz: float | None = None
-    duration_s: float | None = None
-    bus: str = "auto"
-    core: int | None = None
-    rt: bool = False
-    spin_us: float = 200.0
-    timeout_s: float = 2.0
-    ready_timeout_s: float = 60.0
-    records: str | None = None
-    publisher_factory: object = None
 
 
 class ControllerRecords:

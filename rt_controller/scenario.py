@@ -14,7 +14,7 @@ from pathlib import Path
 from hdd_hil.config import Table, load_toml
 from hdd_hil.errors import UserError
 from rt_plant.disturbance import Disturbance, ForceEvent
-from rt_plant.spec import Friction, PlantSpec, load_plant
+from rt_plant.spec import PlantSpec, load_plant
 
 from .trajectory import Hold, SmartSeek, Workload, shortest_duration
 
@@ -139,4 +139,4 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
     return replace(scn, duration_s=float(dur))
 
 
-__all__ = ["Scenario", "load_scenario", "scenario_names", "PAPER_SCENARIOS", "Friction"]
+__all__ = ["Scenario", "load_scenario", "scenario_names", "PAPER_SCENARIOS"]

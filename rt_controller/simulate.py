@@ -13,6 +13,7 @@ reference; for track following this is -PES). A run diverges when |e| exceeds
 """
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, field
 
@@ -117,10 +118,8 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
     at, target_at = traj.at, traj.target_at
     step_c, step_p = ctrl.step, plant.step
     dt = scn.dt
-    err = np.errstate(all="ignore") if batch else None
-    if err:
-        err.__enter__()
-    try:
+    # a batch keeps stepping runs that diverged (frozen below): silence their overflows
+    with np.errstate(all="ignore") if batch else contextlib.nullcontext():
         for k in range(n):
             u = qc(step_c(y_m, k))
             yd = at(k * dt)[0]
@@ -141,9 +140,9 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
                 else:
                     theta[k] = ctrl.theta_hat
             if batch:
-                bad = ~np.isfinite(y_m) | (np.abs(y_m - yd) > DIVERGE_M)
-                diverged |= bad
-                if diverged.any():
+                diverged |= ~np.isfinite(y_m) | (np.abs(y_m - yd) > DIVERGE_M)
+                any_diverged = diverged.any()
+                if any_diverged:
                     # freeze diverged runs at a finite value so they cannot overflow others' math
                     u = np.where(diverged, 0.0, u)
             elif not (abs(y_m - yd) <= DIVERGE_M):
@@ -152,13 +151,10 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
                 break
             s = step_p(u)
             y, y_m = s[0], qp(s[1])
-            if batch and diverged.any():
+            if batch and any_diverged:
                 y_m = np.where(diverged, yd, y_m)
             if progress is not None and k % 256 == 0:
                 progress(k)
-    finally:
-        if err:
-            err.__exit__(None, None, None)
     t = np.arange(n) * dt
     sl = slice(0, n_valid)
     return Record(dt=dt, t=t[sl], y=rec["y"][sl], y_m=rec["y_m"][sl], y_d=y_d[sl], target=target[sl],

@@ -28,30 +28,22 @@ def main(argv: list[str] | None = None) -> int:
     add_node_options(ap)
     args = ap.parse_args(argv)
     allowed = os.sched_getaffinity(0)           # before the node pins itself (zenoh's threads go elsewhere)
-    try:
+
+    def body() -> int:
         from rt_plant.emulator import PlantEmulator, PlantOptions
         from telemetry.hooks import factory_from_args, telemetry_requested
 
         if telemetry_requested(args) and args.publisher:
             raise UserError("--telemetry and --publisher: choose one")
-
-        opts = PlantOptions(scenario=args.scenario, mode=args.mode, plant=args.plant, rate_hz=args.rate,
-                            duration_s=args.duration, seed=args.seed, bus=args.bus, core=args.core, rt=args.rt,
-                            spin_us=args.spin_us, timeout_s=args.timeout, ready_timeout_s=args.ready_timeout,
-                            records=args.records, autostart=args.autostart,
-                            slip_us=math.inf if args.wall_clock else args.slip_us,
-                            publisher_factory=rtnode.load_publisher(args.publisher))
+        opts = PlantOptions(**rtnode.common_options(args), mode=args.mode, seed=args.seed,
+                            autostart=args.autostart, slip_us=math.inf if args.wall_clock else args.slip_us)
         emu = PlantEmulator(opts)
         if telemetry_requested(args):
             opts.publisher_factory = factory_from_args(args, "plant", emu.scn, meta={"seed": emu.seed},
                                                        allowed_cpus=allowed)
         return emu.run()
-    except (UserError, rtnode.NodeFailure) as exc:
-        rtnode.say("plant", f"error: {exc}")
-        return rtnode.EXIT_USAGE if isinstance(exc, UserError) else rtnode.EXIT_FAILED
-    except KeyboardInterrupt:
-        rtnode.say("plant", "interrupted")
-        return 130
+
+    return rtnode.run_main("plant", body)
 
 
 if __name__ == "__main__":

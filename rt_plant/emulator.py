@@ -52,25 +52,13 @@ CONSUMES = frozenset({ID_RUN_CONTROL, ID_CURRENT_COMMAND})
 
 
 @dataclass
-class PlantOptions:
-    scenario: str
+class PlantOptions(rtnode.NodeOptions):
     mode: str = "realtime"
-    plant: str | None = None
-    rate_hz: float | None = None
-    duration_s: float | None = None
     seed: int | None = None
-    bus: str = "auto"
-    core: int | None = None
-    rt: bool = False
-    spin_us: float = 200.0
-    timeout_s: float = 2.0
-    ready_timeout_s: float = 60.0
-    records: str | None = None
     autostart: bool = False
     #: a gap longer than this in the plant's own loop (it lost the CPU) pauses the
     #: virtual clock (the grid slips); None: half a period; math.inf: never (wall clock)
     slip_us: float | None = None
-    publisher_factory: object = None
     extra: dict = field(default_factory=dict)
 
 

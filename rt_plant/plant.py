@@ -227,13 +227,6 @@ class Plant:
         y = self.y
         return y, y + rro + nrro + noise, rro, nrro, f_d, noise
 
-    def set_arrival(self, tau: float) -> None:
-        """Prepare H(tau) for a command arriving ``tau * dt`` after the tick (one plant)."""
-        if tau == self.delay_fraction:
-            self.h1[:], self.h2[:] = self._h1_fixed, self._h2_fixed
-        else:
-            self._split.eval((1.0 - tau) * self.dt, self.h1, self.h2)
-
     def step(self, u, tau=None):
         """Advance one period; ``u`` arrives at ``tau * dt`` after the tick. See class doc."""
         ops = self._ops

@@ -24,6 +24,7 @@ node's own ``pub_ns`` column.
 """
 from __future__ import annotations
 
+import abc
 import math
 
 import numpy as np
@@ -40,8 +41,10 @@ def _meta(scn, extra: dict | None) -> dict:
     return m
 
 
-class _BlockHook:
-    """``hook(k)``: O(1); every ``block`` samples ``_emit(k0, k1)`` publishes samples k0..k1-1."""
+class _BlockHook(abc.ABC):
+    """``hook(k)``: O(1); every ``block`` samples ``_emit(k0, k1)`` publishes samples k0..k1-1.
+
+    Abstract: :class:`PlantHook` and :class:`ControllerHook` say how a block is built."""
 
     def __init__(self, session, own_session: bool, pub: Publisher):
         self.session, self._own, self.pub = session, own_session, pub
@@ -69,8 +72,9 @@ class _BlockHook:
         if upto - 1 > self.last:
             self.last = upto - 1
 
-    def _emit(self, k0: int, k1: int) -> None:  # pragma: no cover - overridden
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _emit(self, k0: int, k1: int) -> None:
+        """Build samples k0..k1-1 from the node's records and publish them."""
 
     def close(self, meta: dict | None = None) -> None:
         if self.closed:

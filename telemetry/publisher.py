@@ -99,26 +99,13 @@ class GroupWriter:
 
     # ------------------------------------------------------------ hot path
     def _record_measured(self, k: int, *values: float) -> None:
-        """Record sample ``k`` (one value per channel, in channel order)."""
+        """:meth:`_record_unmeasured`, timed into ``self.ns``."""
         t0 = _clock()
-        i = self._i
-        if i == 0:
-            self._first = k
-        elif k != self._next:
-            self._send(i)
-            i = 0
-            self._first = k
-        self._pack_row(self._buf, HEADER_SIZE + i * self._row_bytes, *values)
-        self._next = k + 1
-        i += 1
-        if i == self.block:
-            self._send(i)
-            i = 0
-        self._i = i
-        self.samples += 1
+        self._record_unmeasured(k, *values)
         self.ns += _clock() - t0
 
     def _record_unmeasured(self, k: int, *values: float) -> None:
+        """Record sample ``k`` (one value per channel, in channel order)."""
         i = self._i
         if i == 0:
             self._first = k
