@@ -8,6 +8,12 @@ then, after the send, the records of sample k (receive, encode and send times, t
 command, p, mode, theta^) and the telemetry hook.  The controller object is the one
 :func:`rt_controller.simulate.make_controller` builds for ``simulate``.
 
+Catch-up: a sample received more than one period after the last send means this
+process (or the plant) lost the CPU; then, after the step, the bus is read once more and
+if a newer sample is already queued the command just computed is not sent (it is
+superseded; recorded, ``tx_ns = -1``, counted as ``skipped``).  Every sample is still
+stepped, in order, as offline.
+
 The sample index k is the plant's 16-bit sequence number unwrapped: a sample whose
 sequence number is not newer than the last one (modulo 2**16) is stale (counted,
 ignored); a jump of more than one counts the samples in between as lost.
@@ -185,9 +191,9 @@ class ControllerNode:
         clamps = ctrl.clamps
         last_k = -1
         last16 = 0xFFFF
-        rx = stale = lost = 0
+        rx = stale = lost = skipped = 0
         carry = first
-        t_last = t_p = clock()
+        t_last = t_p = t_sent = clock()
         wake = 0
         reason = None
         while True:
@@ -225,10 +231,26 @@ class ControllerNode:
                 k = last_k + d
                 u = step(ym, k)
                 cl = ctrl.clamps
-                out.data = enc(seq, u, ctrl.mode, CLAMPED if cl != clamps else 0)
-                t_c = clock()
-                send(out)
-                t_tx = clock()
+                if t_rx - t_sent > T_ns:
+                    # late (more than a period since the last command went out): if a newer
+                    # sample is already queued, this command is superseded before it is sent
+                    # (the plant would only discard it): catch up without sending it
+                    carry = recv(0)
+                    if carry is not None and carry.arbitration_id == POS and carry.dlc == DLC8 \
+                            and not carry.is_extended_id and 0 < ((dec(carry.data)[0] - seq) & 0xFFFF) < 0x8000:
+                        t_c = clock()
+                        skipped += 1
+                        t_tx = -1
+                    else:
+                        out.data = enc(seq, u, ctrl.mode, CLAMPED if cl != clamps else 0)
+                        t_c = clock()
+                        send(out)
+                        t_tx = t_sent = clock()
+                else:
+                    out.data = enc(seq, u, ctrl.mode, CLAMPED if cl != clamps else 0)
+                    t_c = clock()
+                    send(out)
+                    t_tx = t_sent = clock()
                 # ---- after the send: records ----
                 clamps = cl
                 rx += 1
@@ -236,7 +258,7 @@ class ControllerNode:
                     lost += d - 1
                 last_k = k
                 last16 = seq
-                t_last = t_tx
+                t_last = t_rx if t_tx < 0 else t_tx
                 wake = t_rx + T_ns - spin_ns
                 A_rx[k] = t_rx
                 A_enc[k] = t_c
@@ -271,7 +293,8 @@ class ControllerNode:
                     c["other"] += 1
             else:
                 c[classify(msg, CONSUMES)] += 1
-        c.update(pos_received=c["stale"] + stale + rx, cmd_sent=rx, stale=c["stale"] + stale, lost=lost,
+        c.update(pos_received=c["stale"] + stale + rx, cmd_sent=rx - skipped, skipped=skipped,
+                 stale=c["stale"] + stale, lost=lost,
                  stalls=stalls, stalled_us=float(A_stall.sum()) / 1000)
         self.meta["stall_threshold_us"] = stall_thr / 1000
         self.meta["last_k"] = last_k

@@ -98,6 +98,8 @@ def test_realtime_10khz_report_is_consistent() -> None:
     assert fr["pos_sent"] == n
     assert fr["pos_received"] + d["samples_lost"] <= fr["pos_sent"]
     assert fr["cmd_sent"] == fr["cmd_received"]       # all arrived before the controller's STOPPED heartbeat
+    ccnt = res.controller_meta["counts"]
+    assert fr["cmd_sent"] == fr["pos_received"] - ccnt["stale"] - d["commands_skipped"]
     on_time = n - t["deadline_misses"]
     assert t["deadline_misses"] == d["late_applied"] + d["held_periods"]
     pcnt = res.plant_meta["counts"]
@@ -356,3 +358,68 @@ def test_plant_gives_up_on_a_silent_controller() -> None:
     emu, reason = _sim_plant(lambda k: [(20, k)] if k < 30 else [], duration_s=0.1, timeout_s=0.002)
     assert reason is not None and "no command from the controller for 20 periods" in reason
     assert emu.meta["n_run"] == 50
+
+
+# ------------------------------------------------------------------ the controller's catch-up
+class BacklogBus:
+    """Simulated time for the controller's loop: a clock that advances 1 us per read and a
+    bus that hands out frames once their time has come; sends are kept."""
+
+    def __init__(self, frames):
+        self.now = 0
+        self.frames = sorted(frames, key=lambda tf: tf[0])
+        self.sent: list[tuple[int, int]] = []
+
+    def clock(self) -> int:
+        self.now += 1000
+        return self.now
+
+    def recv(self, timeout=None):
+        if self.frames and self.frames[0][0] <= self.now:
+            return self.frames.pop(0)[1]
+        return None
+
+    def send(self, msg) -> None:
+        if msg.arbitration_id == codec.ID_CURRENT_COMMAND:
+            self.sent.append((self.now, codec.decode_current_command(bytes(msg.data))[0]))
+
+
+def test_controller_steps_a_backlog_but_sends_only_the_newest(monkeypatch) -> None:
+    """Samples 0-4 on time; 5-14 all queued at once, a quarter period after tick 14 (the
+    controller was away for ten
+    periods); 15-19 on time.  Every sample is stepped (the estimator sees each, as
+    offline); of the backlog only the newest command, 14's, is sent."""
+    import rt_controller.node as node_mod
+    from hdd_hil.rt import Waiter
+    from rt_controller.simulate import make_controller
+
+    T = 100_000   # 10 kHz
+    scn = load_scenario("timing", rate_hz=10_000, duration_s=0.01)
+    y = [1e-7 * ((7 * k) % 11 - 5) for k in range(20)]
+    at = [k * T for k in range(5)] + [14 * T + T // 4] * 10 + [k * T for k in range(15, 20)]
+    frames = [(t, rtnode_frame(codec.ID_POSITION_SAMPLE, codec.encode_position_sample(k, y[k])))
+              for k, t in enumerate(at)]
+    frames.append((21 * T, rtnode_frame(codec.ID_RUN_CONTROL, codec.encode_run_control(codec.RUN_STOP))))
+    bus = BacklogBus(frames)
+    monkeypatch.setattr(node_mod, "clock_ns", bus.clock)
+    node = node_mod.ControllerNode(node_mod.ControllerOptions(scenario="timing", rate_hz=10_000, duration_s=0.01,
+                                                              controller="idcarc"))
+    node.bus, node.sleeper = bus, Waiter(spin_ns=0)
+    assert node._loop(None) is None
+    sent = [seq for _, seq in bus.sent]
+    assert sent == [0, 1, 2, 3, 4, 14, 15, 16, 17, 18, 19]
+    c = node.counts
+    assert c["skipped"] == 9 and c["cmd_sent"] == 11 and c["pos_received"] == 20
+    rec = node.rec
+    assert np.all(rec.rx_ns[:20] > 0)
+    assert np.all(rec.tx_ns[5:14] == -1) and np.all(rec.tx_ns[[*range(5), *range(14, 20)]] > 0)
+    # the commands computed are those of the same controller stepped offline on the same samples
+    ref = make_controller("idcarc", scn, scn.trajectory())
+    y_q = [codec.decode_position_sample(codec.encode_position_sample(k, y[k]))[1] for k in range(20)]
+    assert np.array_equal(rec.u[:20], [ref.step(y_q[k], k) for k in range(20)])
+
+
+def rtnode_frame(arbitration_id: int, data: bytes) -> can.Message:
+    from hdd_hil.rtnode import frame
+
+    return frame(arbitration_id, data)
