@@ -30,6 +30,8 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+
 try:
     import hdd_hil  # noqa: F401
 except ImportError:  # run from a checkout without installing
@@ -43,26 +45,16 @@ from hdd_hil.launcher import RunFailed, RunRequest, run  # noqa: E402
 GROUP = "239.74.163.2"
 
 _FLOOR_CHILD = r"""
-import json, os, sys
+import json, sys
 from hdd_hil import floor
 from hdd_hil.rt import pin_to_core
 core, dur, period = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
 pin_to_core(core)
-mult = [2 ** i for i in range(15)]                    # gaps longer than 1, 2, 4, ... 16384 periods
-r = floor.measure_busy_loop(dur, thresholds_us=[m * period for m in mult], period_us=period)
-counts = [r["gaps"][floor._key(m * period)] for m in mult]
-# periods a loop spinning on this core could not run: a gap g in (m T, 2 m T] covers at least
-# m of them (lower bound from the histogram); the five worst gaps are known exactly
-lost = sum((counts[i] - (counts[i + 1] if i + 1 < len(mult) else 0)) * m for i, m in enumerate(mult))
-worst = sorted(r["worst_gaps_us"], reverse=True)
-for g in worst:
-    if g > period:
-        lost += int(g // period) - max(m for m in mult if m * period < g)
+r = floor.measure_busy_loop(dur, thresholds_us=[period], period_us=period, keep_gaps=True)
 print(json.dumps({"core": core, "gaps_per_s_over_period": r["gaps_per_s_over_period"],
                   "gaps_over_period": r["gaps_over_period"], "duration_s": r["duration_s"],
-                  "gaps_per_s": {k: v for k, v in r["gaps_per_s"].items()}, "max_gap_us": r["max_gap_us"],
-                  "worst_gaps_us": worst, "periods_lost": lost,
-                  "periods_lost_per_s": lost / r["duration_s"]}))
+                  "max_gap_us": r["max_gap_us"], "worst_gaps_us": r["worst_gaps_us"],
+                  "dropped": r["dropped"], "gap_list_ns": r["gap_list_ns"]}))
 """
 
 
@@ -144,11 +136,26 @@ def measure_floor(duration_s: float, period_us: float) -> dict:
         if p.returncode != 0:
             raise RuntimeError(f"floor child failed (exit {p.returncode})")
         per_core.append(json.loads(out))
+    T_ns = period_us * 1000
+    ctrl, plant = per_core[-1], per_core[0]
+    lengths = np.array([g for _, g in ctrl["gap_list_ns"]], dtype=float)
+    # the part of each controller-core gap during which the plant's core was running: a gap
+    # on both cores at once is the whole VM stopped, which the plant's clock slip absorbs
+    alone = (floor.alone_ns(ctrl["gap_list_ns"], plant["gap_list_ns"]).astype(float)
+             if len(per_core) > 1 else lengths)
+    dur = ctrl["duration_s"]
+    for c in per_core:
+        del c["gap_list_ns"]
     rates = [c["gaps_per_s_over_period"] for c in per_core]
     return {"period_us": period_us, "per_core": per_core,
             "gaps_per_s_over_period_max": max(rates), "gaps_per_s_over_period_mean": sum(rates) / len(rates),
-            "controller_core_gaps_per_s": per_core[-1]["gaps_per_s_over_period"],
-            "controller_core_periods_lost_per_s": per_core[-1]["periods_lost_per_s"]}
+            "controller_core_gaps_per_s": ctrl["gaps_per_s_over_period"],
+            # periods covered by the controller core's gaps longer than one period (a gap g covers g/T)
+            "controller_core_periods_lost_per_s": float(lengths.sum() / T_ns / dur),
+            # the same, counting only the time the plant's core was running meanwhile
+            "controller_alone_periods_lost_per_s": float(alone.sum() / T_ns / dur),
+            "controller_alone_gaps_per_s": float(np.count_nonzero(alone > T_ns) / dur),
+            "dropped": sum(c["dropped"] for c in per_core)}
 
 
 def one_rate(rate: float, args) -> dict:
@@ -214,6 +221,10 @@ def _one_rate(rate: float, args) -> dict:
         if d.get("loop_wall_s") else math.nan,
         "miss_ratio_to_floor_periods": (misses_per_s / fl["controller_core_periods_lost_per_s"]
                                         if fl["controller_core_periods_lost_per_s"] else math.inf),
+        "floor_alone_fraction": fl["controller_alone_periods_lost_per_s"] / rate,
+        "miss_ratio_to_floor_alone": (misses_per_s / fl["controller_alone_periods_lost_per_s"]
+                                      if fl["controller_alone_periods_lost_per_s"] else math.inf),
+        "commands_skipped": d.get("commands_skipped"),
         "frames": s["frames"],
     })
     row["miss_ratio_to_controller_stalls"] = (row["miss_rate"] / row["controller_stalled_fraction"]
@@ -228,7 +239,7 @@ def _f(x, fmt="{:.1f}"):
 def table(rows: list[dict]) -> str:
     head = (f"{'rate':>6} {'samples':>13} {'rtt p50':>7} {'p99':>7} {'p99.9':>8} {'max':>7} {'comp':>5} "
             f"{'miss%':>6} {'burst/s':>7} | {'gap/s':>5} {'gap%':>5} {'ratio':>6} {'b.rat':>5} {'lost%':>6} "
-            f"{'p.rat':>5} | {'c.stall%':>8} {'s.rat':>5} {'slip%':>6} | {'cyc50':>5} {'cyc99':>5} {'cyc999':>6} | other")
+            f"{'p.rat':>5} {'alone%':>6} {'a.rat':>5} | {'c.stall%':>8} {'s.rat':>5} {'slip%':>6} | {'cyc50':>5} {'cyc99':>5} {'cyc999':>6} | other")
     lines = [head, "-" * len(head)]
     for r in rows:
         ct = r.get("cyclictest") or {}
@@ -244,7 +255,8 @@ def table(rows: list[dict]) -> str:
             f"{pct(r['miss_rate']):>6} {_f(r['miss_bursts_per_s'], '{:.0f}'):>7} | "
             f"{_f(r['floor_gaps_per_s'], '{:.0f}'):>5} {pct(r['floor_gap_rate_per_period']):>5} "
             f"{_f(r['miss_ratio_to_floor'], '{:.2f}'):>6} {_f(r['burst_ratio_to_floor'], '{:.2f}'):>5} "
-            f"{pct(r['floor_lost_fraction']):>6} {_f(r['miss_ratio_to_floor_periods'], '{:.2f}'):>5} | "
+            f"{pct(r['floor_lost_fraction']):>6} {_f(r['miss_ratio_to_floor_periods'], '{:.2f}'):>5} "
+            f"{pct(r['floor_alone_fraction']):>6} {_f(r['miss_ratio_to_floor_alone'], '{:.2f}'):>5} | "
             f"{pct(r['controller_stalled_fraction']):>8} {_f(r['miss_ratio_to_controller_stalls'], '{:.2f}'):>5} "
             f"{pct(r['plant_slipped_fraction']):>6} | "
             f"{_f(ct.get('p50_us') if ok else None, '{:.0f}'):>5} {_f(ct.get('p99_us') if ok else None, '{:.0f}'):>5} "
@@ -261,6 +273,8 @@ def table(rows: list[dict]) -> str:
         "than one period per second,",
         "  gap% = the same per period, ratio = miss% / gap% (= misses/s / gaps/s), b.rat = bursts/s / gaps/s,",
         "  lost% = periods covered by the floor's gaps (a gap g covers g/T), p.rat = miss% / lost%;",
+        "  alone% = the same, only while the plant's core ran (a stall of both cores is the VM stopped: the "
+        "plant's clock slips, no miss), a.rat = miss% / alone%;",
         "in the run itself (share of the loop's wall time): c.stall% = the controller process lost the CPU while "
         "waiting (gaps > T/2),",
         "  s.rat = miss% / c.stall%; slip% = the plant process lost the CPU (its clock paused meanwhile);",
@@ -275,7 +289,9 @@ def table(rows: list[dict]) -> str:
                          f"{'met' if ok_rtt else 'NOT met'}; miss rate / floor gap rate "
                          f"{_f(r['miss_ratio_to_floor'], '{:.2f}')} <= 1.5: {'met' if ok_miss else 'NOT met'} "
                          f"(bursts / gaps {_f(r['burst_ratio_to_floor'], '{:.2f}')}; misses / periods the floor "
-                         f"lost {_f(r['miss_ratio_to_floor_periods'], '{:.2f}')}; misses / the controller's own "
+                         f"lost {_f(r['miss_ratio_to_floor_periods'], '{:.2f}')}; misses / periods the floor's "
+                         f"controller core lost alone {_f(r['miss_ratio_to_floor_alone'], '{:.2f}')}; "
+                         f"misses / the controller's own "
                          f"stalls in the run {_f(r['miss_ratio_to_controller_stalls'], '{:.2f}')})")
     return "\n".join(lines)
 

@@ -40,7 +40,7 @@ def _zeros_q(n: int) -> array:
 
 
 def measure_busy_loop(duration_s: float, thresholds_us=(20, 50, 100, 1000),
-                      period_us: float | None = None) -> dict:
+                      period_us: float | None = None, keep_gaps: bool = False) -> dict:
     """Spin reading the clock for ``duration_s``; report the gaps.
 
     A gap is the time between two consecutive clock reads.  Returns::
@@ -51,7 +51,12 @@ def measure_busy_loop(duration_s: float, thresholds_us=(20, 50, 100, 1000),
          "period_us", "gaps_per_s_over_period", "gaps_over_period",  # if period_us
          "max_gap_us", "worst_gaps_us": [5 largest],
          "iteration_us": {"p50", "p99", "p999", "max", "n"},  # last 2**20 iterations
-         "dropped"}                            # long gaps not stored (buffer full)
+         "dropped",                            # long gaps not stored (buffer full)
+         "gap_list_ns": [[end, length], ...]}  # if keep_gaps: every stored gap, in order
+
+    With ``keep_gaps`` every gap longer than the smallest threshold (or
+    ``period_us``) is returned with the clock value at its end, so that gaps
+    measured at the same time in other processes can be matched against it.
 
     Counts are exact unless ``dropped`` > 0 (then they are lower bounds).
     ``iteration_us`` is the loop's own iteration time, measurement included
@@ -66,6 +71,7 @@ def measure_busy_loop(duration_s: float, thresholds_us=(20, 50, 100, 1000),
     record_ns = int(min(limits) * 1000)
     cap = int(max(100_000, duration_s * 200_000))
     big = _zeros_q(cap)
+    big_end = _zeros_q(cap)
     ring = _zeros_q(_ITER_SAMPLES)
     mask = _ITER_SAMPLES - 1
     dur_ns = int(duration_s * 1e9)
@@ -85,6 +91,7 @@ def measure_busy_loop(duration_s: float, thresholds_us=(20, 50, 100, 1000),
             if g > record_ns:
                 if k < cap:
                     big[k] = g
+                    big_end[k] = now
                     k += 1
                 else:
                     dropped += 1
@@ -112,7 +119,51 @@ def measure_busy_loop(duration_s: float, thresholds_us=(20, 50, 100, 1000),
     res["worst_gaps_us"] = [float(x) / 1000 for x in np.sort(gaps)[::-1][:5]]
     res["iteration_us"] = summarize_us(iters, unit="ns")
     res["dropped"] = dropped
+    if keep_gaps:
+        res["gap_list_ns"] = [[int(big_end[j]), int(big[j])] for j in range(k)]
     return res
+
+
+def alone_ns(gaps, others) -> np.ndarray:
+    """For each gap ``[end, length]`` of ``gaps``, the part of it [ns] not covered by any
+    gap of ``others`` (lists as ``gap_list_ns`` of :func:`measure_busy_loop`).
+
+    Two busy loops measured at the same time on the two cores: a gap seen by both at
+    once is the whole machine stopped (the VM descheduled); the rest of a gap is time
+    one core alone lost.
+    """
+    g = np.asarray(gaps, dtype=np.int64).reshape(-1, 2)
+    o = np.asarray(others, dtype=np.int64).reshape(-1, 2)
+    out = g[:, 1].astype(np.int64).copy()
+    if not len(g) or not len(o):
+        return out
+    o_end = o[:, 0]
+    o_start = o_end - o[:, 1]
+    order = np.argsort(o_start)
+    o_start, o_end = o_start[order], o_end[order]
+    for i, (end, length) in enumerate(g):
+        start = end - length
+        # others that may overlap [start, end]: start before end, end after start
+        j1 = int(np.searchsorted(o_start, end, side="left"))
+        s_, e_ = o_start[:j1], o_end[:j1]
+        m = e_ > start
+        if not m.any():
+            continue
+        lo = np.maximum(s_[m], start)
+        hi = np.minimum(e_[m], end)
+        # union of the clipped intervals (they may overlap one another)
+        idx = np.argsort(lo)
+        lo, hi = lo[idx], hi[idx]
+        covered, cur_lo, cur_hi = 0, int(lo[0]), int(hi[0])
+        for a, b in zip(lo[1:], hi[1:]):
+            if a > cur_hi:
+                covered += cur_hi - cur_lo
+                cur_lo, cur_hi = int(a), int(b)
+            else:
+                cur_hi = max(cur_hi, int(b))
+        covered += cur_hi - cur_lo
+        out[i] = length - covered
+    return out
 
 
 def _key(t: float) -> str:

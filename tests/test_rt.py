@@ -215,6 +215,24 @@ def test_busy_loop_counts_are_consistent():
     assert all(a >= b for a, b in zip(rates, rates[1:]))
 
 
+def test_busy_loop_keeps_its_gaps():
+    r = floor.measure_busy_loop(0.2, thresholds_us=(1, 50), keep_gaps=True)
+    gl = np.asarray(r["gap_list_ns"]).reshape(-1, 2)
+    if r["dropped"] == 0:
+        assert len(gl) == r["gaps"]["1"]
+    assert np.all(gl[:, 1] > 1000) and np.all(np.diff(gl[:, 0]) > 0)
+    assert np.count_nonzero(gl[:, 1] > 50_000) == r["gaps"]["50"]
+
+
+def test_alone_ns_subtracts_the_other_cores_gaps():
+    # gaps as [end, length]: [0,10], [20,40], [100,110] against others [5,25], [30,35], [90,200]
+    gaps = [[10, 10], [40, 20], [110, 10]]
+    others = [[25, 20], [35, 5], [200, 110]]
+    assert floor.alone_ns(gaps, others).tolist() == [5, 10, 0]
+    assert floor.alone_ns(gaps, []).tolist() == [10, 20, 10]
+    assert floor.alone_ns([], others).tolist() == []
+
+
 def test_busy_loop_rejects_bad_args():
     with pytest.raises(UserError):
         floor.measure_busy_loop(0)
