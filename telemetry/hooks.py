@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import abc
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -322,6 +323,20 @@ def node_factory(node: str, *, rig: str, scenario, session_kwargs: dict | None, 
     return factory
 
 
+def sources(scenario: str, plant: str | None) -> dict:
+    """``scenario_source`` / ``plant_source`` for the recording's metadata: absolute paths
+    of the TOML files the run loaded, so that ``hdd-hil review`` reloads exactly them
+    (a scenario's name alone is wrong after ``--plant FILE`` or for a scenario given as a
+    relative path)."""
+    from rt_controller.scenario import resolve_scenario_path
+    from rt_plant.spec import resolve_plant_path
+
+    m = {"scenario_source": str(Path(resolve_scenario_path(scenario)).resolve())}
+    if plant:
+        m["plant_source"] = str(Path(resolve_plant_path(plant)).resolve())
+    return m
+
+
 def factory_from_args(args, node: str, scenario, *, controller: str | None = None, meta: dict | None = None,
                       allowed_cpus=None):
     """The node's ``publisher_factory`` from :func:`add_node_options`'s options (None when
@@ -347,12 +362,13 @@ def factory_from_args(args, node: str, scenario, *, controller: str | None = Non
     make_config(**kw)                    # endpoint and mode checks (raises UserError)
     own = getattr(args, "core", None)
     cpus = _telemetry_cpus(own, allowed_cpus)
+    m = dict(meta or {})
+    m.update(sources(args.scenario, args.plant))
     if getattr(args, "telemetry_inline", False):
         return node_factory(node, rig=rig, scenario=scenario, session_kwargs=kw, controller=controller,
-                            block=args.telemetry_block, meta=meta, wait_s=args.telemetry_wait, cpus=cpus)
+                            block=args.telemetry_block, meta=m, wait_s=args.telemetry_wait, cpus=cpus)
     from .sidecar import sidecar_factory
 
-    m = dict(meta or {})
     if controller:
         m["controller"] = controller
     scenario_args = {"scenario": args.scenario, "plant": args.plant, "rate_hz": args.rate,

@@ -39,7 +39,9 @@ The Python call overhead of ``record`` itself (~0.1 us) is outside that window;
 ``meta`` keys the review understands (all optional): ``controller``, ``scenario``
 (shipped name or TOML path), ``seed``, ``rate_hz``, ``duration_s``, ``plant``,
 ``track_pitch_m``, ``samples_per_rev``, ``indices`` (the run's own ``summarize``
-document, for comparison).
+document, for comparison), ``scenario_source`` / ``plant_source`` (absolute paths of
+the TOML files the run loaded: the review reloads those, see
+``telemetry.hooks.sources``).
 """
 from __future__ import annotations
 

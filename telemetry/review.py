@@ -280,12 +280,20 @@ def _gaps(rd: RigData) -> list:
 
 
 def _scenario(meta: dict):
+    """The run's scenario: the TOML files it loaded (``scenario_source``, ``plant_source``)
+    when they are still there, else the shipped scenario of that name."""
     name = meta.get("scenario")
-    if not name:
+    src = meta.get("scenario_source")
+    if src and not os.path.exists(src):
+        src = None
+    if not (name or src):
         return None, "no scenario in the recording's metadata"
+    plant = meta.get("plant_source")
+    if plant and not os.path.exists(plant):
+        return None, f"the run's plant file {plant} is gone"
     from rt_controller.scenario import load_scenario
     try:
-        return load_scenario(str(name), rate_hz=meta.get("rate_hz") or None,
+        return load_scenario(str(src or name), plant=plant or None, rate_hz=meta.get("rate_hz") or None,
                              duration_s=meta.get("duration_s") or None), None
     except UserError as exc:
         return None, str(exc)

@@ -368,3 +368,28 @@ def test_runner_hooks_publish_the_node_records():
     assert ends["hdd/rig0/controller/controller"]["meta"]["clamps"] == 3
     assert ends["hdd/rig0/plant/plant"]["samples"] == n
     assert ends["hdd/rig0/controller/controller"]["meta"]["controller"] == "IDCARC"
+
+
+def test_review_reloads_the_files_the_run_loaded(tmp_path):
+    """A run with --plant FILE and a scenario given as a path: the recording's metadata
+    carries both files, and the review reloads them, not the shipped scenario's plant."""
+    import shutil
+    from pathlib import Path
+
+    from telemetry import hooks, review
+
+    scn_file = tmp_path / "mine.toml"
+    shutil.copy("rt_controller/scenarios/set1.toml", scn_file)
+    meta = {"scenario": "set1", "rate_hz": 20_000.0, "duration_s": 0.01,
+            **hooks.sources(str(scn_file), "rt_plant/plants/modal_example.toml")}
+    assert Path(meta["scenario_source"]).is_absolute() and meta["scenario_source"] == str(scn_file.resolve())
+    scn, why = review._scenario(meta)
+    assert why is None
+    from rt_controller.scenario import load_scenario
+    want = load_scenario(str(scn_file), plant="rt_plant/plants/modal_example.toml")
+    assert scn.plant.name == want.plant.name != load_scenario("set1").plant.name
+    assert scn.plant.blocks == want.plant.blocks
+    # the plant file gone: a reason, not a silently different plant
+    meta["plant_source"] = str(tmp_path / "gone.toml")
+    scn, why = review._scenario(meta)
+    assert scn is None and "gone.toml" in why
