@@ -7,11 +7,13 @@
 For each rate, one after another:
   1. the floor: hdd_hil.floor.measure_busy_loop (period_us = one servo period) in two
      processes at once, pinned to cores 0 and 1 - the load pattern of a run, where the
-     plant and the controller each spin on one core; gaps longer than one period per
-     second, per core;
+     plant and the controller each spin on one core - for half the duration;
   2. cyclictest (Debian rt-tests) at the same interval, when installed;
   3. the run: ``hdd-hil run --mode realtime`` of the scenario at that rate on the
-     host-local bus (udp_multicast, TTL 0, its own port).
+     host-local bus (udp_multicast, TTL 0, its own port);
+  4. the floor again for the other half (the floor brackets the run: this VM's stalls
+     come and go by the minute); gaps longer than one period per second, per core, and
+     the periods they cover, also only the part while the other core ran.
 
 Reported: round-trip percentiles, compute time, deadline misses per period and per
 second, miss bursts (runs of consecutive misses) per second, the plant's own slips, and
@@ -125,8 +127,9 @@ class ForeignLoad:
                 "top": [{"comm": c, "pid": p, "cpu_s": u} for u, c, p in used[:3]]}
 
 
-def measure_floor(duration_s: float, period_us: float) -> dict:
-    """Busy-loop floor on both cores at once (cores 0 and 1 when there are two)."""
+def floor_windows(duration_s: float, period_us: float) -> list[dict]:
+    """One window of the busy-loop floor on both cores at once (cores 0 and 1 when there
+    are two): the children's documents, gap lists included, plant core first."""
     cores = [0, 1] if (os.cpu_count() or 1) >= 2 else [0]
     procs = [subprocess.Popen([sys.executable, "-c", _FLOOR_CHILD, str(c), repr(duration_s), repr(period_us)],
                               stdout=subprocess.PIPE, text=True) for c in cores]
@@ -136,18 +139,39 @@ def measure_floor(duration_s: float, period_us: float) -> dict:
         if p.returncode != 0:
             raise RuntimeError(f"floor child failed (exit {p.returncode})")
         per_core.append(json.loads(out))
+    return per_core
+
+
+def floor_stats(windows: list[list[dict]], period_us: float) -> dict:
+    """The floor over several windows (before and after the run): per-core gap rates, and
+    the periods the controller's core lost, all of it and the part while the plant's
+    core ran."""
     T_ns = period_us * 1000
-    ctrl, plant = per_core[-1], per_core[0]
-    lengths = np.array([g for _, g in ctrl["gap_list_ns"]], dtype=float)
-    # the part of each controller-core gap during which the plant's core was running: a gap
-    # on both cores at once is the whole VM stopped, which the plant's clock slip absorbs
-    alone = (floor.alone_ns(ctrl["gap_list_ns"], plant["gap_list_ns"]).astype(float)
-             if len(per_core) > 1 else lengths)
+    n_cores = len(windows[0])
+    per_core = []
+    for c in range(n_cores):
+        docs = [w[c] for w in windows]
+        dur = sum(d["duration_s"] for d in docs)
+        n_gaps = sum(d["gaps_over_period"] for d in docs)
+        per_core.append({"core": docs[0]["core"], "duration_s": dur, "gaps_over_period": n_gaps,
+                         "gaps_per_s_over_period": n_gaps / dur,
+                         "max_gap_us": max(d["max_gap_us"] for d in docs),
+                         "worst_gaps_us": sorted((g for d in docs for g in d["worst_gaps_us"]), reverse=True)[:5],
+                         "dropped": sum(d["dropped"] for d in docs)})
+    lengths, alone = [], []
+    for w in windows:
+        ctrl, plant = w[-1], w[0]
+        g = np.array([x for _, x in ctrl["gap_list_ns"]], dtype=float)
+        lengths.append(g)
+        # the part of each controller-core gap during which the plant's core was running: a gap
+        # on both cores at once is the whole VM stopped, which the plant's clock slip absorbs
+        alone.append(floor.alone_ns(ctrl["gap_list_ns"], plant["gap_list_ns"]).astype(float)
+                     if n_cores > 1 else g)
+    lengths, alone = np.concatenate(lengths), np.concatenate(alone)
+    ctrl = per_core[-1]
     dur = ctrl["duration_s"]
-    for c in per_core:
-        del c["gap_list_ns"]
     rates = [c["gaps_per_s_over_period"] for c in per_core]
-    return {"period_us": period_us, "per_core": per_core,
+    return {"period_us": period_us, "windows": len(windows), "per_core": per_core,
             "gaps_per_s_over_period_max": max(rates), "gaps_per_s_over_period_mean": sum(rates) / len(rates),
             "controller_core_gaps_per_s": ctrl["gaps_per_s_over_period"],
             # periods covered by the controller core's gaps longer than one period (a gap g covers g/T)
@@ -178,7 +202,7 @@ def one_rate(rate: float, args) -> dict:
 def _one_rate(rate: float, args) -> dict:
     period_us = 1e6 / rate
     load = ForeignLoad().start()
-    fl = measure_floor(args.duration, period_us)
+    before = floor_windows(args.duration / 2, period_us)
     foreign_floor = load.stop()
     ct = floor.run_cyclictest(args.duration, max(1, int(round(period_us))), core=1 if (os.cpu_count() or 1) > 1 else 0)
     req = RunRequest(controller=args.controller, scenario=args.scenario, mode="realtime", rate_hz=rate,
@@ -191,6 +215,12 @@ def _one_rate(rate: float, args) -> dict:
     except RunFailed as exc:
         failure, s = exc.reason, exc.summary
     foreign_run = load.stop()
+    load = ForeignLoad().start()
+    after = floor_windows(args.duration / 2, period_us)
+    f2 = load.stop()
+    foreign_floor = {**foreign_floor, "cores": max(foreign_floor["cores"], f2["cores"]),
+                     "top": foreign_floor["top"] or f2["top"]}
+    fl = floor_stats([before, after], period_us)
     row = {"rate_hz": rate, "period_us": period_us, "floor": fl, "cyclictest": ct, "failure": failure,
            "foreign_floor": foreign_floor, "foreign_run": foreign_run}
     if s is None:
@@ -269,7 +299,7 @@ def table(rows: list[dict]) -> str:
         "rtt: round trip at the plant (sample send -> command received), us; comp: controller decode + step + "
         "encode, us (p50);",
         "miss%: deadline misses per period; burst/s: runs of consecutive misses per second;",
-        "floor (busy loop on the controller's core, both cores spinning, just before the run): gap/s = gaps longer "
+        "floor (busy loop on the controller's core, both cores spinning, half before and half after the run): gap/s = gaps longer "
         "than one period per second,",
         "  gap% = the same per period, ratio = miss% / gap% (= misses/s / gaps/s), b.rat = bursts/s / gaps/s,",
         "  lost% = periods covered by the floor's gaps (a gap g covers g/T), p.rat = miss% / lost%;",
