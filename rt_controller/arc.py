@@ -29,7 +29,12 @@ a 2600-track seek of 1 ms (5 m/s peak, 250 tracks per sample) lags by ~0.7 sampl
 
 Discretisation: theta_hat[k+1] = clip(theta_hat[k] + T Proj(Gamma tau[k]), theta_min,
 theta_max) — forward Euler of (6) with the discontinuous projection (7), followed by a
-clip so that P1 of (8) holds exactly in discrete time. u[k] uses theta_hat[k].
+clip so that P1 of (8) holds exactly in discrete time. u[k] uses theta_hat[k]. Since
+theta_hat[k] lies within the bounds, Proj only zeroes a rate that drives an estimate
+already at a bound outwards, and the clip returns that same bound without it: in the
+update, clip(theta_hat + T Proj(x)) = clip(theta_hat + T x) exactly. So Proj(Gamma tau)
+is evaluated where it is used on its own, IDCARC's theta_eff (k != 0), and ARC and
+DCARC update with the clip alone (the same numbers, fewer operations).
 
 Generic over its numeric state: ``y`` may be a float (one loop) or an array of shape
 (n_runs,) (the batched robust verification); the same :meth:`step` serves both.
@@ -118,8 +123,15 @@ class ARC:
             if not design.theta_min[i] <= th0[i] <= design.theta_max[i]:
                 raise UserError(f"gains: theta0[{i}] = {th0[i]:g} lies outside the plant's bounds "
                                 f"[{design.theta_min[i]:g}, {design.theta_max[i]:g}] (paper-notes item 2)")
-        # per parameter: (index, Gamma_i, theta_min_i, theta_max_i)
-        self._channels = tuple((i, gains.gamma[i], design.theta_min[i], design.theta_max[i]) for i in range(4))
+        # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_hil.ops)
+        c = self._ops.const
+        # per parameter: (index, adapted, Gamma_i, theta_min_i, theta_max_i)
+        self._channels = tuple((i, gains.gamma[i] != 0.0, c(gains.gamma[i]), c(design.theta_min[i]),
+                                c(design.theta_max[i])) for i in range(4))
+        self._T, self._k1, self._k_pi = c(dt), c(gains.k1), c(gains.k_pi)
+        self._zero, self._one = c(0.0), c(1.0)
+        self._minus_k_s = c(-gains.k_s)
+        self._ilim, self._ilim_neg = c(i_max), c(-i_max)
         # |theta_M| = |theta_max - theta_min| for the Remark's smooth robust term
         self._theta_M = math.sqrt(sum((hi - lo) ** 2 for lo, hi in zip(design.theta_min, design.theta_max)))
         self.reset()
@@ -139,41 +151,45 @@ class ARC:
         t = k * dt
         y_d, yd_d, _ = self.traj.at(t)                          # y_d, y_d' at the sample (App. I)
         _, ydl_d, ydd_d = self.traj.at(t + self.lead_s)         # y_d', y_d'' where u will act
+        T, k1, zero = self._T, self._k1, self._zero             # dt, k1, 0 as operands
         e = y - y_d                                             # e = y - y_d
-        x2 = (y - self.y_prev) / dt                             # x2^: backward difference
-        de = (e - self.e) / dt                                  # e': the same difference of e
+        x2 = (y - self.y_prev) / T                              # x2^: backward difference
+        de = (e - self.e) / T                                   # e': the same difference of e
         self.y_prev = y
-        p = de + g.k1 * e                                       # p = e' + k1 e
+        p = de + k1 * e                                         # p = e' + k1 e
         if self.desired_regressor:
-            phi = (-ydd_d, -ydl_d, -ops.sign(ydl_d), 1.0)       # phi_d, eq. (13)
+            phi = (-ydd_d, -ydl_d, -ops.sign(ydl_d), self._one)  # phi_d, eq. (13)
         else:
-            x2eq_d = ydd_d - g.k1 * de                          # x2eq' = y_d'' - k1 e'
-            phi = (-x2eq_d, -x2, -ops.sign(x2), 1.0)            # phi, eq. (9)
+            x2eq_d = ydd_d - k1 * de                            # x2eq' = y_d'' - k1 e'
+            phi = (-x2eq_d, -x2, -ops.sign(x2), self._one)      # phi, eq. (9)
         th = self.theta_hat
-        u_a = 0.0
-        k_pi = g.k_pi
+        u_a = zero
+        k_pi = self._k_pi if g.k_pi else None                   # IDCARC's k (None: k = 0)
         where, clip = ops.where, ops.clip
-        for i, gamma_i, lo, hi in self._channels:
-            if gamma_i == 0.0:                                  # not adapted (paper: Gamma2 = 0)
+        for i, adapted, gamma_i, lo, hi in self._channels:
+            if not adapted:                                     # not adapted (paper: Gamma2 = 0)
                 u_a = u_a - phi[i] * th[i]
                 continue
             th_i = th[i]
             gt = gamma_i * phi[i] * p                           # Gamma tau, tau = phi p (12)/(13)
-            # discontinuous projection, eq. (7): no motion out of the bounds
-            gt = where(((th_i >= hi) & (gt > 0)) | ((th_i <= lo) & (gt < 0)), 0.0, gt)
-            u_a = u_a - phi[i] * (th_i + k_pi * gt)             # u_a = -phi^T theta_eff, (10)/(13)/(21)
-            th[i] = clip(th_i + dt * gt, lo, hi)                # eq. (6) + P1 of (8)
+            if k_pi is None:                                    # ARC, DCARC: theta_eff = theta_hat
+                u_a = u_a - phi[i] * th_i                       # u_a = -phi^T theta_hat, (10)/(13)
+            else:                                               # IDCARC: theta_hat + k Proj(Gamma tau)
+                # discontinuous projection, eq. (7): no motion out of the bounds
+                gt = where(((th_i >= hi) & (gt > zero)) | ((th_i <= lo) & (gt < zero)), zero, gt)
+                u_a = u_a - phi[i] * (th_i + k_pi * gt)         # u_a = -phi^T theta_eff, (21)
+            # eq. (6) + P1 of (8); the clip also does Proj's part of the update (module doc)
+            th[i] = clip(th_i + T * gt, lo, hi)
         if g.robust == "ks":
-            u_s = -g.k_s * p                                    # u_s = -k_s p (Sec. IV.B)
+            u_s = self._minus_k_s * p                           # u_s = -k_s p (Sec. IV.B)
         else:
             norm_phi = (phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2] + 1.0) ** 0.5
             h = self._theta_M * norm_phi + g.delta_d            # Remark: h >= |theta_M||phi| + delta_d
             u_s = -(g.k2 + h * h / (4.0 * g.eps)) * p           # u_s1 + u_s2
         u = u_a + u_s                                           # eq. (10)
-        ilim = self.i_max
-        clamped = (u > ilim) | (u < -ilim)
-        self.clamps = self.clamps + clamped
-        u = ops.clip(u, -ilim, ilim)
+        clamped = abs(u) > self._ilim                           # u > i_max or u < -i_max
+        self.clamps += clamped
+        u = ops.clip(u, self._ilim_neg, self._ilim)
         self.p, self.e, self.u = p, e, u
         self.mode = MODE_SEEK if t < self.traj.end_s else MODE_FOLLOW
         return u

@@ -79,6 +79,16 @@ class MSC:
         self.y_l = self.a_max / self.k1p                       # linear-zone half width
         self.switch_dist = gains.switch_tracks * track_pitch_m
         self.theta_hat = (design.J, design.B, 0.0, 0.0)       # fixed nominal model (telemetry)
+        # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_hil.ops)
+        c = self._ops.const
+        self._T, self._J, self._B, self._one, self._zero = c(dt), c(design.J), c(design.B), c(1.0), c(0.0)
+        self._k1_k2, self._k2p, self._y_l = c(self.k1p / self.k2p), c(self.k2p), c(self.y_l)
+        self._2alpha_a, self._a_k2 = c(2.0 * gains.alpha * self.a_max), c(self.a_max / self.k2p)
+        self._a_max, self._a_min = c(self.a_max), c(-self.a_max)
+        self._switch_dist, self._switch_v = c(self.switch_dist), c(gains.switch_velocity)
+        self._k_s, self._k1 = c(gains.k_s), c(gains.k1)
+        self._k_int = c(dt * gains.k_s * gains.k1 * gains.k_i)            # T k_s k1 k_i
+        self._ilim, self._ilim_neg = c(i_max), c(-i_max)
         self.reset()
 
     def reset(self) -> None:
@@ -94,33 +104,33 @@ class MSC:
         self.clamps = 0 if self.n_runs is None else np.zeros(self.n_runs, int)
 
     def step(self, y, k: int):
-        ops, g, dt = self._ops, self.g, self.dt
+        ops, dt = self._ops, self.dt
         t = k * dt
         target = self.traj.target_at(t)
         if target != self.target:                              # a new seek: back to PTOS
             self.target = target
             self.following = self.following & False             # every run back to PTOS (bool or array)
-        v = (y - self.y_prev) / dt                             # backward-difference velocity
+        v = (y - self.y_prev) / self._T                        # backward-difference velocity
         self.y_prev = y
         e_r = target - y                                       # remaining distance
         # PTOS velocity profile f(e_r) and seek law
         mag = abs(e_r)
-        lin = (self.k1p / self.k2p) * e_r
-        nonlin = ops.copysign(1.0, e_r) * ((2.0 * g.alpha * self.a_max * ops.where(mag > self.y_l, mag, self.y_l)) ** 0.5
-                                           - self.a_max / self.k2p)
-        f = ops.where(mag <= self.y_l, lin, nonlin)
-        a_cmd = ops.clip(self.k2p * (f - v), -self.a_max, self.a_max)
-        u_seek = self.design.J * a_cmd + self.design.B * v
+        y_l = self._y_l
+        lin = self._k1_k2 * e_r                                # (k1/k2) e_r
+        nonlin = ops.copysign(self._one, e_r) * ((self._2alpha_a * ops.where(mag > y_l, mag, y_l)) ** 0.5
+                                                 - self._a_k2)  # sgn(e) (sqrt(2 alpha a_max |e|) - a_max/k2)
+        f = ops.where(mag <= y_l, lin, nonlin)
+        a_cmd = ops.clip(self._k2p * (f - v), self._a_min, self._a_max)
+        u_seek = self._J * a_cmd + self._B * v
         # linear track following (PI + lead on e_r), bumpless at the switch
-        switch = (mag < self.switch_dist) & (abs(v) < g.switch_velocity) & ops.logical_not(self.following)
-        u_fb = g.k_s * (g.k1 * e_r - v)
-        self.I = ops.where(switch, 0.0, self.I)                 # integrator starts empty at the switch
+        switch = (mag < self._switch_dist) & (abs(v) < self._switch_v) & ops.logical_not(self.following)
+        u_fb = self._k_s * (self._k1 * e_r - v)
+        self.I = ops.where(switch, self._zero, self.I)          # integrator starts empty at the switch
         self.following = self.following | switch
         u = ops.where(self.following, u_fb + self.I, u_seek)
-        self.I = ops.where(self.following, self.I + dt * g.k_s * g.k1 * g.k_i * e_r, self.I)
-        ilim = self.i_max
-        self.clamps = self.clamps + ((u > ilim) | (u < -ilim))
-        u = ops.clip(u, -ilim, ilim)
+        self.I = ops.where(self.following, self.I + self._k_int * e_r, self.I)   # I += T k_s k1 k_i e_r
+        self.clamps += abs(u) > self._ilim                      # u > i_max or u < -i_max
+        u = ops.clip(u, self._ilim_neg, self._ilim)
         y_d = self.traj.at(t)[0]
         self.e = y - y_d
         self.p = -e_r

@@ -32,14 +32,27 @@ CONTROLLERS = ("arc", "dcarc", "idcarc", "msc")
 DIVERGE_M = 1e-2          # |e| beyond 10 mm (10 000 tracks, ~ the actuator stroke): diverged
 
 
-def quantize_position_array(y):
-    """bridge.codec.quantize_position for an array (round half to even, saturate)."""
-    return np.minimum(np.maximum(np.round(y / POSITION_LSB_M), INT32_MIN), INT32_MAX) * POSITION_LSB_M
+def _quantizer(lsb: float):
+    # 0-d operands (numpy takes Python floats on a slower path) and one result array
+    # written in place: raw = rint(x / lsb), saturated to int32, times lsb
+    lsb_, lo, hi = (np.array(float(v)) for v in (lsb, INT32_MIN, INT32_MAX))
+
+    def quantize(x):
+        q = np.divide(x, lsb_)
+        if q.ndim == 0:                    # a scalar
+            return np.minimum(np.maximum(np.rint(q), lo), hi) * lsb_
+        np.rint(q, out=q)                  # round half to even, as np.round
+        np.maximum(q, lo, out=q)
+        np.minimum(q, hi, out=q)
+        q *= lsb_
+        return q
+    return quantize
 
 
-def quantize_current_array(u):
-    """bridge.codec.quantize_current for an array (round half to even, saturate)."""
-    return np.minimum(np.maximum(np.round(u / CURRENT_LSB_A), INT32_MIN), INT32_MAX) * CURRENT_LSB_A
+#: bridge.codec.quantize_position for an array (round half to even, saturate).
+quantize_position_array = _quantizer(POSITION_LSB_M)
+#: bridge.codec.quantize_current for an array (round half to even, saturate).
+quantize_current_array = _quantizer(CURRENT_LSB_A)
 
 
 def make_controller(name: str, scn: Scenario, trajectory, gains=None, n_runs: int | None = None,
@@ -94,7 +107,8 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
     """Simulate ``controller`` on ``scn``; a batch when ``params.n_runs`` is set.
 
     ``full_record=False`` keeps only what the indices need (y_m, u; the other columns
-    stay zero): the robust run's choice, a third faster for 1000 runs.
+    are read-only zeros, allocating nothing): the robust run's choice, a third faster
+    for 1000 runs.
     """
     n_runs = params.n_runs if params is not None else None
     traj = scn.trajectory()
@@ -105,8 +119,11 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
     n = scn.n_steps
     batch = n_runs is not None
     shape = (n, n_runs) if batch else (n,)
-    rec = {k: np.zeros(shape) for k in ("y", "y_m", "u", "p", "mode", "rro", "nrro", "f_d")}
-    theta = np.zeros((n, 4, n_runs) if batch else (n, 4))
+    kept = ("y_m", "u") if not full_record else ("y", "y_m", "u", "p", "mode", "rro", "nrro", "f_d")
+    rec = {k: np.zeros(shape) if k in kept else np.broadcast_to(0.0, shape)
+           for k in ("y", "y_m", "u", "p", "mode", "rro", "nrro", "f_d")}
+    theta_shape = (n, 4, n_runs) if batch else (n, 4)
+    theta = np.zeros(theta_shape) if full_record else np.broadcast_to(0.0, theta_shape)
     y_d = np.zeros(n)
     target = np.zeros(n)
     qp = quantize_position_array if batch else quantize_position
@@ -118,6 +135,8 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
     at, target_at = traj.at, traj.target_at
     step_c, step_p = ctrl.step, plant.step
     dt = scn.dt
+    diverge_m = np.array(DIVERGE_M) if batch else DIVERGE_M     # 0-d: see hdd_hil.ops.const
+    rec_y_m, rec_u = rec["y_m"], rec["u"]
     # a batch keeps stepping runs that diverged (frozen below): silence their overflows
     with np.errstate(all="ignore") if batch else contextlib.nullcontext():
         for k in range(n):
@@ -125,8 +144,8 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
             yd = at(k * dt)[0]
             y_d[k] = yd
             target[k] = target_at(k * dt)
-            rec["y_m"][k] = y_m
-            rec["u"][k] = u
+            rec_y_m[k] = y_m
+            rec_u[k] = u
             if full_record:
                 rec["y"][k] = y
                 rec["p"][k] = ctrl.p
@@ -140,12 +159,12 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
                 else:
                     theta[k] = ctrl.theta_hat
             if batch:
-                diverged |= ~np.isfinite(y_m) | (np.abs(y_m - yd) > DIVERGE_M)
+                diverged |= ~(np.abs(y_m - yd) <= diverge_m)     # as below: also NaN
                 any_diverged = diverged.any()
                 if any_diverged:
                     # freeze diverged runs at a finite value so they cannot overflow others' math
                     u = np.where(diverged, 0.0, u)
-            elif not (abs(y_m - yd) <= DIVERGE_M):
+            elif not (abs(y_m - yd) <= diverge_m):
                 diverged = True
                 n_valid = k + 1
                 break

@@ -27,7 +27,10 @@ Generic over its numeric state. The same :meth:`Plant.step` runs on plain floats
 plant, for the real-time loop) and on numpy arrays of shape (n_runs,) (a batch of
 perturbed plants stepped together, for the robust verification): the numeric
 operations come from ``self._ops`` (:mod:`hdd_hil.ops`); there is no
-second, batched copy of the math.
+second, batched copy of the math. Data layout: a single plant keeps one float per
+section (lists ``x1``, ``x2``) and loops over its sections; a batch stacks the sections
+into (sections, runs) arrays, so the same loop body runs once on all of them and
+``ops.sum_rows`` adds the sections' outputs (in the order the float loop adds them).
 """
 from __future__ import annotations
 
@@ -126,14 +129,28 @@ class Plant:
         self._coef = [tuple(conv(M[b]) for M in (P11, P12, P21, P22, G1, G2)) for b in range(nb)]
         self._P = (P11, P12, P21, P22)
         self._G = (G1, G2)
-        self.h1 = [conv(H1[b]) for b in range(nb)]
-        self.h2 = [conv(H2[b]) for b in range(nb)]
-        self._h1_fixed, self._h2_fixed = list(self.h1), list(self.h2)
-        self._h_stale = False   # True while h1, h2 hold a per-step tau's H, not the fixed one
         self._c = [(conv(np.broadcast_to(p.n0[b], self._shape())),
                     conv(np.broadcast_to(p.n1[b], self._shape()))) for b in range(nb)]
-        # per block, for the loop in step(): Phi, Gamma and the output row (n0, n1)
-        self._blocks = [self._coef[b] + self._c[b] for b in range(nb)]
+        if self.n_runs is None:
+            # per section, for the loop in step(): Phi, Gamma, the output row (n0, n1) and
+            # the section's index into the state x1, x2 and the split-period terms h1, h2
+            self._sections = [self._coef[b] + self._c[b] + (b,) for b in range(nb)]
+            self.h1 = [float(H1[b]) for b in range(nb)]
+            self.h2 = [float(H2[b]) for b in range(nb)]
+            self._h1_fixed, self._h2_fixed = list(self.h1), list(self.h2)
+        else:
+            # a batch: every section at once, (sections, runs) arrays; index: all rows
+            n0s = np.array([c[0] for c in self._c])
+            n1s = np.array([c[1] for c in self._c])
+            self._sections = [(P11, P12, P21, P22, G1, G2, n0s, n1s, slice(None))]
+            self.h1, self.h2 = H1, H2          # fixed: a batch steps at delay_fraction only
+        self._h_stale = False   # True while h1, h2 hold a per-step tau's H, not the fixed one
+        # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_hil.ops)
+        c = self._ops.const
+        self._tau = (c(self.delay_fraction), c(1.0 - self.delay_fraction))
+        self._zero, self._one = c(0.0), c(1.0)
+        self._ilim_neg = -p.current_limit
+        self._neg_sigma = -p.hyst_sigma
         rb = p.rigid
         n0r, n1r = self._c[rb]
         # rigid-body velocity y_r' = n0 x2 + n1 x2', x2' = -alpha1 x2 (+ w, not counted)
@@ -144,7 +161,8 @@ class Plant:
         self._v_band = float(self._v_band) if self.n_runs is None else np.broadcast_to(self._v_band, self._shape()).copy()
         self._split = SplitGamma([float(v) for v in p.alpha0], [float(v) for v in p.alpha1]) \
             if self.n_runs is None else None
-        self._nrro = nrro_filters(self.dist.nrro, self.dt)
+        self._nrro = [tuple(c(v) for v in f) for f in nrro_filters(self.dist.nrro, self.dt)]
+        self._force = self.dist.force
         self._nrro_c = [(f[6], f[7]) for f in self._nrro]
         self._hyst = bool(np.any(np.asarray(p.hyst_fc) > 0))
         if self._hyst and not np.all(np.asarray(p.hyst_fc) > 0):
@@ -158,6 +176,7 @@ class Plant:
         self._rro_table = array("d", [sum(a * math.sin(h * 2.0 * math.pi * j / self._rro_n + ph)
                                           for h, a, ph in self._rro) for j in range(self._rro_n)]) \
             if self._rro_n else None
+        self._runout = bool(self._rro or self._nrro)      # else rro = nrro = 0 in y_m
         self.reset(0)
 
     # ------------------------------------------------------------------ helpers
@@ -170,12 +189,17 @@ class Plant:
     def _zeros(self):
         return 0.0 if self.n_runs is None else np.zeros(self.n_runs)
 
-    def _normals(self, seeds) -> object:
-        """Unit normals for k = 0 .. horizon-1: an ``array('d')`` or a (horizon, n) array."""
+    def _normals(self, seeds, scale: float | None = None) -> object:
+        """Normals (times ``scale``) for k = 0 .. horizon-1: an ``array('d')`` or a
+        (horizon, n) array."""
         if self.n_runs is None:
-            return array("d", np.random.default_rng(seeds).standard_normal(self.horizon))
+            v = np.random.default_rng(seeds).standard_normal(self.horizon)
+            return array("d", v if scale is None else scale * v)
         cols = [np.random.default_rng(s).standard_normal(self.horizon) for s in seeds]
-        return np.stack(cols, axis=1)
+        v = np.stack(cols, axis=1)
+        if scale is not None:
+            v *= scale
+        return v
 
     # ------------------------------------------------------------------ public
     def reset(self, seed=0):
@@ -192,11 +216,18 @@ class Plant:
             if len(seeds) != self.n_runs:
                 raise ValueError(f"{len(seeds)} seeds for {self.n_runs} runs")
             seeds_of = lambda i: [np.random.SeedSequence([int(s), i]) for s in seeds]  # noqa: E731
-        self.noise_sensor = self._normals(seeds_of(0)) if self.dist.sensor_noise_m > 0 else None
+        sigma_n = self.dist.sensor_noise_m
+        # sensor noise n[k] = sigma_n * (unit normal k), m
+        self.noise_sensor = None if sigma_n <= 0 else \
+            self._normals(seeds_of(0), scale=sigma_n)
         self.noise_nrro = [self._normals(seeds_of(1 + i)) for i in range(len(self._nrro))]
         z = self._zeros
-        self.x1 = [z() for _ in range(self.nb)]
-        self.x2 = [z() for _ in range(self.nb)]
+        if self.n_runs is None:
+            self.x1 = [0.0] * self.nb
+            self.x2 = [0.0] * self.nb
+        else:                    # sections stacked: row b is section b (x1[b] as for floats)
+            self.x1 = np.zeros((self.nb, self.n_runs))
+            self.x2 = np.zeros((self.nb, self.n_runs))
         self.z1 = [z() for _ in self._nrro]
         self.z2 = [z() for _ in self._nrro]
         self.u_old = z()
@@ -223,64 +254,67 @@ class Plant:
         for c1, c2 in self._nrro_c:
             nrro = nrro + c1 * z1[i] + c2 * z2[i]
             i += 1
-        noise = self.dist.sensor_noise_m * self.noise_sensor[k] if self.noise_sensor is not None else 0.0
+        noise = self.noise_sensor[k] if self.noise_sensor is not None else 0.0
         y = self.y
-        return y, y + rro + nrro + noise, rro, nrro, f_d, noise
+        if self._runout:
+            return y, y + rro + nrro + noise, rro, nrro, f_d, noise
+        return y, y + noise, rro, nrro, f_d, noise          # rro = nrro = 0: the same y_m
 
     def step(self, u, tau=None):
         """Advance one period; ``u`` arrives at ``tau * dt`` after the tick. See class doc."""
         ops = self._ops
         p = self.params
         dt = self.dt
-        if tau is None:
-            tau = self.delay_fraction
-        if tau != self.delay_fraction:
+        if tau is None or tau == self.delay_fraction:
+            if self._h_stale:   # an earlier per-step tau overwrote H: back to H(delay_fraction)
+                self.h1[:], self.h2[:] = self._h1_fixed, self._h2_fixed
+                self._h_stale = False
+            tau, tau_c = self._tau                                  # tau, 1 - tau
+        else:
             if self._split is None:
                 raise ValueError("a per-step arrival fraction needs a single plant; "
                                  "a batch uses its fixed delay_fraction")
             self._split.eval((1.0 - tau) * dt, self.h1, self.h2)
             self._h_stale = True
-        elif self._h_stale:   # an earlier per-step tau overwrote H: back to H(delay_fraction)
-            self.h1[:], self.h2[:] = self._h1_fixed, self._h2_fixed
-            self._h_stale = False
-        ilim = p.current_limit
-        u_new = ops.clip(u, -ilim, ilim)
+            tau_c = 1.0 - tau
+        u_new = ops.clip(u, self._ilim_neg, p.current_limit)
         u_old = self.u_old
-        f_d = force_at(self.dist.force, self.t) if self.dist.force else 0.0
+        f_d = force_at(self._force, self.t) if self._force else 0.0
         rb = p.rigid
         x1, x2 = self.x1, self.x2
         # forces at the tick, held over the period; v = rigid-body velocity
         v = self._rv * x2[rb]
         F_hys = self.F_hys
         F_v = p.viscous * v
-        applied = u_old * tau + u_new * (1.0 - tau) + f_d - F_hys - F_v
+        applied = u_old * tau + u_new * tau_c + f_d - F_hys - F_v
         A_f = p.coulomb
         slow = abs(v) < self._v_band
         stuck = slow & (abs(applied) <= A_f)                        # Karnopp: pivot sticks
-        F_c = A_f * ops.copysign(1.0, slow * applied + (1.0 - slow) * v)   # A_f Sign(y'), eq. (1)
-        on = 1.0 - stuck
+        F_c = A_f * ops.copysign(self._one, ops.where(slow, applied, v))   # A_f Sign(y'), eq. (1)
+        on = self._one - stuck
         w = (u_old + f_d - F_hys - F_v - F_c) * on                  # eq. (1) input, A
         du = (u_new - u_old) * on
-        x2[rb] = x2[rb] * on
+        x2[rb] *= on                                                # stuck: no rigid-body velocity
         self.stuck = stuck
-        # exact ZOH update of every block with the split-period term (linear.py)
-        y = 0.0
+        # exact ZOH update of every section with the split-period term (linear.py);
+        # y = sum of the sections' outputs n0 x1 + n1 x2 (a batch: all sections at once)
+        y = self._zero
         h1, h2 = self.h1, self.h2
-        b = 0
-        for P11, P12, P21, P22, G1, G2, n0, n1 in self._blocks:
+        for P11, P12, P21, P22, G1, G2, n0, n1, b in self._sections:
             a, c = x1[b], x2[b]
             a, c = P11 * a + P12 * c + G1 * w + h1[b] * du, P21 * a + P22 * c + G2 * w + h2[b] * du
             x1[b] = a
             x2[b] = c
-            y = y + n0 * a + n1 * c
-            b += 1
+            y = y + (n0 * a + n1 * c)
+        y = ops.sum_rows(y)
         if self._hyst:   # Dahl model, exact over this period's rigid-body displacement dx
             n0, n1 = self._c[rb]
             y_r = n0 * x1[rb] + n1 * x2[rb]
             fc = p.hyst_fc
             dx = y_r - self.y_r
-            s = ops.copysign(1.0, dx)
-            self.F_hys = s * fc + (F_hys - s * fc) * ops.exp(-p.hyst_sigma * abs(dx) / fc)
+            # F <- s f_c + (F - s f_c) exp(-sigma |dx| / f_c), s = sgn(dx)
+            s_fc = ops.copysign(fc, dx)
+            self.F_hys = s_fc + (F_hys - s_fc) * ops.exp(self._neg_sigma * abs(dx) / fc)
             self.y_r = y_r
         self.y = y
         # NRRO shaping filters, driven by this period's held noise sample
