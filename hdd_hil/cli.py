@@ -189,7 +189,9 @@ def cmd_demo(args) -> int:
     from pathlib import Path
 
     from .cli_run import cmd_demo as run_demo
+    from .cli_run import telemetry_options
 
+    telemetry_options(args)                # a telemetry usage error before any work
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print("== the plant ==")
@@ -245,8 +247,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bus", default="auto", help="bus: auto | socketcan:vcan0 | udp_multicast:GROUP[:PORT] | IF:CH")
     p.add_argument("--rt", action="store_true", help="ask for SCHED_FIFO while sleeping (warns when refused)")
     p.add_argument("--json", action="store_true", help="print the run's JSON summary")
+    cli_run = __import__("hdd_hil.cli_run", fromlist=["register"])
+    cli_run.add_telemetry_arguments(p)         # demo --record FILE.rrd [--serve], as run
     p.set_defaults(func=cmd_demo)
-    __import__("hdd_hil.cli_run", fromlist=["register"]).register(sub)  # run, replay (hdd_hil/cli_run.py)
+    cli_run.register(sub)  # run, replay (hdd_hil/cli_run.py)
     __import__("hdd_hil.cli_telemetry", fromlist=["register"]).register(sub)  # record, review (telemetry)
     return ap
 

@@ -190,7 +190,8 @@ def cmd_demo(args) -> int:
 
     out = Path(getattr(args, "out", None) or "out")
     req = RunRequest(controller="idcarc", scenario=DEMO_SCENARIO, mode="realtime",
-                     bus=getattr(args, "bus", None) or "auto", rt=bool(getattr(args, "rt", False)))
+                     bus=getattr(args, "bus", None) or "auto", rt=bool(getattr(args, "rt", False)),
+                     telemetry=telemetry_options(args) if hasattr(args, "record") else None)
     status, result = _run_and_print(req, bool(getattr(args, "json", False)))
     if result is not None and result.record is not None:
         path = plot_run(result, out / "demo_run.png")
