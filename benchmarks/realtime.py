@@ -354,7 +354,7 @@ def main(argv=None) -> int:
     rows = []
     try:
         for rate in rates:
-            print(f"... {rate:g} Hz: floor, cyclictest, run ({args.duration:g} s each)", file=sys.stderr, flush=True)
+            print(f"... {rate:g} Hz: floor, cyclictest, run, floor ({args.duration:g} s, floor half before and half after)", file=sys.stderr, flush=True)
             rows.append(one_rate(rate, args))
     except UserError as exc:
         print(f"realtime.py: error: {exc}", file=sys.stderr)

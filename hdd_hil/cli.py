@@ -191,14 +191,14 @@ def cmd_demo(args) -> int:
     from .cli_run import cmd_demo as run_demo
     from .cli_run import telemetry_options
 
-    telemetry_options(args)                # a telemetry usage error before any work
+    telemetry = telemetry_options(args)    # a telemetry usage error before any work
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print("== the plant ==")
     cmd_frf(argparse.Namespace(plant="idcarc_paper", rate=None, freq=None, json=False,
                                plot=str(out / "bode_idcarc_paper.png")))
     print("\n== realtime two-process run: IDCARC, 2600-track seek then track following with runout ==")
-    return run_demo(args)
+    return run_demo(args, telemetry)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -182,16 +182,17 @@ def cmd_replay(args) -> int:
 DEMO_SCENARIO = "demo"
 
 
-def cmd_demo(args) -> int:
+def cmd_demo(args, telemetry=None) -> int:
     """The README's main job: a realtime two-process run of the 2600-track seek followed by
     track following with runout (scenario ``demo``), IDCARC, the default rate, bus ``auto``;
-    prints the summary table and writes ``<out>/demo_run.png``."""
+    prints the summary table and writes ``<out>/demo_run.png``.  ``telemetry``: the
+    :func:`telemetry_options` of ``--record`` etc. (None: no telemetry)."""
     from .launcher import RunRequest
 
     out = Path(getattr(args, "out", None) or "out")
     req = RunRequest(controller="idcarc", scenario=DEMO_SCENARIO, mode="realtime",
                      bus=getattr(args, "bus", None) or "auto", rt=bool(getattr(args, "rt", False)),
-                     telemetry=telemetry_options(args) if hasattr(args, "record") else None)
+                     telemetry=telemetry)
     status, result = _run_and_print(req, bool(getattr(args, "json", False)))
     if result is not None and result.record is not None:
         path = plot_run(result, out / "demo_run.png")

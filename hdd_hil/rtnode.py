@@ -37,7 +37,9 @@ import can
 import numpy as np
 
 from bridge import codec
+from bridge.bus import open_bus
 from hdd_hil.errors import UserError
+from hdd_hil.rt import Waiter, lock_memory, pin_to_core
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -181,6 +183,24 @@ def enlarge_receive_buffer(bus: can.BusABC, nbytes: int = 4 << 20) -> str:
 
 
 # ----------------------------------------------------------------------- frames
+def open_node(node: str, opts: NodeOptions, meta: dict[str, Any], spin_ns: int):
+    """What both processes do before their loop: pin to ``opts.core``, open the bus
+    (unfiltered: junk is counted), enlarge its receive buffer, make the
+    :class:`~hdd_hil.rt.Waiter` (``--rt``: SCHED_FIFO while sleeping, memory locked; a
+    warning when refused).  Records each step in ``meta``; returns ``(bus, choice, waiter)``."""
+    meta["core"] = pin_to_core(opts.core)
+    bus, choice = open_bus(opts.bus, node=node, receive_ids=None)
+    meta["bus"] = {"interface": choice.interface, "channel": choice.channel, "reason": choice.reason}
+    meta["rcvbuf"] = enlarge_receive_buffer(bus)
+    waiter = Waiter(spin_ns=spin_ns, rt=opts.rt)
+    meta["rt"] = waiter.rt_message
+    if opts.rt:
+        meta["memory"] = lock_memory()
+        if not waiter.rt:
+            say(node, f"warning: --rt refused: {waiter.rt_message}")
+    return bus, choice, waiter
+
+
 def frame(arbitration_id: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, dlc=len(data))
 

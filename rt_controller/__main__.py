@@ -6,7 +6,6 @@ import os
 import sys
 
 from hdd_hil import rtnode
-from hdd_hil.errors import UserError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -26,8 +25,6 @@ def main(argv: list[str] | None = None) -> int:
         from rt_controller.node import ControllerNode, ControllerOptions
         from telemetry.hooks import factory_from_args, telemetry_requested
 
-        if telemetry_requested(args) and args.publisher:
-            raise UserError("--telemetry and --publisher: choose one")
         opts = ControllerOptions(**rtnode.common_options(args), controller=args.controller)
         node = ControllerNode(opts)
         if telemetry_requested(args):

@@ -32,12 +32,11 @@ import can
 import numpy as np
 
 from bridge import codec
-from bridge.bus import open_bus
 from bridge.codec import (CC_CLAMPED, DLC, ID_POSITION_SAMPLE, ID_RUN_CONTROL, NODE_CONTROLLER, RUN_START,
                           RUN_STOP, STATE_FAULT, STATE_RUNNING, STATE_STOPPED, decode_position_sample,
                           encode_current_command)
 from hdd_hil import rtnode
-from hdd_hil.rt import Waiter, clock_ns, gc_frozen, lock_memory, pin_to_core
+from hdd_hil.rt import clock_ns, gc_frozen
 from hdd_hil.rtnode import NodeFailure, filled, say
 from rt_controller.scenario import load_scenario
 from rt_controller.simulate import make_controller
@@ -99,16 +98,7 @@ class ControllerNode:
         o = self.opts
         status = rtnode.EXIT_FAILED
         try:
-            self.meta["core"] = pin_to_core(o.core)
-            self.bus, choice = open_bus(o.bus, node=NODE, receive_ids=None)
-            self.meta["bus"] = {"interface": choice.interface, "channel": choice.channel, "reason": choice.reason}
-            self.meta["rcvbuf"] = rtnode.enlarge_receive_buffer(self.bus)
-            self.sleeper = Waiter(spin_ns=0, rt=o.rt)
-            self.meta["rt"] = self.sleeper.rt_message
-            if o.rt:
-                self.meta["memory"] = lock_memory()
-                if not self.sleeper.rt:
-                    say(NODE, f"warning: --rt refused: {self.sleeper.rt_message}")
+            self.bus, choice, self.sleeper = rtnode.open_node(NODE, o, self.meta, spin_ns=0)
             say(NODE, f"{choice.spec}; {self.meta['core']}; {self.sleeper.rt_message}; {self.ctrl.name}")
             if o.publisher_factory is not None:
                 self.publisher = o.publisher_factory(self.rec, self.meta)
@@ -231,21 +221,19 @@ class ControllerNode:
                 k = last_k + d
                 u = step(ym, k)
                 cl = ctrl.clamps
+                superseded = False
                 if t_rx - t_sent > T_ns:
                     # late (more than a period since the last command went out): if a newer
                     # sample is already queued, this command is superseded before it is sent
                     # (the plant would only discard it): catch up without sending it
                     carry = recv(0)
-                    if carry is not None and carry.arbitration_id == POS and carry.dlc == DLC8 \
-                            and not carry.is_extended_id and 0 < ((dec(carry.data)[0] - seq) & 0xFFFF) < 0x8000:
-                        t_c = clock()
-                        skipped += 1
-                        t_tx = -1
-                    else:
-                        out.data = enc(seq, u, ctrl.mode, CLAMPED if cl != clamps else 0)
-                        t_c = clock()
-                        send(out)
-                        t_tx = t_sent = clock()
+                    superseded = (carry is not None and carry.arbitration_id == POS and carry.dlc == DLC8
+                                  and not carry.is_extended_id
+                                  and 0 < ((dec(carry.data)[0] - seq) & 0xFFFF) < 0x8000)
+                if superseded:
+                    t_c = clock()
+                    skipped += 1
+                    t_tx = -1
                 else:
                     out.data = enc(seq, u, ctrl.mode, CLAMPED if cl != clamps else 0)
                     t_c = clock()

@@ -7,7 +7,6 @@ import os
 import sys
 
 from hdd_hil import rtnode
-from hdd_hil.errors import UserError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -33,8 +32,6 @@ def main(argv: list[str] | None = None) -> int:
         from rt_plant.emulator import PlantEmulator, PlantOptions
         from telemetry.hooks import factory_from_args, telemetry_requested
 
-        if telemetry_requested(args) and args.publisher:
-            raise UserError("--telemetry and --publisher: choose one")
         opts = PlantOptions(**rtnode.common_options(args), mode=args.mode, seed=args.seed,
                             autostart=args.autostart, slip_us=math.inf if args.wall_clock else args.slip_us)
         emu = PlantEmulator(opts)

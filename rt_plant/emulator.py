@@ -35,12 +35,11 @@ import can
 import numpy as np
 
 from bridge import codec
-from bridge.bus import open_bus
 from bridge.codec import (DLC, ID_CURRENT_COMMAND, ID_HEARTBEAT_CONTROLLER, ID_RUN_CONTROL, NODE_CONTROLLER,
                           NODE_PLANT, PS_LATE_COMMAND, PS_REALTIME, RUN_STOP, STATE_FAULT, STATE_RUNNING,
                           STATE_STOPPED, decode_current_command, encode_position_sample, quantize_position)
 from hdd_hil import rtnode
-from hdd_hil.rt import Waiter, clock_ns, gc_frozen, lock_memory, pin_to_core
+from hdd_hil.rt import clock_ns, gc_frozen
 from hdd_hil.rtnode import NodeFailure, filled, say
 from rt_controller.scenario import Scenario, load_scenario
 from rt_controller.simulate import DIVERGE_M
@@ -144,16 +143,7 @@ class PlantEmulator:
         o = self.opts
         status = rtnode.EXIT_FAILED
         try:
-            self.meta["core"] = pin_to_core(o.core)
-            self.bus, choice = open_bus(o.bus, node=NODE, receive_ids=None)
-            self.meta["bus"] = {"interface": choice.interface, "channel": choice.channel, "reason": choice.reason}
-            self.meta["rcvbuf"] = rtnode.enlarge_receive_buffer(self.bus)
-            self.waiter = Waiter(spin_ns=int(o.spin_us * 1000), rt=o.rt)
-            self.meta["rt"] = self.waiter.rt_message
-            if o.rt:
-                self.meta["memory"] = lock_memory()
-                if not self.waiter.rt:
-                    say(NODE, f"warning: --rt refused: {self.waiter.rt_message}")
+            self.bus, choice, self.waiter = rtnode.open_node(NODE, o, self.meta, spin_ns=int(o.spin_us * 1000))
             say(NODE, f"{choice.spec}; {self.meta['core']}; {self.waiter.rt_message}; {self.n} samples "
                       f"at {self.scn.rate_hz:g} Hz, {o.mode}")
             if o.publisher_factory is not None:

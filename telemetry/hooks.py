@@ -349,6 +349,8 @@ def factory_from_args(args, node: str, scenario, *, controller: str | None = Non
 
     if not telemetry_requested(args):
         return None
+    if getattr(args, "publisher", None):
+        raise UserError("--telemetry and --publisher: choose one")
     rig = args.rig or DEFAULT_RIG
     try:
         layout.check_name("rig", rig)

@@ -402,3 +402,11 @@ def test_demo_takes_the_run_telemetry_options():
     r = _cli("demo", "--web-port", "8000")
     assert r.returncode == 2 and r.stderr.startswith("hdd-hil: error:") and "--web-port" in r.stderr
     assert r.stderr.count("\n") == 1 and r.stdout == ""
+
+
+def test_node_refuses_telemetry_and_a_publisher_together():
+    for mod in ("rt_plant", "rt_controller"):
+        r = subprocess.run([sys.executable, "-m", mod, "--scenario", "timing", "--telemetry",
+                            "--publisher", "telemetry.hooks:node_factory"], capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 2 and r.stderr.strip().endswith("--telemetry and --publisher: choose one"), r.stderr
