@@ -201,8 +201,31 @@ def cmd_demo(args) -> int:
     return run_demo(args, telemetry)
 
 
+def version_text() -> str:
+    """``hdd-hil X.Y.Z`` and the versions of the libraries whose APIs it depends on."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    def v(name: str) -> str:
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return "not installed"
+    libs = ("rerun-sdk", "eclipse-zenoh", "python-can", "numpy", "scipy")
+    return f"hdd-hil {v('hdd-hil')} (" + ", ".join(f"{n} {v(n)}" for n in libs) + ")"
+
+
+class _VersionAction(argparse.Action):
+    def __init__(self, option_strings, dest, **kw):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(version_text())
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hdd-hil", description=__doc__.splitlines()[0])
+    ap.add_argument("--version", action=_VersionAction, help="print the version and those of its libraries")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("frf", help="frequency response of a plant file (Bode report)",

@@ -108,5 +108,5 @@ def make_blueprint(rigs):
 
     rigs = list(rigs) or ["rig0"]
     body = rig_container(rigs[0]) if len(rigs) == 1 else rrb.Tabs(*[rig_container(r) for r in rigs])
-    return rrb.Blueprint(body, rrb.TimePanel(timeline="servo_time"), rrb.BlueprintPanel(expanded=False),
-                         rrb.SelectionPanel(expanded=False), collapse_panels=False)
+    return rrb.Blueprint(body, rrb.TimePanel(timeline="servo_time"), rrb.BlueprintPanel(state="collapsed"),
+                         rrb.SelectionPanel(state="collapsed"), collapse_panels=False)

@@ -1,6 +1,6 @@
 """Rerun processes and servers, started the project's way: analytics off, 127.0.0.1 only.
 
-What rerun 0.41 does by default, and what this module changes:
+What rerun (0.46) does by default, and what this module changes:
 
 * **Usage analytics.**  The native viewer / CLI (``rerun``) and the SDK's native
   code read ``$XDG_CONFIG_HOME/rerun/analytics.json`` (``~/.config`` without
@@ -17,17 +17,17 @@ What rerun 0.41 does by default, and what this module changes:
   the XDG change does not move matplotlib's configuration.)
 * **The web viewer** (HTML + wasm served by ``rerun --serve-web``) runs in the
   user's browser, where no config file reaches it.  Measured with headless
-  Chromium on rerun 0.41's bundled viewer, opened directly it requests
-  ``https://tel.rerun.io/api/pog`` (analytics, twice at start-up),
-  ``https://api.github.com/repos/rerun-io/rerun/releases/latest`` (update
-  check), ``https://app.rerun.io/version/0.41.0/examples_manifest.json`` and
-  ``https://fonts.googleapis.com/css2...`` (web fonts).  The
+  Chromium (``tools/viewer_requests.py``): opened directly, rerun 0.46.1's
+  bundled viewer requests ``https://app.rerun.io/version/0.46.1/examples_manifest.json``
+  and ``https://fonts.googleapis.com/css2...`` (web fonts); 0.41's also called
+  ``https://tel.rerun.io/api/pog`` (analytics) and
+  ``https://api.github.com/repos/rerun-io/rerun/releases/latest`` (update check).  The
   project therefore never hands out the rerun web server's address: it puts a
   small HTTP proxy on 127.0.0.1 in front of it (:class:`WebViewer`) that adds a
   ``Content-Security-Policy`` allowing only this origin and ``127.0.0.1`` /
   ``localhost`` and strips the page's external ``<link>`` tags, so the browser
-  itself refuses every request off the host (measured: all four refused by the
-  policy, none reaches the network; the viewer works without them).
+  itself refuses every request off the host (measured on 0.46.1: none reaches the
+  network, the console shows the policy's refusals; the viewer works without them).
 * **Bind addresses.**  ``rr.serve_grpc``, ``rr.serve_web_viewer``,
   ``rr.GrpcServerSink()``, ``rr.server.Server()`` and the ``rerun`` CLI bind
   ``0.0.0.0`` by default; the project always passes ``127.0.0.1``
