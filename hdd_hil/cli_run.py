@@ -10,9 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .errors import UserError
-
-EXIT_RUN_FAILED = 3
+from .errors import EXIT_RUN_FAILED, UserError
 
 
 def _positive(text: str) -> float:

@@ -16,3 +16,11 @@ def where(path: object, key: str | None, reason: str) -> UserError:
     if key:
         loc += f": key '{key}'"
     return UserError(f"{loc}: {reason}")
+
+
+#: Exit status of every ``hdd-hil`` command (docs/cli.md):
+EXIT_OK = 0            #: done, and every run judged passed its verdict
+EXIT_USER_ERROR = 2    #: a mistake in a file or an option (one line on stderr)
+EXIT_RUN_FAILED = 3    #: a node failed, a fault ended the run, or it did not finish
+EXIT_VERDICT = 4       #: the run(s) completed but failed the verdict (unstable, growing, off track)
+EXIT_LOW_MARGIN = 2    #: a design below the required margins is refused as a user error
