@@ -149,12 +149,14 @@ def system_deps() -> None:
 def cmd_lock(rest: list[str]) -> int:
     """Re-resolve the lock with uv (``--upgrade``: newest allowed; else keep the pins)."""
     _create(VENV_TOOLS)
-    if subprocess.run([str(VENV_TOOLS / "bin" / "uv"), "--version"], capture_output=True).returncode != 0:
+    uv = VENV_TOOLS / "bin" / "uv"
+    if not uv.exists() or UV.split("==")[1] not in subprocess.run([str(uv), "--version"], capture_output=True,
+                                                                  text=True).stdout:
         _run(_pip(VENV_TOOLS) + ["install", "-q", UV], f"installing {UV}")
     cmd = [str(VENV_TOOLS / "bin" / "uv"), "pip", "compile", "pyproject.toml", str(BUILD_IN.relative_to(ROOT)),
            "--extra", "test", "--generate-hashes", "--python-version", "3.11",
            "--python-platform", "x86_64-manylinux_2_28", "--custom-compile-command", "python3 run.py lock",
-           "-o", LOCK.name, *rest]
+           "-q", "-o", LOCK.name, *rest]
     _say(" ".join(cmd[1:]))
     return subprocess.run(cmd, cwd=ROOT).returncode
 

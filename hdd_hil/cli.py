@@ -11,7 +11,7 @@ import json
 import math
 import sys
 
-from .errors import UserError
+from .errors import EXIT_OK, EXIT_VERDICT, UserError
 
 
 def jsonable(o):
@@ -93,31 +93,37 @@ def cmd_simulate(args) -> int:
     from rt_controller.simulate import run_closed_loop, summarize
     from rt_controller.study import plot_record
 
+    from .cli_design import checked_setup, margins_line
+
     scn = _scenario(args)
-    rec = run_closed_loop(scn, args.controller, seed=args.seed, robust=args.robust)
+    st = checked_setup(args.controller, scn, args)
+    rec = run_closed_loop(scn, args.controller, seed=args.seed, robust=args.robust, setup=st)
     doc = summarize(scn, rec)
     if args.plot:
         plot_record(scn, rec, args.plot)
+    status = EXIT_OK if doc["verdict"] == "pass" else EXIT_VERDICT
     if args.json:
         print_json(doc)
-        return 0
+        return status
+    from .launcher import pes_text, verdict_text
+
     i, p = doc["indices"], doc["pes"]
     print(f"{doc['controller']} on {scn.name} ({scn.description}); plant {scn.plant.name}, "
           f"{scn.rate_hz:.1f} Hz, {doc['samples']} samples, seed {doc['seed']}")
-    if not doc["stable"]:
-        at = f" at t = {doc['diverged_at_s'] * 1e3:.2f} ms" if math.isfinite(doc["diverged_at_s"]) else ""
-        print(f"  UNSTABLE: {doc['reason']}{at}")
-    else:
-        print(f"  e_M {i['e_M']:.4g} m   e_F {i['e_F']:.4g} m   L2[e] {i['L2_e']:.4g} m")
-        print(f"  L2[u] {i['L2_u']:.4g} A   L2[du] {i['L2_du']:.4g} A   c_u {i['c_u']:.4g}   clamps {doc['clamps']}")
-        print(f"  PES 3 sigma {p['three_sigma_um']:.4g} um ({p['three_sigma_pct_track']:.3g} % of track pitch; "
-              f"RRO {p['rro_three_sigma_um']:.3g} um, NRRO {p['nrro_three_sigma_um']:.3g} um)")
-        st = doc["settle_time_s"]
+    print(f"  loop      {margins_line(st.design)} ({st.design.source})")
+    print(f"  verdict   {verdict_text(doc)}")
+    if doc["stable"]:
+        print(f"  indices   e_M {i['e_M']:.4g} m   e_F {i['e_F']:.4g} m   L2[e] {i['L2_e']:.4g} m   "
+              f"L2[u] {i['L2_u']:.4g} A   L2[du] {i['L2_du']:.4g} A   c_u {i['c_u']:.4g}   clamps {doc['clamps']}")
+        if p.get("samples"):
+            print(f"  PES       {pes_text(p)}")
         if scn.trajectory_kind == "seek":
-            print("  settle time " + (f"{st * 1e3:.3f} ms" if math.isfinite(st) else "- (never within 10 % of track pitch)"))
+            stt = doc["settle_time_s"]
+            print("  settle    " + (f"{stt * 1e3:.2f} ms from the seek's start (|PES| within 10 % of the track "
+                                    "pitch for 1 ms)" if math.isfinite(stt) else "not settled"))
     if args.plot:
         print(f"  plot written to {args.plot}")
-    return 0
+    return status
 
 
 def cmd_compare(args) -> int:
@@ -155,9 +161,12 @@ def cmd_robust(args) -> int:
 
     from rt_controller.robust import robust_run, robust_summary
 
+    from .cli_design import checked_setup, margins_line
+
     scn = _scenario(args)
     if args.runs < 1:
         raise UserError(f"--runs {args.runs}: need at least 1 run")
+    st = checked_setup(args.controller, scn, args)
     bar = tqdm(total=scn.n_steps, unit="step", desc=f"{args.controller} x {args.runs} plants",
                disable=args.json, file=sys.stderr)
     last = [0]
@@ -166,20 +175,24 @@ def cmd_robust(args) -> int:
         bar.update(k - last[0])
         last[0] = k
 
-    rec, _ = robust_run(scn, args.controller, args.runs, seed=args.seed, progress=progress)
+    rec, _ = robust_run(scn, args.controller, args.runs, seed=args.seed, progress=progress, setup=st)
     bar.update(scn.n_steps - last[0])
     bar.close()
     doc = robust_summary(scn, rec, args.runs)
+    status = EXIT_OK if doc["passed_runs"] == doc["runs"] else EXIT_VERDICT
     if args.json:
         print_json(doc)
-        return 0
-    print(f"{doc['controller']} on {scn.name}: {doc['stable_runs']}/{doc['runs']} stable "
+        return status
+    print(f"{doc['controller']} on {scn.name} (plant {scn.plant.name}), nominal loop: {margins_line(st.design)}")
+    print(f"  {doc['passed_runs']}/{doc['runs']} runs pass the verdict, {doc['stable_runs']} stable "
           f"({100 * doc['fraction_stable']:.1f} %); plants within gain x{doc['bounds']['gain']}, "
           f"resonance freq x{doc['bounds']['freq']}, damping x{doc['bounds']['damping']}, friction x{doc['bounds']['friction']}")
+    for reason, count in doc["fail_reasons"].items():
+        print(f"  {count:6d} x {reason}")
     print(f"  {'index':6s} {'p5':>11s} {'p50':>11s} {'p95':>11s} {'max':>11s}")
     for k, v in doc["indices"].items():
         print(f"  {k:6s} {v['p5']:11.4g} {v['p50']:11.4g} {v['p95']:11.4g} {v['max']:11.4g}")
-    return 0
+    return status
 
 
 def cmd_demo(args) -> int:
@@ -191,13 +204,32 @@ def cmd_demo(args) -> int:
     from .cli_run import cmd_demo as run_demo
     from .cli_run import telemetry_options
 
+    from rt_controller.scenario import load_scenario
+    from rt_controller.simulate import run_closed_loop, summarize
+
+    from .cli_design import checked_setup, margins_line
+    from .cli_run import DEMO_CONTROLLER, DEMO_SCENARIO
+    from .launcher import pes_text, verdict_text
+
     telemetry = telemetry_options(args)    # a telemetry usage error before any work
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    scn = load_scenario(DEMO_SCENARIO)
+    st = checked_setup(DEMO_CONTROLLER, scn, args)
     print("== the plant ==")
-    cmd_frf(argparse.Namespace(plant="idcarc_paper", rate=None, freq=None, json=False,
-                               plot=str(out / "bode_idcarc_paper.png")))
-    print("\n== realtime two-process run: IDCARC, 2600-track seek then track following with runout ==")
+    cmd_frf(argparse.Namespace(plant=scn.nominal_plant.name, rate=None, freq=None, json=False,
+                               plot=str(out / f"bode_{scn.nominal_plant.name}.png")))
+    print(f"\n== the loop: {DEMO_CONTROLLER.upper()} designed for {scn.nominal_plant.name} ==")
+    print(f"  {margins_line(st.design)}")
+    print("  command filter: " + ("; ".join(s.describe() for s in st.sections) or "none"))
+    print(f"\n== offline (one process, the same objects): {scn.description} ==")
+    doc = summarize(scn, run_closed_loop(scn, DEMO_CONTROLLER, setup=st))
+    print(f"  verdict   {verdict_text(doc)}")
+    if doc["stable"]:
+        print(f"  PES       {pes_text(doc['pes'])}")
+        stt = doc["settle_time_s"]
+        print("  settle    " + (f"{stt * 1e3:.2f} ms from the seek's start" if math.isfinite(stt) else "not settled"))
+    print("\n== realtime two-process run over the servo bus ==")
     return run_demo(args, telemetry)
 
 
@@ -224,6 +256,8 @@ class _VersionAction(argparse.Action):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .cli_design import add_design_arguments
+
     ap = argparse.ArgumentParser(prog="hdd-hil", description=__doc__.splitlines()[0])
     ap.add_argument("--version", action=_VersionAction, help="print the version and those of its libraries")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -248,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=positive_float, metavar="S", help="run length (default: the scenario's)")
     p.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
     p.add_argument("--robust", choices=("ks", "smooth"), help="robust term: -k_s p or the Remark's h^2/(4 eps) p")
+    add_design_arguments(p)
     p.add_argument("--json", action="store_true", help="print the JSON document")
     p.add_argument("--plot", metavar="PNG", help="write a four-panel plot of the run")
     p.set_defaults(func=cmd_simulate)
@@ -261,12 +296,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", required=True, help=ctrl_help)
     p.add_argument("--runs", type=int, default=1000, help="number of plants (default 1000)")
     p.add_argument("--scenario", default="set2", help="scenario (default set2)")
+    p.add_argument("--plant", help="plant file or name (default: the scenario's)")
     p.add_argument("--seed", type=int, default=0, help="seed of the plant sampling (default 0)")
+    add_design_arguments(p)
     p.add_argument("--json", action="store_true", help="print the JSON document")
     p.set_defaults(func=cmd_robust)
 
     p = sub.add_parser("demo", help="the main job: plant report + realtime two-process run (README)")
     p.add_argument("--out", default="out", help="directory for plots (default out/)")
+    add_design_arguments(p)
     p.add_argument("--bus", default="auto", help="bus: auto | socketcan:vcan0 | udp_multicast:GROUP[:PORT] | IF:CH")
     p.add_argument("--rt", action="store_true", help="ask for SCHED_FIFO while sleeping (warns when refused)")
     p.add_argument("--json", action="store_true", help="print the run's JSON summary")
@@ -274,6 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     cli_run.add_telemetry_arguments(p)         # demo --record FILE.rrd [--serve], as run
     p.set_defaults(func=cmd_demo)
     cli_run.register(sub)  # run, replay (hdd_hil/cli_run.py)
+    __import__("hdd_hil.cli_design", fromlist=["register"]).register(sub)  # design
     __import__("hdd_hil.cli_telemetry", fromlist=["register"]).register(sub)  # record, review (telemetry)
     return ap
 

@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .errors import EXIT_RUN_FAILED, UserError
+from .errors import EXIT_RUN_FAILED, EXIT_VERDICT, UserError
 
 
 def _positive(text: str) -> float:
@@ -52,6 +52,8 @@ def register(sub) -> None:
     p.add_argument("--timeout", type=_positive, default=2.0, metavar="S",
                    help="a node gives up when its peer is silent this long (default 2 s)")
     p.add_argument("--json", action="store_true", help="print the JSON summary")
+    from .cli_design import add_design_arguments
+    add_design_arguments(p)
     add_telemetry_arguments(p)
     p.set_defaults(func=cmd_run)
 
@@ -64,6 +66,7 @@ def register(sub) -> None:
     p.add_argument("--rate", type=_positive, metavar="HZ", help="servo rate (default: the scenario's)")
     p.add_argument("--duration", type=_positive, metavar="S", help="run length (default: the scenario's)")
     p.add_argument("--plant", help="plant file or shipped name (default: the scenario's)")
+    p.add_argument("--gains", metavar="FILE", help="gains file overriding the design (as the run used)")
     p.add_argument("--json", action="store_true", help="print the JSON report")
     p.set_defaults(func=cmd_replay)
 
@@ -125,12 +128,19 @@ def telemetry_options(args):
 
 
 def _request(args):
+    from rt_controller.scenario import load_scenario
+
+    from .cli_design import checked_setup
     from .launcher import RunRequest
 
+    telemetry = telemetry_options(args)
+    scn = load_scenario(args.scenario, plant=args.plant, rate_hz=args.rate, duration_s=args.duration)
+    checked_setup(args.controller, scn, args)          # the margins, before any process starts
     return RunRequest(controller=args.controller, scenario=args.scenario, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, bus=args.bus, bus_log=args.bus_log, seed=args.seed,
                       plant=args.plant, rt=args.rt, timeout_s=args.timeout,
-                      wall_clock=args.wall_clock, telemetry=telemetry_options(args))
+                      wall_clock=args.wall_clock, telemetry=telemetry,
+                      controller_args=["--gains", args.gains] if args.gains else [])
 
 
 def _run_and_print(req, as_json: bool):
@@ -159,7 +169,7 @@ def _run_and_print(req, as_json: bool):
         print(f"hdd-hil: run failed: {exc.reason}", file=sys.stderr)
         return EXIT_RUN_FAILED, None
     print_json(result.summary) if as_json else print(format_table(result.summary))
-    return 0, result
+    return (0 if result.summary.get("verdict") == "pass" else EXIT_VERDICT), result
 
 
 def cmd_run(args) -> int:
@@ -172,12 +182,13 @@ def cmd_replay(args) -> int:
     from .replay import format_report, replay
 
     doc = replay(args.file, controller=args.controller, scenario=args.scenario, rate_hz=args.rate,
-                 duration_s=args.duration, plant=args.plant)
+                 duration_s=args.duration, plant=args.plant, gains=args.gains)
     print_json(doc) if args.json else print(format_report(doc))
     return 0
 
 
 DEMO_SCENARIO = "demo"
+DEMO_CONTROLLER = "idcarc"
 
 
 def cmd_demo(args, telemetry=None) -> int:
@@ -188,9 +199,10 @@ def cmd_demo(args, telemetry=None) -> int:
     from .launcher import RunRequest
 
     out = Path(getattr(args, "out", None) or "out")
-    req = RunRequest(controller="idcarc", scenario=DEMO_SCENARIO, mode="realtime",
+    gains = getattr(args, "gains", None)
+    req = RunRequest(controller=DEMO_CONTROLLER, scenario=DEMO_SCENARIO, mode="realtime",
                      bus=getattr(args, "bus", None) or "auto", rt=bool(getattr(args, "rt", False)),
-                     telemetry=telemetry)
+                     telemetry=telemetry, controller_args=["--gains", gains] if gains else [])
     status, result = _run_and_print(req, bool(getattr(args, "json", False)))
     if result is not None and result.record is not None:
         path = plot_run(result, out / "demo_run.png")

@@ -550,7 +550,9 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
     if record is not None:
         sim = summarize(scn, record)
     else:
-        sim = {"stable": False, "indices": {k: math.nan for k in ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")},
+        sim = {"verdict": "fail", "stable": False, "reason": "fewer than two samples recorded",
+               "diverged_at_s": math.nan,
+               "indices": {k: math.nan for k in ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")},
                "pes": {}, "settle_time_s": math.nan}
     pcnt, ccnt = pm.get("counts", {}), cm.get("counts", {})
     sl = slice(0, n)
@@ -617,6 +619,11 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
         "controller": cm.get("controller", req.controller),
         "scenario": scn.name,
         "stable": bool(sim["stable"]) and n == int(pm.get("n_steps", scn.n_steps)),
+        "verdict": sim["verdict"] if n == int(pm.get("n_steps", scn.n_steps)) else "fail",
+        "reason": sim["reason"] or ("" if n == int(pm.get("n_steps", scn.n_steps))
+                                    else f"the run ended after {n} of {int(pm.get('n_steps', scn.n_steps))} samples"),
+        "diverged_at_s": sim.get("diverged_at_s", math.nan),
+        "settle_time_s": sim.get("settle_time_s", math.nan),
         "indices": sim["indices"],
         "pes": sim["pes"],
         "timing": timing,
@@ -708,22 +715,41 @@ def _f(x: Any, fmt: str = "{:.1f}") -> str:
     return fmt.format(x)
 
 
+def verdict_text(doc: dict) -> str:
+    """``PASS`` or ``FAIL: reason`` (rt_controller.verdict)."""
+    return "PASS" if doc.get("verdict") == "pass" else f"FAIL: {doc.get('reason') or 'not stable'}"
+
+
+def pes_text(pes: dict) -> str:
+    """3 sigma PES against the 10 % guideline, with the RRO / NRRO split when there is one."""
+    pct = pes.get("three_sigma_pct_track")
+    met = pes.get("guideline_met")
+    s = (f"3 sigma {_f(1e3 * pes['three_sigma_um'] if pes.get('three_sigma_um') is not None else None, '{:.1f}')} nm "
+         f"= {_f(pct, '{:.2f}')} % of the track pitch ("
+         + ("meets" if met else "FAILS" if met is not None else "?") + " the 10 % guideline), "
+         f"over {pes.get('samples', 0)} settled samples")
+    if pes.get("rro_three_sigma_um") is not None and math.isfinite(pes.get("rro_three_sigma_um") or math.nan):
+        s += (f"; RRO 3 sigma {1e3 * pes['rro_three_sigma_um']:.1f} nm, NRRO {1e3 * pes['nrro_three_sigma_um']:.1f} nm"
+              f" over {pes.get('revolutions', 0)} rev")
+    elif pes.get("rro_note"):
+        s += f"; {pes['rro_note']}"
+    return s
+
+
 def format_table(doc: dict) -> str:
     """The readable summary of :func:`summarize_run`'s document."""
     t, fr, d = doc["timing"], doc["frames"], doc["details"]
     idx, pes = doc["indices"], doc["pes"]
     lines = [
         f"run       {doc['mode']}: {doc['controller']} on {doc['scenario']} at {doc['rate_hz']:g} Hz, "
-        f"{t['samples']} of {d['n_steps']} samples, {'stable' if doc['stable'] else 'NOT stable'}"
-        + (" (diverged)" if d.get("diverged") else ""),
+        f"{t['samples']} of {d['n_steps']} samples: " + verdict_text(doc),
         "indices   " + "  ".join(f"{k} {_f(idx.get(k), '{:.4g}')}" for k in ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")),
     ]
     if pes:
-        lines.append(f"PES       3 sigma {_f(pes.get('three_sigma_um'), '{:.4g}')} um "
-                     f"({_f(pes.get('three_sigma_pct_track'), '{:.3g}')} % of the track pitch), "
-                     f"mean {_f(pes.get('mean_um'), '{:.3g}')} um, RRO 3 sigma "
-                     f"{_f(pes.get('rro_three_sigma_um'), '{:.3g}')} um, NRRO 3 sigma "
-                     f"{_f(pes.get('nrro_three_sigma_um'), '{:.3g}')} um over {pes.get('revolutions', 0)} rev")
+        lines.append("PES       " + pes_text(pes))
+    st = doc.get("settle_time_s")
+    if st is not None and math.isfinite(st):
+        lines.append(f"settle    {st * 1e3:.2f} ms from the seek's start to |PES| within 10 % of the track pitch for 1 ms")
     lines.append(f"timing    {'[us]':<14}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>10}")
     for label, key in (("tick lateness", "tick_lateness_us"), ("round trip", "round_trip_us"),
                        ("compute", "compute_us")):

@@ -87,7 +87,7 @@ def read_servo_stream(path: str | Path) -> dict:
 
 
 def replay(path: str | Path, *, controller: str, scenario: str, rate_hz: float | None = None,
-           duration_s: float | None = None, plant: str | None = None) -> dict:
+           duration_s: float | None = None, plant: str | None = None, gains: str | None = None) -> dict:
     """Replay the log at ``path``; the report (keys in docs/realtime.md)."""
     stream = read_servo_stream(path)
     ks, ys, cmds = stream["k"], stream["y_m"], stream["commands"]
@@ -97,7 +97,7 @@ def replay(path: str | Path, *, controller: str, scenario: str, rate_hz: float |
     if int(ks[-1]) >= scn.n_steps:
         raise UserError(f"{path}: the log holds samples up to k = {int(ks[-1])}, the scenario {scn.name!r} only "
                         f"{scn.n_steps} at {scn.rate_hz:g} Hz: pass --duration / --rate of the recorded run")
-    ctrl = make_controller(controller, scn, scn.trajectory())
+    ctrl = make_controller(controller, scn, scn.trajectory(), gains=gains)
     q = codec.quantize_current
     u_replay = np.empty(ks.size)
     step = ctrl.step

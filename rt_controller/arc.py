@@ -22,6 +22,9 @@ out of e' during a 5 m/s seek):
   theta_eff = theta_hat + k Proj(Gamma phi_d p) in u_a = -phi_d^T theta_eff (the text below
   (22): theta~ = (theta_hat + k theta_hat') - theta). With k = 0 it is DCARC.
 
+Command filter: u = F(z) (u_a + u_s) before the amplifier limit, F the chain of notches and
+roll-off chosen by the design layer (rt_controller/design.py, filters.py).
+
 Delay compensation (the paper's Lemma 1 speaks of the system delay t_d): the command of
 sample k acts, under the zero-order hold, over [t_k + tau T, t_k + (1 + tau) T]; the
 model-compensation terms use y_d', y_d'' at the midpoint t_k + (1/2 + tau) T. Without it
@@ -44,15 +47,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from pathlib import Path
-
 import numpy as np
 
-from hdd_hil.config import Table, load_toml
+from hdd_hil.config import Table
 from hdd_hil.errors import UserError
 from hdd_hil.ops import ops_for
 
-GAINS_DIR = Path(__file__).parent / "gains"
+from .filters import CommandFilter
+
 
 MODE_IDLE, MODE_SEEK, MODE_SETTLE, MODE_FOLLOW = 0, 1, 2, 3
 
@@ -69,13 +71,6 @@ class AdaptiveGains:
     eps: float = 1.0
     delta_d: float = 0.0
     k_pi: float = 0.0
-
-
-def load_gains(path: str | Path | None = None) -> Table:
-    p = Path(path) if path else GAINS_DIR / "paper.toml"
-    if path and not p.exists() and (GAINS_DIR / f"{path}.toml").exists():
-        p = GAINS_DIR / f"{path}.toml"
-    return load_toml(p)
 
 
 def adaptive_gains(t: Table, controller: str) -> AdaptiveGains:
@@ -110,7 +105,7 @@ class ARC:
     desired_regressor = False
 
     def __init__(self, gains: AdaptiveGains, design, trajectory, dt: float, i_max: float,
-                 n_runs: int | None = None, lead_s: float | None = None):
+                 n_runs: int | None = None, lead_s: float | None = None, filters=()):
         self.g, self.design, self.traj, self.dt, self.i_max = gains, design, trajectory, dt, i_max
         # Delay compensation: the command computed at t_k is held over
         # [t_k + tau T, t_k + (1 + tau) T]; the model-compensation terms use the reference
@@ -118,6 +113,8 @@ class ARC:
         self.lead_s = 0.5 * dt if lead_s is None else float(lead_s)
         self.n_runs = n_runs
         self._ops = ops_for(n_runs)
+        # the command filter (notches, roll-off) between the law and the amplifier limit
+        self.filter = CommandFilter(filters, n_runs)
         th0 = gains.theta0
         for i in range(4):
             if not design.theta_min[i] <= th0[i] <= design.theta_max[i]:
@@ -145,6 +142,7 @@ class ARC:
         self.u = z
         self.mode = MODE_SEEK
         self.clamps = 0 if self.n_runs is None else np.zeros(self.n_runs, int)
+        self.filter.reset()
 
     def step(self, y, k: int):
         ops, g, dt = self._ops, self.g, self.dt
@@ -187,6 +185,8 @@ class ARC:
             h = self._theta_M * norm_phi + g.delta_d            # Remark: h >= |theta_M||phi| + delta_d
             u_s = -(g.k2 + h * h / (4.0 * g.eps)) * p           # u_s1 + u_s2
         u = u_a + u_s                                           # eq. (10)
+        if self.filter:
+            u = self.filter.step(u)                             # notches and roll-off on u
         clamped = abs(u) > self._ilim                           # u > i_max or u < -i_max
         self.clamps += clamped
         u = ops.clip(u, self._ilim_neg, self._ilim)

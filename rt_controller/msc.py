@@ -37,6 +37,7 @@ from hdd_hil.config import Table
 from hdd_hil.ops import ops_for
 
 from .arc import MODE_FOLLOW, MODE_SEEK
+from .filters import CommandFilter
 
 
 @dataclass(frozen=True)
@@ -69,10 +70,11 @@ class MSC:
     name = "MSC"
 
     def __init__(self, gains: MscGains, design, trajectory, dt: float, i_max: float,
-                 track_pitch_m: float, n_runs: int | None = None):
+                 track_pitch_m: float, n_runs: int | None = None, filters=()):
         self.g, self.design, self.traj, self.dt, self.i_max = gains, design, trajectory, dt, i_max
         self.n_runs = n_runs
         self._ops = ops_for(n_runs)
+        self.filter = CommandFilter(filters, n_runs)          # notches, roll-off on u
         self.a_max = gains.accel_fraction * i_max / design.J
         self.k1p = gains.w_n ** 2                              # PTOS linear-zone gains
         self.k2p = math.sqrt(2.0 * self.k1p / gains.alpha)
@@ -102,6 +104,7 @@ class MSC:
         self.u = z
         self.mode = MODE_SEEK
         self.clamps = 0 if self.n_runs is None else np.zeros(self.n_runs, int)
+        self.filter.reset()
 
     def step(self, y, k: int):
         ops, dt = self._ops, self.dt
@@ -129,6 +132,8 @@ class MSC:
         self.following = self.following | switch
         u = ops.where(self.following, u_fb + self.I, u_seek)
         self.I = ops.where(self.following, self.I + self._k_int * e_r, self.I)   # I += T k_s k1 k_i e_r
+        if self.filter:
+            u = self.filter.step(u)                             # notches and roll-off on u
         self.clamps += abs(u) > self._ilim                      # u > i_max or u < -i_max
         u = ops.clip(u, self._ilim_neg, self._ilim)
         y_d = self.traj.at(t)[0]

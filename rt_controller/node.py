@@ -39,6 +39,7 @@ from hdd_hil import rtnode
 from hdd_hil.rt import clock_ns, gc_frozen
 from hdd_hil.rtnode import NodeFailure, filled, say
 from rt_controller.scenario import load_scenario
+from rt_controller.gains import controller_setup
 from rt_controller.simulate import make_controller
 
 NODE = "controller"
@@ -48,6 +49,7 @@ CONSUMES = frozenset({ID_RUN_CONTROL, ID_POSITION_SAMPLE})
 @dataclass
 class ControllerOptions(rtnode.NodeOptions):
     controller: str = "idcarc"
+    gains: str | None = None      # a gains file overriding the design (rt_controller/gains.py)
 
 
 class ControllerRecords:
@@ -85,7 +87,8 @@ class ControllerNode:
         scn = load_scenario(opts.scenario, plant=opts.plant, rate_hz=opts.rate_hz, duration_s=opts.duration_s)
         self.scn = scn
         self.n = scn.n_steps
-        self.ctrl = make_controller(opts.controller, scn, scn.trajectory())
+        self.setup = controller_setup(opts.controller, scn, opts.gains)
+        self.ctrl = make_controller(opts.controller, scn, scn.trajectory(), setup=self.setup)
         self.rec = ControllerRecords(self.n)
         self.counts = {"pos_received": 0, "cmd_sent": 0, "stale": 0, "lost": 0, "bad": 0, "other": 0}
         self.meta: dict = {"node": NODE, "controller": self.ctrl.name, "scenario": scn.name,
@@ -139,7 +142,7 @@ class ControllerNode:
         """Run the loop's paths once before the start on a scratch controller (first calls
         are slow: adaptive specialization, lazy imports, first-touch page faults)."""
         scn = self.scn
-        scratch = make_controller(self.opts.controller, scn, scn.trajectory())
+        scratch = make_controller(self.opts.controller, scn, scn.trajectory(), setup=self.setup)
         at = scn.trajectory().at
         for k in range(min(256, self.n)):
             y = at(k * scn.dt)[0]

@@ -40,6 +40,9 @@ class Scenario:
     trajectory_table: dict
     disturbance: Disturbance
     pes_skip_revs: int = 0
+    #: the plant file as loaded, before [plant_changes] (Set 3's gain, friction): what the
+    #: controllers are designed for (a designer does not know the plant's variation)
+    nominal_plant: PlantSpec | None = None
 
     @property
     def dt(self) -> float:
@@ -52,7 +55,7 @@ class Scenario:
     def trajectory(self):
         """A fresh trajectory object for this scenario (seek, hold or workload)."""
         t = self.trajectory_table
-        spec, d = self.plant, self.plant.design
+        spec, d = self.nominal_plant, self.nominal_plant.design
         pitch = spec.track_pitch_m
         if self.trajectory_kind == "hold":
             return Hold(t.get("tracks", 0) * pitch, self.duration_s)
@@ -64,8 +67,9 @@ class Scenario:
         return Workload(self.seed, t["n_seeks"], t["max_tracks"], t["dwell_s"], pitch, d.J, d.B,
                         spec.current_limit, margin=t.get("margin", 0.8))
 
-    def with_plant(self, plant: PlantSpec) -> "Scenario":
-        return replace(self, plant=plant)
+    def with_plant(self, plant: PlantSpec, nominal: bool = True) -> "Scenario":
+        """This scenario on ``plant`` (``nominal``: the controllers are designed for it too)."""
+        return replace(self, plant=plant, nominal_plant=plant if nominal else self.nominal_plant)
 
 
 def resolve_scenario_path(name_or_path: str) -> Path:
@@ -87,13 +91,18 @@ def load_scenario(name_or_path: str, *, plant: str | None = None, rate_hz: float
 
 
 def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Scenario:
-    spec = load_plant(plant or t.str("plant"))
+    spec = nominal = load_plant(plant or t.str("plant"))
     ch = t.table("plant_changes", {})
     gain_scale = ch.float("gain_scale", 1.0, positive=True)
     if gain_scale != 1.0:
         spec = spec.with_gain(gain_scale)
+    if ch.has("coulomb") and ch.has("coulomb_scale"):
+        raise ch.error("coulomb", "give either coulomb (A) or coulomb_scale (x the plant file's), not both")
     if ch.has("coulomb"):
         spec = replace(spec, friction=replace(spec.friction, coulomb=ch.float("coulomb", nonnegative=True)))
+    if ch.has("coulomb_scale"):
+        spec = replace(spec, friction=replace(spec.friction, coulomb=spec.friction.coulomb
+                                              * ch.float("coulomb_scale", nonnegative=True)))
     rate = rate_hz or t.float("rate_hz", 0.0, nonnegative=True) or spec.default_rate_hz
     if not 5_000 <= rate <= 50_000:
         raise UserError(f"{t.path}: rate {rate:g} Hz: the servo rate must be within 5 kHz .. 50 kHz")
@@ -125,12 +134,13 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
                                  amplitude_a=ev.float("amplitude_a"),
                                  t_off=ev.float("t_off_s", math.inf) if ev.has("t_off_s") else math.inf))
     dist = Disturbance.from_runout(spec.runout, rro=d.bool("rro", False), nrro=d.bool("nrro", False),
-                                   noise=d.bool("sensor_noise", True), force=tuple(events))
+                                   noise=d.bool("sensor_noise", True), force=tuple(events),
+                                   force_noise=d.bool("force_noise", False))
     scn = Scenario(
         name=t.str("name", t.path.stem), path=str(t.path), description=t.str("description", ""),
         plant=spec, rate_hz=float(rate), duration_s=0.0, delay_fraction=delay,
         seed=t.int("seed", 0, min=0), trajectory_kind=kind, trajectory_table=tt,
-        disturbance=dist, pes_skip_revs=t.int("pes_skip_revs", 0, min=0))
+        disturbance=dist, pes_skip_revs=t.int("pes_skip_revs", 0, min=0), nominal_plant=nominal)
     dur = duration_s or t.float("duration_s", nonnegative=True)
     if dur == 0.0:
         if kind != "workload":

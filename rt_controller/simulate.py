@@ -23,13 +23,17 @@ from bridge.codec import CURRENT_LSB_A, INT32_MAX, INT32_MIN, POSITION_LSB_M, qu
 from hdd_hil.errors import UserError
 from rt_plant.plant import Plant, PlantParams
 
-from .arc import ARC, DCARC, IDCARC, adaptive_gains, load_gains
-from .indices import pes_statistics, performance_indices, settle_time
-from .msc import MSC, msc_gains
+from .arc import ARC, DCARC, IDCARC
+from .gains import controller_setup
+from .indices import pes_statistics, performance_indices
+from .msc import MSC
 from .scenario import Scenario
+from .verdict import RULES as VERDICT
+from .verdict import judge
 
 CONTROLLERS = ("arc", "dcarc", "idcarc", "msc")
-DIVERGE_M = 1e-2          # |e| beyond 10 mm (10 000 tracks, ~ the actuator stroke): diverged
+DIVERGE_M = VERDICT.diverge_m   # |e| beyond 10 mm (10 000 tracks, ~ the actuator stroke): diverged
+MIN_RRO_REVS = 4                # whole settled revolutions needed to split RRO from NRRO
 
 
 def _quantizer(lsb: float):
@@ -56,21 +60,30 @@ quantize_current_array = _quantizer(CURRENT_LSB_A)
 
 
 def make_controller(name: str, scn: Scenario, trajectory, gains=None, n_runs: int | None = None,
-                    robust: str | None = None):
-    name = name.lower()
-    if name not in CONTROLLERS:
-        raise UserError(f"--controller {name!r}: choose one of {', '.join(CONTROLLERS)}")
-    table = gains if gains is not None else load_gains()
+                    robust: str | None = None, setup=None):
+    """The controller ``name`` for ``scn``, with the gains and command filter of
+    :func:`rt_controller.gains.controller_setup` (designed for the scenario's nominal
+    plant; ``gains``: a gains file's overrides). ``setup``: an already made setup."""
+    st = setup or controller_setup(name, scn, gains)
     spec = scn.plant
-    if name == "msc":
-        return MSC(msc_gains(table), spec.design, trajectory, scn.dt, spec.current_limit,
-                   spec.track_pitch_m, n_runs=n_runs)
-    g = adaptive_gains(table, name)
+    if st.controller == "msc":
+        return MSC(st.gains, spec.design, trajectory, scn.dt, spec.current_limit, spec.track_pitch_m,
+                   n_runs=n_runs, filters=st.sections)
+    g = st.gains
     if robust:
         g = type(g)(**{**g.__dict__, "robust": robust})
-    cls = {"arc": ARC, "dcarc": DCARC, "idcarc": IDCARC}[name]
-    return cls(g, spec.design, trajectory, scn.dt, spec.current_limit, n_runs=n_runs,
-               lead_s=(0.5 + scn.delay_fraction) * scn.dt)
+    cls = {"arc": ARC, "dcarc": DCARC, "idcarc": IDCARC}[st.controller]
+    return cls(g, scn.nominal_plant.design, trajectory, scn.dt, spec.current_limit, n_runs=n_runs,
+               lead_s=st.lead_s, filters=st.sections)
+
+
+def design_summary(dsg) -> dict:
+    """The margins of the loop a run used, for its JSON (``design``)."""
+    m = dsg.margins
+    return {"source": dsg.source, "crossover_hz": m.crossover_hz, "gain_margin_db": m.gain_margin_db,
+            "phase_margin_deg": m.phase_margin_deg, "sensitivity_peak_db": m.sensitivity_peak_db,
+            "closed_loop_stable": m.closed_loop_stable, "meets_requirements": dsg.meets_requirements,
+            "failures": dsg.failures, "filters": [sec.describe() for sec in dsg.sections]}
 
 
 @dataclass
@@ -103,7 +116,7 @@ class Record:
 
 def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, gains=None,
                     robust: str | None = None, params: PlantParams | None = None,
-                    seeds=None, progress=None, full_record: bool = True) -> Record:
+                    seeds=None, progress=None, full_record: bool = True, setup=None) -> Record:
     """Simulate ``controller`` on ``scn``; a batch when ``params.n_runs`` is set.
 
     ``full_record=False`` keeps only what the indices need (y_m, u; the other columns
@@ -114,7 +127,8 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
     traj = scn.trajectory()
     plant = Plant(scn.plant, scn.dt, scn.disturbance, params=params, delay_fraction=scn.delay_fraction,
                   horizon=scn.n_steps + 2)
-    ctrl = make_controller(controller, scn, traj, gains=gains, n_runs=n_runs, robust=robust)
+    setup = setup or controller_setup(controller, scn, gains)
+    ctrl = make_controller(controller, scn, traj, n_runs=n_runs, robust=robust, setup=setup)
     seed = scn.seed if seed is None else seed
     n = scn.n_steps
     batch = n_runs is not None
@@ -182,7 +196,7 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
                   diverged=diverged, clamps=ctrl.clamps,
                   meta={"controller": ctrl.name, "scenario": scn.name, "seed": seed,
                         "rate_hz": scn.rate_hz, "delay_fraction": scn.delay_fraction,
-                        "trajectory_end_s": traj.end_s})
+                        "trajectory_end_s": traj.end_s, "design": design_summary(setup.design)})
 
 
 def saturated_oscillation(rec: Record, i_max: float):
@@ -191,57 +205,112 @@ def saturated_oscillation(rec: Record, i_max: float):
     saturation (a bang-bang limit cycle), reported as unstable like a divergence."""
     n = len(rec.u)
     tail = np.abs(rec.u[n - max(1, n // 4):]) >= 0.999 * i_max
-    return tail.mean(axis=0) > 0.5
+    return tail.mean(axis=0) > VERDICT.saturation_share
 
 
 def is_unstable(rec: Record, i_max: float):
     return np.asarray(rec.diverged) | saturated_oscillation(rec, i_max)
 
 
-def pes_window(scn: Scenario, rec: Record) -> slice:
-    """Samples of track following used for the PES statistics."""
+def following_windows(scn: Scenario, n: int, dt: float, traj=None) -> tuple[list, list]:
+    """The track-following windows as sample ranges [a, b), and the start time of the seek
+    before each (None for a hold): after the seek of a seek scenario, after the start-up
+    revolutions of a hold, every dwell of a workload."""
+    traj = traj or scn.trajectory()
     if scn.trajectory_kind == "hold":
         skip = int(round(scn.pes_skip_revs * scn.rate_hz / scn.plant.spindle_hz))
-        return slice(skip, None)
-    start = int(math.ceil(rec.meta["trajectory_end_s"] / rec.dt))
-    if scn.trajectory_kind == "workload":
-        start = 0
-    return slice(start, None)
+        return [(min(skip, n), n)], [None]
+    if scn.trajectory_kind == "seek":
+        return [(min(int(math.ceil(traj.end_s / dt - 1e-9)), n), n)], [traj.start_s]
+    wins, starts = [], []
+    seeks = traj.seek_windows()
+    for a_s, b_s in traj.following_windows():
+        a, b = min(int(math.ceil(a_s / dt - 1e-9)), n), min(int(math.ceil(b_s / dt - 1e-9)), n)
+        before = [s0 for s0, s1 in seeks if s1 <= a_s + 1e-12]
+        wins.append((a, b))
+        starts.append(before[-1] if before else None)
+    return wins, starts
+
+
+def pes_window(scn: Scenario, rec: Record) -> slice:
+    """Samples of track following used for the PES statistics: from the settle instant of
+    the (first) track-following window on (the verdict's); the whole window if it never
+    settles."""
+    v = judge_record(scn, rec)
+    if v["settled"]:
+        a, b = v["settled"][0]
+        return slice(a, b)
+    wins, _ = following_windows(scn, len(rec.y_m), rec.dt)
+    return slice(*wins[0]) if wins else slice(0, 0)
+
+
+def judge_record(scn: Scenario, rec: Record, rules=VERDICT) -> dict:
+    """The verdict (:mod:`rt_controller.verdict`) of one run's record."""
+    n = len(rec.y_m)
+    wins, starts = following_windows(scn, n, rec.dt)
+    return judge(e=rec.e, pes=rec.target - rec.y_m, u=rec.u, dt=rec.dt, i_max=scn.plant.current_limit,
+                 pitch=scn.plant.track_pitch_m, windows=wins, seek_starts=starts, diverged=bool(rec.diverged),
+                 n_valid=int(rec.n_valid), rules=rules)
+
+
+NAN_INDICES = {k: math.nan for k in ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")}
+NAN_PES = {"mean_um": math.nan, "sigma_um": math.nan, "three_sigma_um": math.nan,
+           "three_sigma_pct_track": math.nan, "guideline_met": None, "rro_three_sigma_um": math.nan,
+           "nrro_three_sigma_um": math.nan, "revolutions": 0, "samples": 0}
+UNITS = {"L2_e": "m", "e_M": "m", "e_F": "m", "L2_u": "A", "L2_du": "A", "c_u": "1",
+         "pes": "um and % of track pitch, over the settled track-following samples",
+         "settle_time_s": "s, from the seek's start until |PES| stays within 10 % of the track pitch for 1 ms"}
+
+
+def settled_pes(scn: Scenario, rec: Record, settled: list) -> dict:
+    """PES statistics over the settled samples (Sec. IV.E): 3 sigma against 10 % of the
+    track pitch; the RRO / NRRO split over the longest settled stretch when it holds at
+    least ``MIN_RRO_REVS`` revolutions (else nan: fewer cannot separate them)."""
+    if not settled:
+        return dict(NAN_PES)
+    pes_all = rec.target - rec.y_m
+    idx = np.concatenate([np.arange(a, b) for a, b in settled])
+    pes = pes_all[idx]
+    if len(pes) < 2:
+        return dict(NAN_PES)
+    spr = scn.rate_hz / scn.plant.spindle_hz
+    pitch = scn.plant.track_pitch_m
+    a, b = max(settled, key=lambda w: w[1] - w[0])
+    whole = pes_statistics(pes, spr, pitch)
+    split = pes_statistics(pes_all[a:b], spr, pitch)
+    out = {k: whole[k] for k in ("mean_um", "sigma_um", "three_sigma_um", "three_sigma_pct_track")}
+    out["guideline_met"] = bool(whole["three_sigma_pct_track"] < 10.0)
+    revs = int(split["revolutions"])
+    enough = revs >= MIN_RRO_REVS
+    out.update(rro_three_sigma_um=split["rro_three_sigma_um"] if enough else math.nan,
+               nrro_three_sigma_um=split["nrro_three_sigma_um"] if enough else math.nan,
+               revolutions=revs, samples=int(len(pes)))
+    if not enough:
+        out["rro_note"] = (f"RRO/NRRO not split: {revs} whole revolution(s) settled, "
+                           f"at least {MIN_RRO_REVS} are needed")
+    return out
 
 
 def summarize(scn: Scenario, rec: Record) -> dict:
-    """The ``simulate --json`` document (docs/cli.md); also the ``run`` indices."""
-    limit_cycle = bool(saturated_oscillation(rec, scn.plant.current_limit)) and not bool(rec.diverged)
-    stable = not (bool(rec.diverged) or limit_cycle)
-    units = {"L2_e": "m", "e_M": "m", "e_F": "m", "L2_u": "A", "L2_du": "A", "c_u": "1",
-             "pes": "um and % of track pitch", "settle_time_s": "s (from seek start, within 10 % of track pitch)"}
-    doc = {"controller": rec.meta["controller"], "scenario": scn.name, "stable": stable,
-           "seed": rec.meta["seed"], "rate_hz": scn.rate_hz, "samples": int(rec.n_valid),
-           "clamps": int(rec.clamps)}
-    nan_idx = {k: math.nan for k in ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")}
-    nan_pes = {"mean_um": math.nan, "sigma_um": math.nan, "three_sigma_um": math.nan,
-               "three_sigma_pct_track": math.nan, "rro_three_sigma_um": math.nan,
-               "nrro_three_sigma_um": math.nan, "revolutions": 0}
-    if not stable:
-        doc.update(indices=nan_idx, pes=nan_pes, settle_time_s=math.nan, units=units,
-                   diverged_at_s=float(rec.n_valid * rec.dt) if rec.diverged else math.nan,
-                   reason="limit cycle at the amplifier limit" if limit_cycle
-                   else "diverged (|e| > 10 mm or non-finite)")
+    """The ``simulate --json`` document (docs/cli.md); also the ``run`` and ``review`` indices."""
+    v = judge_record(scn, rec)
+    doc = {"controller": rec.meta["controller"], "scenario": scn.name, "plant": scn.plant.name,
+           "verdict": v["verdict"], "stable": v["stable"], "reason": v["reason"],
+           "diverged_at_s": v["diverged_at_s"], "seed": rec.meta["seed"], "rate_hz": scn.rate_hz,
+           "samples": int(rec.n_valid), "clamps": int(rec.clamps)}
+    if "design" in rec.meta:
+        doc["design"] = rec.meta["design"]
+    if not v["stable"]:
+        doc.update(indices=dict(NAN_INDICES), pes=dict(NAN_PES), settle_time_s=math.nan, units=UNITS,
+                   checks=_checks(v))
         return doc
     idx = performance_indices(rec.e, rec.u, rec.dt)
-    w = pes_window(scn, rec)
-    pes = rec.target[w] - rec.y_m[w]
-    spr = scn.rate_hz / scn.plant.spindle_hz
-    ps = pes_statistics(pes, spr, scn.plant.track_pitch_m) if len(pes) > 1 else nan_pes
-    keep = ("mean_um", "sigma_um", "three_sigma_um", "three_sigma_pct_track", "rro_three_sigma_um",
-            "nrro_three_sigma_um", "revolutions")
-    st = math.nan
-    if scn.trajectory_kind == "seek":
-        # settle of the seek: from its start until the first force disturbance (if any)
-        t_end = min([ev.t_on for ev in scn.disturbance.force] + [math.inf])
-        n_end = len(rec.y_m) if not math.isfinite(t_end) else int(t_end / rec.dt)
-        st = float(settle_time(rec.y_m[:n_end], rec.target[-1], rec.dt, 0.1 * scn.plant.track_pitch_m,
-                               t0=rec.meta.get("seek_start_s", 0.0)))
-    doc.update(indices={k: float(idx[k]) for k in nan_idx}, pes={k: ps[k] for k in keep},
-               settle_time_s=st, units=units)
+    doc.update(indices={k: float(idx[k]) for k in NAN_INDICES}, pes=settled_pes(scn, rec, v["settled"]),
+               settle_time_s=v["settle_time_s"], units=UNITS, checks=_checks(v))
     return doc
+
+
+def _checks(v: dict) -> dict:
+    return {"growth": v["growth"], "offtrack_samples": v["offtrack_samples"],
+            "write_fault_samples": v["write_fault_samples"], "settle_times_s": v["settle_times_s"],
+            "rules": v["rules"]}

@@ -2,7 +2,9 @@
 
 All seeded and reproducible. Where each enters:
 
-* force disturbance F_d (current-equivalent, A) enters the actuator input, eq. (1);
+* force disturbance F_d (current-equivalent, A) enters the actuator input, eq. (1): force
+  events (steps) and a white force noise (windage, amplifier noise), one normal sample
+  per period held over it;
 * RRO, NRRO and sensor noise enter the *measured* position only, never the true head
   position: y_m = y + rro + nrro + noise, and PES = target track - y_m.
 
@@ -37,6 +39,7 @@ class Disturbance:
     rro: tuple[Harmonic, ...] = ()
     nrro: tuple[NrroComponent, ...] = ()
     sensor_noise_m: float = 0.0
+    force_noise_a: float = 0.0      # A, std of the white force noise held over each period
     extras: dict = field(default_factory=dict, compare=False)
 
     @classmethod
@@ -45,9 +48,11 @@ class Disturbance:
 
     @classmethod
     def from_runout(cls, runout: Runout, *, rro: bool = True, nrro: bool = True,
-                    noise: bool = True, force: tuple[ForceEvent, ...] = ()) -> "Disturbance":
+                    noise: bool = True, force: tuple[ForceEvent, ...] = (),
+                    force_noise: bool = False) -> "Disturbance":
         return cls(force=force, rro=runout.rro if rro else (), nrro=runout.nrro if nrro else (),
-                   sensor_noise_m=runout.sensor_noise_m if noise else 0.0)
+                   sensor_noise_m=runout.sensor_noise_m if noise else 0.0,
+                   force_noise_a=runout.force_noise_a if force_noise else 0.0)
 
     def with_force(self, *events: ForceEvent) -> "Disturbance":
         return replace(self, force=self.force + tuple(events))

@@ -9,6 +9,8 @@ Mathematics (eq. (1) of the paper, the linear part replaced by the identified mo
 * the linear part is stepped with the exact ZOH update of :mod:`rt_plant.linear`, with
   the split-period term H(tau) (u_new - u_old) for a command arriving tau*T after the
   tick (exact for an input that switches at tau);
+* F_d = the scenario's force events + the plant's white force noise (one sample per
+  period, held over it; stream ``FORCE_NOISE_STREAM``);
 * the forces F_d, F_hys, B_v y', F_c are evaluated at the tick and held over the period
   (first-order hold of the nonlinear terms, error O(T) in the force, documented);
 * Coulomb friction F_c = A_f Sign(y') with a Karnopp stick band: while the rigid-body
@@ -45,6 +47,9 @@ from hdd_hil.ops import ARRAY_OPS, FLOAT_OPS
 from .disturbance import Disturbance, force_at, nrro_filters
 from .linear import SplitGamma, gamma, zoh
 from .spec import PlantSpec
+
+
+FORCE_NOISE_STREAM = 1000   #: SeedSequence([seed, 1000]): the force-noise stream
 
 
 @dataclass
@@ -220,6 +225,10 @@ class Plant:
         # sensor noise n[k] = sigma_n * (unit normal k), m
         self.noise_sensor = None if sigma_n <= 0 else \
             self._normals(seeds_of(0), scale=sigma_n)
+        # force noise f_n[k] = sigma_f * (unit normal k), A: stream 1000 (independent of
+        # the number of NRRO filters)
+        sigma_f = self.dist.force_noise_a
+        self.noise_force = None if sigma_f <= 0 else self._normals(seeds_of(FORCE_NOISE_STREAM), scale=sigma_f)
         self.noise_nrro = [self._normals(seeds_of(1 + i)) for i in range(len(self._nrro))]
         z = self._zeros
         if self.n_runs is None:
@@ -280,6 +289,8 @@ class Plant:
         u_new = ops.clip(u, self._ilim_neg, p.current_limit)
         u_old = self.u_old
         f_d = force_at(self._force, self.t) if self._force else 0.0
+        if self.noise_force is not None:
+            f_d = f_d + self.noise_force[self.k % self.horizon]
         rb = p.rigid
         x1, x2 = self.x1, self.x2
         # forces at the tick, held over the period; v = rigid-body velocity

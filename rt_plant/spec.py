@@ -115,9 +115,13 @@ class NrroComponent:
 
 @dataclass(frozen=True)
 class Runout:
+    """The plant's disturbance environment: runout and sensor noise (position, m) and the
+    white force noise on the actuator input (current-equivalent, A, per-sample std)."""
+
     rro: tuple[Harmonic, ...] = ()
     nrro: tuple[NrroComponent, ...] = ()
     sensor_noise_m: float = 0.0
+    force_noise_a: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -393,4 +397,5 @@ def parse_runout(r: Table) -> Runout:
         nrro.append(NrroComponent(kind=kind, freq_hz=c.float("freq_hz", positive=True), zeta=zeta,
                                   sigma_m=c.float("sigma_m", nonnegative=True)))
     return Runout(rro=tuple(rro), nrro=tuple(nrro),
-                  sensor_noise_m=r.float("sensor_noise_m", 0.0, nonnegative=True))
+                  sensor_noise_m=r.float("sensor_noise_m", 0.0, nonnegative=True),
+                  force_noise_a=r.float("force_noise_a", 0.0, nonnegative=True))

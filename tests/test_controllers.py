@@ -7,13 +7,16 @@ import math
 import subprocess
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rt_controller.arc import ARC, DCARC, IDCARC, adaptive_gains, load_gains
+from hdd_hil.config import Table
+from rt_controller.arc import ARC, DCARC, IDCARC
+from rt_controller.gains import controller_setup
 from rt_controller.robust import robust_run, run_seeds
 from rt_controller.scenario import load_scenario
 from rt_controller.simulate import CONTROLLERS, run_closed_loop, summarize
@@ -41,9 +44,8 @@ def simple_plant(spec):
 def test_projection_keeps_estimates_in_bounds(ys, name, gain_boost):
     """Adversarial positions and huge adaptation rates: theta_hat never leaves [min, max]."""
     scn = load_scenario("set1")
-    table = copy.deepcopy(load_gains())
-    table.data["adaptive"]["gamma"] = [g * gain_boost + 1e-12 for g in table.data["adaptive"]["gamma"]]
-    g = adaptive_gains(table, name)
+    g = controller_setup(name, scn).gains
+    g = replace(g, gamma=tuple(x * gain_boost + 1e-12 for x in g.gamma))
     cls = {"arc": ARC, "dcarc": DCARC, "idcarc": IDCARC}[name]
     d = scn.plant.design
     ctrl = cls(g, d, SmartSeek(2.6e-3, 2e-3), scn.dt, scn.plant.current_limit)
@@ -58,7 +60,7 @@ def test_projection_stops_motion_out_of_bounds():
     """Eq. (7): an estimate at its bound with an outward push stays exactly at the bound."""
     scn = load_scenario("set1")
     d = scn.plant.design
-    g = adaptive_gains(load_gains(), "dcarc")
+    g = controller_setup("dcarc", scn).gains
     ctrl = DCARC(g, d, SmartSeek(2.6e-3, 2e-3), scn.dt, scn.plant.current_limit)
     ctrl.theta_hat[3] = d.theta_max[3]
     for k in range(5):                       # y far above y_d -> p > 0 -> Gamma4 * 1 * p > 0 pushes up
@@ -91,14 +93,15 @@ def test_every_controller_stable_on_comprehensive_plant(set1, name):
 
 
 def test_diverging_run_reported_unstable_not_crash():
-    """A loop far past its stability limit is reported stable=false (here: a limit cycle
-    bounded only by the amplifier), never a crash or a table of numbers."""
+    """A loop far past its stability limit is reported stable=false (a limit cycle bounded
+    only by the amplifier, or a divergence), never a crash or a table of numbers."""
     scn = load_scenario("set1", duration_s=0.02)
-    table = copy.deepcopy(load_gains())
-    table.data["dcarc"]["k_s"] = 0.05        # 16x the 500 Hz design: far past the stability limit
+    k_s = controller_setup("dcarc", scn).gains.k_s
+    table = Table({"dcarc": {"k_s": 16 * k_s}}, Path("k16.toml"), "")   # far past the stability limit
     rec = run_closed_loop(scn, "dcarc", gains=table)
     doc = summarize(scn, rec)
-    assert doc["stable"] is False and "limit cycle" in doc["reason"]
+    assert doc["stable"] is False and doc["verdict"] == "fail"
+    assert any(w in doc["reason"] for w in ("limit cycle", "diverged", "oscillating", "growing")), doc["reason"]
     assert all(v != v for v in doc["indices"].values())   # NaN, never numbers of a diverged run
     json.dumps(doc, allow_nan=True)
 
@@ -113,7 +116,7 @@ def test_simulate_is_deterministic(set1):
 
 def test_clamp_is_counted():
     scn = load_scenario("set1", duration_s=0.005)
-    scn = replace(scn, trajectory_table={**scn.trajectory_table, "seek_time_s": 4e-4})  # needs ~100 mA
+    scn = replace(scn, trajectory_table={**scn.trajectory_table, "seek_time_s": 4e-4})  # needs ~90 A
     rec = run_closed_loop(scn, "arc")
     assert rec.clamps > 0
     assert np.abs(rec.u).max() <= scn.plant.current_limit + 1e-12

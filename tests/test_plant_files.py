@@ -59,7 +59,7 @@ BAD = {
     "nan_pole": (edit(PAPER, "[-12.0, 0.0]", "[nan, 0.0]"), "linear.poles[1]", "must be finite"),
     "negative_damping_modal": (edit(MODAL, "zeta = 0.015", "zeta = -0.015"), "linear.modes[2].zeta",
                                "negative damping"),
-    "negative_damping_nrro": (edit(PAPER, "freq_hz = 300.0,  zeta = 0.7", "freq_hz = 300.0,  zeta = -0.7"),
+    "negative_damping_nrro": (edit(PAPER, "freq_hz = 200.0,  zeta = 0.7", "freq_hz = 200.0,  zeta = -0.7"),
                               "runout.nrro[0].zeta", "damping"),
     "not_toml": (PAPER + "\nthis is = = not toml\n", None, "not valid TOML"),
     "file_missing": (None, None, "file not found"),
