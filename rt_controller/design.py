@@ -177,9 +177,16 @@ class Law:
         if self.integral_on_p:
             a = np.polymul(self.kp * one_m + np.array([0.0, self.gi * T]), pd)
         else:
-            a = np.polyadd(np.polymul(self.kp * pd, one_m), np.array([0.0, self.gi * T]))
-        num = np.polyadd(a, self.kd * np.polymul(Dn, one_m))
+            a = _add(np.polymul(self.kp * pd, one_m), np.array([0.0, self.gi * T]))
+        num = _add(a, self.kd * np.polymul(Dn, one_m))
         return np.asarray(num, float), one_m
+
+
+def _add(a, b) -> np.ndarray:
+    """a + b for coefficient arrays in ascending powers of z^-1 (np.polyadd aligns the
+    highest powers, the wrong end for these)."""
+    n = max(len(a), len(b))
+    return np.pad(np.asarray(a, float), (0, n - len(a))) + np.pad(np.asarray(b, float), (0, n - len(b)))
 
 
 def _tf_statespace(num: np.ndarray, den: np.ndarray):
