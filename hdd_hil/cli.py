@@ -129,30 +129,47 @@ def cmd_simulate(args) -> int:
 def cmd_compare(args) -> int:
     from pathlib import Path
 
-    from rt_controller.study import (STUDY_SCENARIOS, pes_markdown, run_study, scenario_table_markdown,
-                                     study_plots, table_ii_markdown, write_report)
+    from rt_controller.study import (STUDY_PLANTS, STUDY_SCENARIOS, margins_markdown, pes_markdown, pi_limit_markdown,
+                                     pi_limit_study, run_study, scenario_table_markdown, study_plots,
+                                     table_ii_markdown, write_report)
 
     def progress(s, c, d):
         if not args.json:
-            print(f"  {s:18s} {d['controller']:7s} {'stable' if d['stable'] else 'UNSTABLE'}", file=sys.stderr)
+            print(f"  {s:18s} {d['controller']:7s} {d['verdict']}", file=sys.stderr)
 
-    docs, recs = run_study(STUDY_SCENARIOS, progress=progress)
-    files = []
+    by_plant, files, recs_all = {}, {}, {}
+    for plant in STUDY_PLANTS:
+        if not args.json:
+            print(f"plant {plant}:", file=sys.stderr)
+        by_plant[plant], recs_all[plant] = run_study(STUDY_SCENARIOS, progress=progress, plant=plant)
+    margins_md = margins_markdown()
+    pi = pi_limit_study()
+    pi_md = pi_limit_markdown(pi)
+    report = None
     if args.out:
         out = Path(args.out)
-        files = study_plots(recs, out)
-        report = write_report(docs, files, out, STUDY_SCENARIOS)
+        for plant in STUDY_PLANTS:
+            sub = out if plant == STUDY_PLANTS[0] else out / plant
+            names = study_plots(recs_all[plant], sub)
+            files[plant] = [str((sub / n).relative_to(out)) for n in names]
+        report = write_report(by_plant, files, out, STUDY_SCENARIOS, margins_md, pi_md)
     if args.json:
-        print_json({"runs": [d for d in docs.values()]})
+        print_json({"runs": [d | {"plant": p} for p, docs in by_plant.items() for d in docs.values()],
+                    "pi_gain_limit": pi})
         return 0
-    print("## Table II layout (ours in SI units beside the paper's printed values)\n")
-    print(table_ii_markdown(docs))
-    print("\n## Every scenario\n")
-    print(scenario_table_markdown(docs, STUDY_SCENARIOS))
-    print("\n## 3 sigma PES under runout\n")
-    print(pes_markdown(docs))
-    if args.out:
-        print(f"\nreport {report} and {len(files)} plots in {args.out}")
+    print("## The loops\n")
+    print(margins_md)
+    for plant, docs in by_plant.items():
+        print(f"\n## Plant {plant}: Table II layout (ours in SI units beside the paper's printed values)\n")
+        print(table_ii_markdown(docs))
+        print(f"\n## Plant {plant}: every scenario\n")
+        print(scenario_table_markdown(docs, STUDY_SCENARIOS))
+        print(f"\n## Plant {plant}: 3 sigma PES under runout\n")
+        print(pes_markdown(docs))
+    print("\n## The limit of IDCARC's PI gain\n")
+    print(pi_md)
+    if report:
+        print(f"\nreport {report} and {sum(len(v) for v in files.values())} plots in {args.out}")
     return 0
 
 

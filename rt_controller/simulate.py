@@ -256,7 +256,7 @@ def judge_record(scn: Scenario, rec: Record, rules=VERDICT) -> dict:
 NAN_INDICES = {k: math.nan for k in ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")}
 NAN_PES = {"mean_um": math.nan, "sigma_um": math.nan, "three_sigma_um": math.nan,
            "three_sigma_pct_track": math.nan, "guideline_met": None, "rro_three_sigma_um": math.nan,
-           "nrro_three_sigma_um": math.nan, "revolutions": 0, "samples": 0}
+           "nrro_three_sigma_um": math.nan, "revolutions": 0, "samples": 0, "rro_note": None}
 UNITS = {"L2_e": "m", "e_M": "m", "e_F": "m", "L2_u": "A", "L2_du": "A", "c_u": "1",
          "pes": "um and % of track pitch, over the settled track-following samples",
          "settle_time_s": "s, from the seek's start until |PES| stays within 10 % of the track pitch for 1 ms"}
@@ -284,7 +284,7 @@ def settled_pes(scn: Scenario, rec: Record, settled: list) -> dict:
     enough = revs >= MIN_RRO_REVS
     out.update(rro_three_sigma_um=split["rro_three_sigma_um"] if enough else math.nan,
                nrro_three_sigma_um=split["nrro_three_sigma_um"] if enough else math.nan,
-               revolutions=revs, samples=int(len(pes)))
+               revolutions=revs, samples=int(len(pes)), rro_note=None)
     if not enough:
         out["rro_note"] = (f"RRO/NRRO not split: {revs} whole revolution(s) settled, "
                            f"at least {MIN_RRO_REVS} are needed")

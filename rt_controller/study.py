@@ -1,9 +1,12 @@
-"""The paper's comparison study: every controller on every scenario, Table II and plots.
+"""The paper's comparison study: every controller on every scenario, on both plants.
 
-``hdd-hil compare`` runs ARC, DCARC, IDCARC and MSC on set1, set2, set3, runout and
-large-disturbance (and runout-friction), and writes a markdown table laid out like the
-paper's Table II with the paper's printed figures beside ours, plus PNG plots like
-Figs. 6-11. Everything reported is measured in this run.
+``hdd-hil compare`` runs ARC, DCARC, IDCARC and MSC, each designed for the plant by the
+design layer, on set1, set2, set3, runout, large-disturbance and runout-friction, on the
+physically scaled drive (idcarc_drive, the default) and on the paper-literal plant
+(idcarc_paper), and writes markdown tables laid out like the paper's Table II with the
+paper's printed figures beside ours, the loops' margins, the verdicts, the PES against
+the 10 % guideline, the limit of IDCARC's PI gain, and PNG plots like Figs. 6-11.
+Everything reported is measured in this run.
 """
 from __future__ import annotations
 
@@ -16,6 +19,9 @@ from .scenario import load_scenario
 from .simulate import CONTROLLERS, Record, run_closed_loop, summarize
 
 STUDY_SCENARIOS = ("set1", "set2", "set3", "runout", "large-disturbance", "runout-friction")
+STUDY_PLANTS = ("idcarc_drive", "idcarc_paper")
+#: IDCARC PI ratios k Gamma4 / k_s tried in simulation, k_s held at the design's
+PI_RATIOS = (0.3, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0)
 
 #: Table II of the paper as printed: {index: (scale, {set: (ARC, DCARC, IDCARC)})}.
 #: Units are not printed; the paper's model is in mm and mA (docs/decisions.md D7).
@@ -31,11 +37,12 @@ PAPER_TABLE_II = {
 PAPER_PES_3SIGMA_UM = {"ARC": 0.0335, "DCARC": ">0.1", "IDCARC": 1.4238e-5}
 
 
-def run_study(scenarios=STUDY_SCENARIOS, controllers=CONTROLLERS, progress=None):
-    """Run every (scenario, controller); returns ({(scn, ctrl): summary}, {(scn, ctrl): Record})."""
+def run_study(scenarios=STUDY_SCENARIOS, controllers=CONTROLLERS, progress=None, plant: str | None = None):
+    """Run every (scenario, controller) on ``plant`` (None: each scenario's own); returns
+    ({(scn, ctrl): summary}, {(scn, ctrl): (Scenario, Record)})."""
     docs, recs = {}, {}
     for sname in scenarios:
-        scn = load_scenario(sname)
+        scn = load_scenario(sname, plant=plant)
         for c in controllers:
             rec = run_closed_loop(scn, c)
             docs[(sname, c)] = summarize(scn, rec)
@@ -43,6 +50,69 @@ def run_study(scenarios=STUDY_SCENARIOS, controllers=CONTROLLERS, progress=None)
             if progress:
                 progress(sname, c, docs[(sname, c)])
     return docs, recs
+
+
+def margins_markdown(plants=STUDY_PLANTS, controllers=CONTROLLERS, scenario: str = "runout") -> str:
+    """The designed loops: controller x plant (crossover, GM, PM, |S|max, filters)."""
+    from .gains import controller_setup
+
+    lines = ["| plant | controller | crossover [Hz] | GM [dB] | PM [deg] | \\|S\\|max [dB] | \\|S\\| at 1x RRO [dB] "
+             "| command filter |", "|---|---|---|---|---|---|---|---|"]
+    for p in plants:
+        scn = load_scenario(scenario, plant=p)
+        for c in controllers:
+            d = controller_setup(c, scn).design
+            m = d.margins
+            s1 = d.rro_sensitivity(scn.plant.spindle_hz)[0]["S_db"]
+            filt = "; ".join(sec.describe() for sec in d.sections)
+            lines.append(f"| {p} | {c.upper()} | {m.crossover_hz:.0f} | {m.gain_margin_db:.2f} | {m.phase_margin_deg:.1f} | "
+                         f"{m.sensitivity_peak_db:.2f} | {s1:.1f} | {filt} |")
+    return "\n".join(lines)
+
+
+def pi_limit_study(plant: str = "idcarc_drive", scenario: str = "runout", ratios=PI_RATIOS) -> dict:
+    """IDCARC's PI ratio rho = k Gamma4 / k_s with k_s held at the design's, with and without
+    the notches: the design's linear limits and the verdict of a simulated run per rho."""
+    from dataclasses import replace
+
+    from .design import evaluate, law_from_gains, pi_gain_limit
+    from .gains import controller_setup
+
+    scn = load_scenario(scenario, plant=plant)
+    base = controller_setup("idcarc", scn)
+    g = base.gains
+    out = {"plant": plant, "scenario": scenario, "rho_design": g.k_pi * g.gamma[3] / g.k_s, "rows": []}
+    for notches in (True, False):
+        lim = pi_gain_limit(base.design, notches=notches)
+        secs = tuple(s for s in base.sections if notches or s.kind != "notch")
+        sims = []
+        for rho in ratios:
+            gr = replace(g, k_pi=rho * g.k_s / g.gamma[3])
+            dsg = evaluate(scn.nominal_plant, "idcarc", scn.rate_hz, scn.delay_fraction,
+                           law_from_gains("idcarc", gr, scn.nominal_plant.design), secs, plant=base.design.loop.plant)
+            st = replace(base, gains=gr, sections=secs, design=dsg)
+            doc = summarize(scn, run_closed_loop(scn, "idcarc", setup=st))
+            sims.append({"rho": rho, "verdict": doc["verdict"], "stable": doc["stable"], "reason": doc["reason"],
+                         "pes_pct": doc["pes"].get("three_sigma_pct_track", math.nan),
+                         "gm_db": dsg.margins.gain_margin_db, "linear_stable": dsg.margins.closed_loop_stable})
+        passed = [r["rho"] for r in sims if r["verdict"] == "pass"]
+        out["rows"].append({"notches": notches, "linear": lim, "simulated": sims,
+                            "rho_simulated_pass_max": max(passed) if passed else math.nan})
+    return out
+
+
+def pi_limit_markdown(study: dict) -> str:
+    lines = [f"IDCARC on {study['plant']}, scenario {study['scenario']}; k_s held at the design's, "
+             f"the design's rho = k Gamma4 / k_s = {study['rho_design']:.3g}.", "",
+             "| chain | rho: requirements hold up to (linear) | rho: closed loop stable up to (linear) | "
+             "rho: simulated runs pass up to | simulated rho (GM dB, verdict) |", "|---|---|---|---|---|"]
+    for r in study["rows"]:
+        lim = r["linear"]
+        sims = ", ".join(f"{s['rho']:g} ({s['gm_db']:.1f}, {'pass' if s['verdict'] == 'pass' else 'FAIL'})"
+                         for s in r["simulated"])
+        lines.append(f"| {'with' if r['notches'] else 'without'} the notches | {_fmt(lim['rho_requirements'])} | "
+                     f"{_fmt(lim['rho_stable'])} | {_fmt(r['rho_simulated_pass_max'])} | {sims} |")
+    return "\n".join(lines)
 
 
 def _fmt(v) -> str:
@@ -59,8 +129,8 @@ def table_ii_markdown(docs: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|"]
     for idx, (scale, sets) in PAPER_TABLE_II.items():
         for s in ("set1", "set2", "set3"):
-            ours = [docs.get((s, c), {}).get("indices", {}).get(idx, math.nan) if docs.get((s, c), {}).get("stable") else math.nan
-                    for c in ("arc", "dcarc", "idcarc", "msc")]
+            ours = [docs.get((s, c), {}).get("indices", {}).get(idx, math.nan) if docs.get((s, c), {}).get("stable")
+                    else math.nan for c in ("arc", "dcarc", "idcarc", "msc")]
             paper = [v * scale for v in sets[s]]
             lines.append(f"| {idx} | {s} | " + " | ".join(_fmt(v) for v in ours) + " | "
                          + " | ".join(_fmt(v) for v in paper) + " |")
@@ -68,7 +138,8 @@ def table_ii_markdown(docs: dict) -> str:
 
 
 def scenario_table_markdown(docs: dict, scenarios) -> str:
-    lines = ["| scenario | controller | stable | e_M [m] | e_F [m] | L2[e] [m] | L2[u] [A] | c_u | 3 sigma PES [um] | settle [ms] |",
+    lines = ["| scenario | controller | verdict | e_M [µm] | e_F [nm] | L2[e] [µm] | L2[u] [mA] | c_u "
+             "| 3σ PES [% of track] | settle [ms] |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for s in scenarios:
         for c in CONTROLLERS:
@@ -77,21 +148,25 @@ def scenario_table_markdown(docs: dict, scenarios) -> str:
                 continue
             i, p = d["indices"], d["pes"]
             st = d.get("settle_time_s", math.nan)
-            lines.append(f"| {s} | {d['controller']} | {'yes' if d['stable'] else 'NO'} | {_fmt(i['e_M'])} | {_fmt(i['e_F'])} | "
-                         f"{_fmt(i['L2_e'])} | {_fmt(i['L2_u'])} | {_fmt(i['c_u'])} | {_fmt(p['three_sigma_um'])} | "
-                         f"{_fmt(st * 1e3) if math.isfinite(st) else '-'} |")
+            verdict = "pass" if d["verdict"] == "pass" else "FAIL: " + d["reason"].split(":")[0]
+            lines.append(f"| {s} | {d['controller']} | {verdict} | {_fmt(1e6 * i['e_M'])} | {_fmt(1e9 * i['e_F'])} | "
+                         f"{_fmt(1e6 * i['L2_e'])} | {_fmt(1e3 * i['L2_u'])} | {_fmt(i['c_u'])} | "
+                         f"{_fmt(p.get('three_sigma_pct_track', math.nan))} | "
+                         f"{_fmt(st * 1e3) if st is not None and math.isfinite(st) else '-'} |")
     return "\n".join(lines)
 
 
 def pes_markdown(docs: dict) -> str:
-    lines = ["| controller | 3 sigma PES, runout (ours) [um] | % of track pitch | RRO 3 sigma [um] | NRRO 3 sigma [um] | paper [um] |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| controller | 3σ PES, runout [µm] | % of track pitch | 10 % guideline | RRO 3σ [µm] | NRRO 3σ [µm] "
+             "| paper [µm] |", "|---|---|---|---|---|---|---|"]
     for c in CONTROLLERS:
         d = docs.get(("runout", c))
         if not d:
             continue
         p = d["pes"]
+        met = p.get("guideline_met")
         lines.append(f"| {d['controller']} | {_fmt(p['three_sigma_um'])} | {_fmt(p['three_sigma_pct_track'])} | "
+                     f"{'met' if met else 'NOT met' if met is not None else '-'} | "
                      f"{_fmt(p['rro_three_sigma_um'])} | {_fmt(p['nrro_three_sigma_um'])} | "
                      f"{_fmt(PAPER_PES_3SIGMA_UM.get(d['controller'], '-'))} |")
     return "\n".join(lines)
@@ -136,14 +211,17 @@ def plot_record(scn, rec: Record, path: str, title: str | None = None) -> None:
 def _overlay(recs, sname, ctrls, key, ylabel, scale, path, title, tracks=False):
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9, 4.5))
-    for c in ctrls:
+    styles = [("-", 1.4, 0.9), ("--", 1.0, 1.0), (":", 1.2, 1.0), ("-.", 1.0, 0.9)]   # overlapping curves stay visible
+    for j, c in enumerate(ctrls):
         if (sname, c) not in recs:
             continue
         scn, rec = recs[(sname, c)]
         v = getattr(rec, key)
         if tracks:
             v = v / scn.plant.track_pitch_m
-        ax.plot(rec.t * 1e3, v * scale, label=rec.meta["controller"] + (" (diverged)" if rec.diverged else ""), lw=1)
+        ls, lw, alpha = styles[j % len(styles)]
+        ax.plot(rec.t * 1e3, v * scale, ls=ls, lw=lw, alpha=alpha,
+                label=rec.meta["controller"] + (" (diverged)" if rec.diverged else ""))
     ax.set_xlabel("time [ms]")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
@@ -183,7 +261,7 @@ def study_plots(recs: dict, out: Path) -> list[str]:
         return str(out / name)
 
     if any(("set2", c) in recs for c in adaptive):
-        _overlay(recs, "set2", adaptive, "e", "e = y - y_d [um]", 1e6, add("fig6_tracking_error_set2.png"),
+        _overlay(recs, "set2", adaptive, "e", "e = y_m - y_d [µm]", 1e6, add("fig6_tracking_error_set2.png"),
                  "Tracking error, Set 2 (cf. Fig. 6)")
         _overlay(recs, "set2", adaptive, "u", "u [mA]", 1e3, add("fig7_control_effort_set2.png"),
                  "Control effort, Set 2 (cf. Fig. 7)")
@@ -196,21 +274,30 @@ def study_plots(recs: dict, out: Path) -> list[str]:
         _overlay(recs, "set1", ("idcarc", "msc"), "y_m", "position [tracks]", 1.0, add("fig10_seek_idcarc_vs_ptos.png"),
                  "2600-track seek and following: IDCARC vs PTOS/MSC (cf. Fig. 10)", tracks=True)
     if ("runout", "arc") in recs:
-        _overlay(recs, "runout", ("arc", "idcarc"), "e", "e = y_m - y_d [um]", 1e6, add("fig11_runout_arc_vs_idcarc.png"),
+        _overlay(recs, "runout", ("arc", "idcarc"), "e", "e = y_m - y_d [µm]", 1e6, add("fig11_runout_arc_vs_idcarc.png"),
                  "Runout response, ARC vs IDCARC (cf. Fig. 11)")
     if any(("large-disturbance", c) in recs for c in adaptive):
-        _overlay(recs, "large-disturbance", adaptive + ("msc",), "e", "e [um]", 1e6, add("large_disturbance_error.png"),
-                 "Large disturbance (5 mA step at 10 ms)")
+        _overlay(recs, "large-disturbance", adaptive + ("msc",), "e", "e = y_m - y_d [µm]", 1e6, add("large_disturbance_error.png"),
+                 "Large disturbance (a 5 mA step force at 10 ms)")
     return files
 
 
-def write_report(docs: dict, files: list[str], out: Path, scenarios) -> Path:
+def write_report(by_plant: dict, files: dict, out: Path, scenarios, margins_md: str = "",
+                 pi_md: str = "") -> Path:
+    """compare.md: per plant Table II, every scenario, PES; the loops' margins; the PI limit."""
     md = ["# hdd-hil compare: the paper's study as measured", "",
-          "All figures below were measured by `hdd-hil compare` in this run (SI units: m, A).", "",
-          "## Table II layout (ours beside the paper's printed values)", "", table_ii_markdown(docs), "",
-          "## Every scenario", "", scenario_table_markdown(docs, scenarios), "",
-          "## 3 sigma PES under runout (Sec. IV.E)", "", pes_markdown(docs), "",
-          "## Plots", ""] + [f"![{f}]({f})" for f in files]
+          "All figures below were measured by `hdd-hil compare` in this run. Table II columns are in SI "
+          "units (m, A) beside the paper's printed numbers (which carry no units); the other tables say their units.",
+          "", "## The loops (designed for each plant; margins on the ZOH plant with the 0.2 T command delay)", "",
+          margins_md, ""]
+    for plant, docs in by_plant.items():
+        md += [f"## Plant {plant}", "", "### Table II layout (ours in m and A beside the paper's printed values)", "",
+               table_ii_markdown(docs), "", "### Every scenario", "", scenario_table_markdown(docs, scenarios), "",
+               "### 3σ PES under runout (Sec. IV.E)", "", pes_markdown(docs), ""]
+        if files.get(plant):
+            md += ["### Plots", ""] + [f"![{f}]({f})" for f in files[plant]] + [""]
+    if pi_md:
+        md += ["## The limit of IDCARC's PI gain", "", pi_md, ""]
     path = out / "compare.md"
     path.write_text("\n".join(md) + "\n")
     return path

@@ -12,8 +12,9 @@ is the ``reason``):
    revolutions of a hold) the PES = target - y_m enters the settle band
    (``settle_band`` x track pitch, 10 %) and stays there for ``settle_hold_s`` (1 ms):
    the point from which a drive would write. The settle time is from the seek's start.
-   A window that never settles is judged further: growing (item 4) or an RMS PES beyond
-   the off-track level over its last half (a sustained oscillation) is unstable;
+   A window that never settles is judged further: growing (item 4) or, over a window of
+   at least ``growth_min_s``, an RMS PES beyond the off-track level over its last half (a
+   sustained oscillation) is unstable;
 4. **not growing**: over the settled samples of the longest window, split into
    ``growth_windows`` equal windows, the RMS of the PES does not grow. Growing means all
    three: the last window's RMS exceeds ``growth_factor`` (2x) the first's, the
@@ -22,7 +23,9 @@ is the ``reason``):
    ``growth_rank``, 0.8), so that neither stationary noise nor a burst (a disturbance
    step, a beat) is called growth. Judged only over at least ``growth_min_s`` (50 ms,
    three revolutions at 3623 rpm): a shorter window cannot tell a slow transient (a
-   70 Hz doublet's tail) from growth, and says so (``growth.judged`` false);
+   70 Hz doublet's tail) from growth, and says so (``growth.judged`` false). Window RMS
+   below ``growth_floor`` x the pitch (1 nm) count as that floor: a noiseless hold that
+   picks up a little PES later has not grown;
 5. **on track**: after settling, |PES| never exceeds ``offtrack`` x the track pitch (50 %:
    the head is over the neighbouring track). Samples beyond ``write_fault`` x the pitch
    (15 %, a drive's write-inhibit level) are counted, not failed.
@@ -47,6 +50,7 @@ class VerdictRules:
     growth_factor: float = 2.0
     growth_rank: float = 0.8
     growth_min_s: float = 0.05
+    growth_floor: float = 1e-3
     offtrack: float = 0.5
     write_fault: float = 0.15
     saturation_share: float = 0.5
@@ -79,16 +83,18 @@ def settle_index(pes: np.ndarray, band: float, hold: int) -> int:
     return int(ok[0]) if ok.size else -1
 
 
-def growth_ratio(x: np.ndarray, windows: int) -> tuple[float, float, float]:
+def growth_ratio(x: np.ndarray, windows: int, floor: float = 0.0) -> tuple[float, float, float]:
     """(last-window RMS / first-window RMS, fitted growth over the span, Spearman rank
-    correlation of the window RMS with time) of ``x``."""
+    correlation of the window RMS with time) of ``x``; window RMS below ``floor`` count
+    as ``floor`` (a quiet, noiseless stretch is not the start of a growth)."""
     n = len(x) // windows
     if n < 8:
         return math.nan, math.nan, math.nan
     w = np.asarray(x[: n * windows], float).reshape(windows, n)
     rms = np.sqrt(np.mean(w * w, axis=1))
-    if not np.all(np.isfinite(rms)) or np.any(rms <= 0):
+    if not np.all(np.isfinite(rms)):
         return math.inf, math.inf, 1.0
+    rms = np.maximum(rms, max(floor, 1e-300))
     lr = np.log(rms)
     t = np.arange(windows, dtype=float)
     slope = float(np.polyfit(t, lr, 1)[0])
@@ -97,15 +103,15 @@ def growth_ratio(x: np.ndarray, windows: int) -> tuple[float, float, float]:
     return float(rms[-1] / rms[0]), float(math.exp(slope * (windows - 1))), rank
 
 
-def _growth_doc(x, dt: float, rules: VerdictRules) -> dict:
-    last_first, fitted, rank = growth_ratio(x, rules.growth_windows)
+def _growth_doc(x, dt: float, rules: VerdictRules, pitch: float) -> dict:
+    last_first, fitted, rank = growth_ratio(x, rules.growth_windows, rules.growth_floor * pitch)
     return {"last_over_first": last_first, "fitted": fitted, "rank_correlation": rank,
             "judged": len(x) * dt >= rules.growth_min_s}
 
 
-def _growing(x, dt: float, rules: VerdictRules):
+def _growing(x, dt: float, rules: VerdictRules, pitch: float):
     """(reason, growth doc) when ``x`` grows (module doc, item 4), else None."""
-    g = _growth_doc(x, dt, rules)
+    g = _growth_doc(x, dt, rules, pitch)
     if (g["judged"] and g["last_over_first"] > rules.growth_factor and g["fitted"] > rules.growth_factor
             and g["rank_correlation"] >= rules.growth_rank):
         return (f"growing: the PES envelope grew {g['last_over_first']:.1f}x over the track-following window "
@@ -156,13 +162,13 @@ def judge(*, e, pes, u, dt: float, i_max: float, pitch: float, windows: list[tup
             continue
         i = settle_index(pes[a:b], band, hold)
         if i < 0:
-            grew = _growing(pes[a:b], dt, rules)
+            grew = _growing(pes[a:b], dt, rules, pitch)
             if grew:
                 doc["growth"] = grew[1]
                 return fail(grew[0] + " (it never settled)", True)
             half = pes[(a + b) // 2:b]
             rms = float(np.sqrt(np.mean(half * half)))
-            if not rms <= rules.offtrack * pitch:
+            if (b - a) * dt >= rules.growth_min_s and not rms <= rules.offtrack * pitch:
                 return fail(f"oscillating: never settled, the PES is {rms / pitch:.3g} tracks RMS over the last half of "
                             f"the track-following window at {a * dt * 1e3:.1f} ms (a sustained oscillation)", True)
             return fail(f"not settled: |PES| never stayed within {100 * rules.settle_band:g} % of the track "
@@ -176,11 +182,11 @@ def judge(*, e, pes, u, dt: float, i_max: float, pitch: float, windows: list[tup
         doc["settle_time_s"] = doc["settle_times_s"][0]
     if settled:
         a, b = max(settled, key=lambda w: w[1] - w[0])
-        grew = _growing(pes[a:b], dt, rules)
+        grew = _growing(pes[a:b], dt, rules, pitch)
         if grew:
             doc["growth"] = grew[1]
             return fail(grew[0], True)
-        doc["growth"] = _growth_doc(pes[a:b], dt, rules)
+        doc["growth"] = _growth_doc(pes[a:b], dt, rules, pitch)
         idx = np.concatenate([np.arange(a, b) for a, b in settled])
         ap = np.abs(pes[idx])
         doc["offtrack_samples"] = int(np.count_nonzero(ap > rules.offtrack * pitch))

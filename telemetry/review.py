@@ -38,8 +38,8 @@ from hdd_hil.errors import UserError
 from . import layout
 
 INDEX_KEYS = ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")
-PES_KEYS = ("mean_um", "sigma_um", "three_sigma_um", "three_sigma_pct_track", "rro_three_sigma_um",
-            "nrro_three_sigma_um", "revolutions")
+PES_KEYS = ("mean_um", "sigma_um", "three_sigma_um", "three_sigma_pct_track", "guideline_met",
+            "rro_three_sigma_um", "nrro_three_sigma_um", "revolutions", "samples", "rro_note")
 TIMING_CHANNELS = ("tick_lateness", "round_trip", "compute_time")
 TIMING_EDGES_US = np.append(np.arange(0.0, 510.0, 10.0), np.inf)
 _SIGNAL_COL = re.compile(r"^/hdd/([^/]+)/([^/]+)/([^/]+)/([^/:]+):Scalars:scalars$")
@@ -176,8 +176,8 @@ def load_recording(path, rig: str | None = None) -> dict[str, RigData]:
 
 # ----------------------------------------------------------------------------- analysis
 def _nan_doc():
-    return ({k: math.nan for k in INDEX_KEYS},
-            {k: (0 if k == "revolutions" else math.nan) for k in PES_KEYS})
+    from rt_controller.simulate import NAN_PES
+    return ({k: math.nan for k in INDEX_KEYS}, dict(NAN_PES))
 
 
 def _aligned(rd: RigData):
@@ -308,7 +308,9 @@ def analyze(rd: RigData, recording: str = "") -> dict:
     period = _period(rd, meta)
     units = {"L2_e": "m", "e_M": "m", "e_F": "m", "L2_u": "A", "L2_du": "A", "c_u": "1",
              "pes": "um and % of track pitch", "settle_time_s": "s (from seek start, within 10 % of track pitch)"}
-    doc = {"controller": meta.get("controller"), "scenario": meta.get("scenario"), "stable": None,
+    doc = {"controller": meta.get("controller"), "scenario": meta.get("scenario"), "plant": meta.get("plant"),
+           "verdict": "fail", "stable": None, "reason": "no plant + controller data in the recording",
+           "diverged_at_s": math.nan, "checks": {},
            "seed": meta.get("seed"), "rate_hz": (1.0 / period) if period else meta.get("rate_hz"),
            "clamps": meta.get("clamps")}
     idx_nan, pes_nan = _nan_doc()
@@ -355,6 +357,9 @@ def analyze(rd: RigData, recording: str = "") -> dict:
             analysis = f"simulate.summarize with scenario {scn.name!r}" + analysis_note
         else:
             doc["stable"] = not diverged
+            doc.update(verdict="pass" if not diverged else "fail", plant=meta.get("plant"), checks={},
+                       reason="" if not diverged else "diverged: |e| > 10 mm or non-finite",
+                       diverged_at_s=float(n_valid * period) if diverged else math.nan)
             if diverged:
                 doc.update(indices=idx_nan, pes=pes_nan, settle_time_s=math.nan,
                            diverged_at_s=float(n_valid * period))
@@ -367,7 +372,9 @@ def analyze(rd: RigData, recording: str = "") -> dict:
                 pes_sig = (target - y_m) if target is not None else None
                 if pes_sig is not None and spr and pitch and n > 1:
                     ps = pes_statistics(pes_sig, float(spr), float(pitch))
-                    pes = {kk: ps[kk] for kk in PES_KEYS}
+                    pes.update({kk: ps[kk] for kk in PES_KEYS if kk in ps}, samples=int(n),
+                               guideline_met=bool(ps["three_sigma_pct_track"] < 10.0),
+                               rro_note="over the whole record (no scenario to find its track following)")
                 doc.update(indices={kk: float(idx[kk]) for kk in INDEX_KEYS}, pes=pes, settle_time_s=math.nan)
             analysis = f"whole record ({why or 'no target channel'})" + analysis_note
         doc["samples_analysed"] = n_valid
@@ -564,10 +571,11 @@ def review_main(args) -> int:
         docs.append(doc_b)
         rds.append(rd_b)
     files = write_report(docs, rds, args.out) if args.out else []
+    status = 0 if all(d.get("verdict") == "pass" for d in docs) else 4     # a run that fails its verdict
     if args.json:
         print_json({"a": docs[0], "b": docs[1], "b_minus_a": diff_docs(docs[0], docs[1])} if args.vs else docs[0])
-        return 0
+        return status
     print(markdown(docs, []).rstrip())
     for f in files:
         print(f"written: {f}")
-    return 0
+    return status

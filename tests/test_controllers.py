@@ -186,10 +186,14 @@ def _cli(*args):
 
 
 def test_cli_simulate_json_keys():
-    r = _cli("simulate", "--controller", "idcarc", "--scenario", "set1", "--duration", "0.005", "--json")
+    r = _cli("simulate", "--controller", "idcarc", "--scenario", "set1", "--json")
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
-    assert {"controller", "scenario", "stable", "indices", "pes", "settle_time_s", "units"} <= doc.keys()
+    assert {"controller", "scenario", "plant", "verdict", "stable", "reason", "diverged_at_s", "indices", "pes",
+            "settle_time_s", "units", "design", "checks"} <= doc.keys()
+    assert doc["verdict"] == "pass" and doc["design"]["meets_requirements"]
+    r = _cli("simulate", "--controller", "idcarc", "--scenario", "set1", "--duration", "0.005", "--json")
+    assert r.returncode == 4 and json.loads(r.stdout)["reason"].startswith("not settled")   # cut in the settle
     assert set(doc["indices"]) == {"L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u"}
     assert {"sigma_um", "three_sigma_um", "three_sigma_pct_track"} <= doc["pes"].keys()
 

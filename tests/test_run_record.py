@@ -122,7 +122,11 @@ def test_lockstep_indices_from_the_recording_equal_the_run_summary(lockstep_reco
         assert math.isfinite(summary["indices"][k])
         assert doc["indices"][k] == pytest.approx(summary["indices"][k], rel=1e-9, abs=0), k
     for k in PES_KEYS:
-        assert doc["pes"][k] == pytest.approx(summary["pes"][k], rel=1e-9, abs=0), k
+        a, b = doc["pes"][k], summary["pes"][k]
+        if isinstance(b, (int, float)) and not isinstance(b, bool):
+            assert a == pytest.approx(b, rel=1e-9, abs=0, nan_ok=True), k
+        else:
+            assert a == b, k
     # the review's per-signal counts are the run summary's
     assert {k: v for k, v in doc["samples"].items()} == summary["telemetry"]["samples"]
 

@@ -92,7 +92,11 @@ def test_indices_from_the_recording_equal_the_processes_own(runs):
     for k in INDEX_KEYS:
         assert doc["indices"][k] == pytest.approx(own["indices"][k], rel=1e-12, abs=0), k
     for k in PES_KEYS:
-        assert doc["pes"][k] == pytest.approx(own["pes"][k], rel=1e-12, abs=0), k
+        a, b = doc["pes"][k], own["pes"][k]
+        if isinstance(b, (int, float)) and not isinstance(b, bool):
+            assert a == pytest.approx(b, rel=1e-12, abs=0, nan_ok=True), k
+        else:
+            assert a == b, k
     n = results[0]["n"]
     assert doc["samples_analysed"] == n
     assert all(v["received"] == v["expected"] == n for v in doc["samples"].values())
@@ -132,7 +136,8 @@ def test_dropped_blocks_are_reported_as_gaps(tmp_path):
     assert doc["complete"] is False
 
 
-REVIEW_KEYS = {"controller", "scenario", "stable", "seed", "rate_hz", "clamps", "indices", "pes", "settle_time_s",
+REVIEW_KEYS = {"controller", "scenario", "plant", "verdict", "stable", "reason", "diverged_at_s", "checks", "seed",
+               "rate_hz", "clamps", "indices", "pes", "settle_time_s",
                "units", "samples", "samples_analysed", "gaps", "timing", "events", "analysis", "recording", "rig",
                "complete"}
 
