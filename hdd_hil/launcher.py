@@ -722,6 +722,8 @@ def verdict_text(doc: dict) -> str:
 
 def pes_text(pes: dict) -> str:
     """3 sigma PES against the 10 % guideline, with the RRO / NRRO split when there is one."""
+    if not pes.get("samples"):
+        return "no settled track-following samples (see the verdict)"
     pct = pes.get("three_sigma_pct_track")
     met = pes.get("guideline_met")
     s = (f"3 sigma {_f(1e3 * pes['three_sigma_um'] if pes.get('three_sigma_um') is not None else None, '{:.1f}')} nm "

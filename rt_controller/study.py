@@ -105,21 +105,25 @@ def pi_limit_markdown(study: dict) -> str:
     lines = [f"IDCARC on {study['plant']}, scenario {study['scenario']}; k_s held at the design's, "
              f"the design's rho = k Gamma4 / k_s = {study['rho_design']:.3g}.", "",
              "| chain | rho: requirements hold up to (linear) | rho: closed loop stable up to (linear) | "
-             "rho: simulated runs pass up to | simulated rho (GM dB, verdict) |", "|---|---|---|---|---|"]
+             "rho: simulated runs pass up to | simulated: rho (linear loop, verdict) |", "|---|---|---|---|---|"]
     for r in study["rows"]:
         lim = r["linear"]
-        sims = ", ".join(f"{s['rho']:g} ({s['gm_db']:.1f}, {'pass' if s['verdict'] == 'pass' else 'FAIL'})"
-                         for s in r["simulated"])
-        lines.append(f"| {'with' if r['notches'] else 'without'} the notches | {_fmt(lim['rho_requirements'])} | "
-                     f"{_fmt(lim['rho_stable'])} | {_fmt(r['rho_simulated_pass_max'])} | {sims} |")
+        def sim_txt(x):
+            loop = f"GM {x['gm_db']:.1f} dB" if x["linear_stable"] else "unstable"
+            return f"{x['rho']:g} ({loop}, {'pass' if x['verdict'] == 'pass' else 'FAIL'})"
+        sims = ", ".join(sim_txt(x) for x in r["simulated"])
+        def lim_txt(v):
+            return f"fail already at {study['rho_design']:.3g}" if v != v else _fmt(v)
+        lines.append(f"| {'with' if r['notches'] else 'without'} the notches | {lim_txt(lim['rho_requirements'])} | "
+                     f"{lim_txt(lim['rho_stable'])} | {_fmt(r['rho_simulated_pass_max'])} | {sims} |")
     return "\n".join(lines)
 
 
-def _fmt(v) -> str:
+def _fmt(v, missing: str = "unstable") -> str:
     if isinstance(v, str):
         return v
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "unstable"
+        return missing
     return f"{v:.3g}"
 
 
@@ -151,7 +155,7 @@ def scenario_table_markdown(docs: dict, scenarios) -> str:
             verdict = "pass" if d["verdict"] == "pass" else "FAIL: " + d["reason"].split(":")[0]
             lines.append(f"| {s} | {d['controller']} | {verdict} | {_fmt(1e6 * i['e_M'])} | {_fmt(1e9 * i['e_F'])} | "
                          f"{_fmt(1e6 * i['L2_e'])} | {_fmt(1e3 * i['L2_u'])} | {_fmt(i['c_u'])} | "
-                         f"{_fmt(p.get('three_sigma_pct_track', math.nan))} | "
+                         f"{_fmt(p.get('three_sigma_pct_track', math.nan), '-')} | "
                          f"{_fmt(st * 1e3) if st is not None and math.isfinite(st) else '-'} |")
     return "\n".join(lines)
 
@@ -208,7 +212,7 @@ def plot_record(scn, rec: Record, path: str, title: str | None = None) -> None:
     plt.close(fig)
 
 
-def _overlay(recs, sname, ctrls, key, ylabel, scale, path, title, tracks=False):
+def _overlay(recs, sname, ctrls, key, ylabel, scale, path, title, tracks=False, window_s=None, band=False):
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9, 4.5))
     styles = [("-", 1.4, 0.9), ("--", 1.0, 1.0), (":", 1.2, 1.0), ("-.", 1.0, 0.9)]   # overlapping curves stay visible
@@ -220,8 +224,12 @@ def _overlay(recs, sname, ctrls, key, ylabel, scale, path, title, tracks=False):
         if tracks:
             v = v / scn.plant.track_pitch_m
         ls, lw, alpha = styles[j % len(styles)]
-        ax.plot(rec.t * 1e3, v * scale, ls=ls, lw=lw, alpha=alpha,
+        sel = slice(None) if window_s is None else (rec.t >= rec.t[-1] - window_s)
+        ax.plot(rec.t[sel] * 1e3, v[sel] * scale, ls=ls, lw=lw, alpha=alpha,
                 label=rec.meta["controller"] + (" (diverged)" if rec.diverged else ""))
+        if band and j == 0:
+            for sgn in (1, -1):
+                ax.axhline(sgn * 0.1 * scn.plant.track_pitch_m * scale, color="gray", lw=0.7, ls=":")
     ax.set_xlabel("time [ms]")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
@@ -274,8 +282,10 @@ def study_plots(recs: dict, out: Path) -> list[str]:
         _overlay(recs, "set1", ("idcarc", "msc"), "y_m", "position [tracks]", 1.0, add("fig10_seek_idcarc_vs_ptos.png"),
                  "2600-track seek and following: IDCARC vs PTOS/MSC (cf. Fig. 10)", tracks=True)
     if ("runout", "arc") in recs:
+        scn_r = recs[("runout", "arc")][0]
         _overlay(recs, "runout", ("arc", "idcarc"), "e", "e = y_m - y_d [µm]", 1e6, add("fig11_runout_arc_vs_idcarc.png"),
-                 "Runout response, ARC vs IDCARC (cf. Fig. 11)")
+                 "Runout response, ARC vs IDCARC, the last 2 revolutions (cf. Fig. 11; dotted: ±10 % of the pitch)",
+                 window_s=2.0 / scn_r.plant.spindle_hz, band=True)
     if any(("large-disturbance", c) in recs for c in adaptive):
         _overlay(recs, "large-disturbance", adaptive + ("msc",), "e", "e = y_m - y_d [µm]", 1e6, add("large_disturbance_error.png"),
                  "Large disturbance (a 5 mA step force at 10 ms)")

@@ -155,29 +155,52 @@ def study():
     return docs
 
 
+@pytest.fixture(scope="module")
+def study_literal():
+    from rt_controller.study import run_study
+    docs, _ = run_study(("set1", "runout"), ("arc", "dcarc", "idcarc"), plant="idcarc_paper")
+    return docs
+
+
 def test_study_idcarc_not_orders_of_magnitude_better(study):
-    """Paper: IDCARC errors 4-5 orders below ARC (Table II). Measured: same order (README)."""
+    """Paper: IDCARC errors 4-5 orders below ARC (Table II). Measured on the designed loops:
+    the same order, IDCARC 10-25 % below ARC in L2[e] (README)."""
     for s in ("set1", "set2", "set3"):
         ratio = study[(s, "idcarc")]["indices"]["L2_e"] / study[(s, "arc")]["indices"]["L2_e"]
         assert 0.5 < ratio < 1.0, (s, ratio)
 
 
-def test_study_idcarc_improves_on_dcarc_under_disturbance(study):
-    """What holds: IDCARC's PI estimator lowers e_M and L2[e] below DCARC's in Set 2."""
-    for k in ("e_M", "L2_e"):
-        assert study[("set2", "idcarc")]["indices"][k] < study[("set2", "dcarc")]["indices"][k]
+def test_study_idcarc_is_dcarc_in_track_following(study):
+    """With both designed to the same loop, IDCARC's PI estimator is a share of the gain on
+    p: IDCARC and DCARC agree within 5 % in every index of the sets (D11)."""
+    for s in ("set1", "set2", "set3"):
+        for k in ("e_M", "L2_e", "L2_u"):
+            a, b = study[(s, "idcarc")]["indices"][k], study[(s, "dcarc")]["indices"][k]
+            assert abs(a / b - 1) < 0.05, (s, k, a, b)
 
 
-def test_study_large_disturbance_arc_stays_stable(study):
-    """Paper: ARC becomes unstable for large disturbances. Measured: all three stay stable."""
+def test_study_large_disturbance_stays_stable_but_goes_off_track(study):
+    """Paper: ARC becomes unstable for large disturbances. Measured: all three stay stable;
+    the 5 mA step (0.5 g on the drive) throws each of them past half a track."""
     for c in ("arc", "dcarc", "idcarc"):
-        assert study[("large-disturbance", c)]["stable"]
+        d = study[("large-disturbance", c)]
+        assert d["stable"] and d["verdict"] == "fail" and d["reason"].startswith("off track")
 
 
 def test_study_runout_pes_within_ten_percent_track(study):
     """Sec. IV.E guideline: 3 sigma PES < 10 % of the track pitch, met by all three."""
     for c in ("arc", "dcarc", "idcarc"):
-        assert study[("runout", c)]["pes"]["three_sigma_pct_track"] < 10.0
+        p = study[("runout", c)]["pes"]
+        assert p["three_sigma_pct_track"] < 10.0 and p["guideline_met"] is True
+
+
+def test_study_literal_plant_friction_sticks_the_pivot(study_literal):
+    """D9: on idcarc_paper A_f = 1e-5 A is 500x the force track following needs: the pivot
+    sticks, the PES is the runout itself whatever the controller, and no seek settles."""
+    pes = [study_literal[("runout", c)]["pes"]["three_sigma_um"] for c in ("arc", "dcarc", "idcarc")]
+    assert max(pes) - min(pes) < 1e-6 * max(pes) and min(pes) > 0.3
+    for c in ("arc", "dcarc", "idcarc"):
+        assert study_literal[("set1", c)]["reason"].startswith("not settled")
 
 
 # ----------------------------------------------------------------------------- CLI
