@@ -490,7 +490,12 @@ class _Search:
         self.fs = 1.0 / plant.dt
         self.base = Loop(plant, Law(1.0, 0.0, 0.0))
         self.f = self.base.grid()
-        self.G = plant.response_u(self.base.z(self.f))
+        self.zg = self.base.z(self.f)
+        self.G = plant.response_u(self.zg)
+        zi = 1.0 / self.zg
+        self.D = (1.0 - zi) / plant.dt                  # the laws' operators on the grid, once
+        self.I = plant.dt * zi / (1.0 - zi)
+        self._sec: dict = {}                             # section -> its response on the grid
         self.f_rro = f_rro
         self.doublets = tuple(doublets) if rules.doublet_compensate else ()
         self.modes = sorted(plant.modes())
@@ -514,8 +519,22 @@ class _Search:
         kp = (-b + math.sqrt(disc)) / (2 * a)
         return kp if kp > 0 else math.nan
 
+    def chain(self, sections) -> np.ndarray:
+        h = np.ones_like(self.zg)
+        for s in sections:
+            r = self._sec.get(s)
+            if r is None:
+                r = self._sec[s] = s.response(self.zg)
+            h = h * r
+        return h
+
     def loop_L(self, law, sections) -> np.ndarray:
-        return law.response(self.base.z(self.f), self.plant.dt) * chain_response(sections, self.f, self.fs) * self.G
+        D, I = self.D, self.I
+        pd = D + law.k1
+        c = (law.kp + law.gi * I) * pd if law.integral_on_p else law.kp * pd + law.gi * I
+        if law.kd:
+            c = c + law.kd * D
+        return c * self.chain(sections) * self.G
 
     def candidate(self, f_c, r_d, r_i, r_lp):
         rules, fs = self.rules, self.fs
@@ -537,7 +556,7 @@ class _Search:
         structure = {"crossover_target_hz": f_c, "pd_zero_ratio": r_d, "integral_ratio": r_i,
                      "lowpass_hz": f_lp, "k1": k1, "integral_corner_rad_s": w_i}
         loop = Loop(self.plant, law, sections)
-        m = _grid_margins(loop, self.f, L)
+        m = _grid_margins(loop, self.f, L, self.rules.req)
         return loop, structure, kp, m
 
     def _gain_stabilise(self, L, f_c, sections) -> list:
@@ -610,9 +629,11 @@ class _Search:
         return lo, best
 
 
-def _grid_margins(loop: Loop, f: np.ndarray, L: np.ndarray) -> Margins:
+def _grid_margins(loop: Loop, f: np.ndarray, L: np.ndarray, req: Requirements | None = None) -> Margins:
     """Margins from L on a grid, crossings interpolated linearly (the search's quick form;
-    :meth:`Loop.margins` refines the final design's crossings exactly)."""
+    :meth:`Loop.margins` refines the final design's crossings exactly). With ``req``, a
+    loop that fails them on the margins alone is not checked for closed-loop stability
+    (``max_pole_radius`` nan: it is ranked by its margins)."""
     mag = np.abs(L)
     lm = np.log(mag)
     i = np.nonzero(np.sign(lm[:-1]) != np.sign(lm[1:]))[0]
@@ -638,13 +659,17 @@ def _grid_margins(loop: Loop, f: np.ndarray, L: np.ndarray) -> Margins:
     j = int(np.argmin(pms)) if pms else None
     S = 1.0 / np.abs(1.0 + L)
     k = int(np.argmax(S))
+    m = Margins(crossover_hz=float(gcs[0]) if gcs else math.nan, crossovers_hz=[float(x) for x in gcs],
+                gain_margin_db=float(gm), gain_margin_hz=float(gm_f), lower_gain_margin_db=float(lgm),
+                phase_margin_deg=float(pms[j]) if j is not None else math.nan,
+                phase_margin_hz=float(gcs[j]) if j is not None else math.nan,
+                sensitivity_peak_db=float(20 * math.log10(S[k])), sensitivity_peak_hz=float(f[k]),
+                closed_loop_stable=True, max_pole_radius=math.nan)
+    if req is not None and _score(m, req) < 0:
+        return m            # fails the requirements anyway: the poles (1/3 of the cost) are not needed
     r = float(np.max(np.abs(loop.closed_loop_poles())))
-    return Margins(crossover_hz=float(gcs[0]) if gcs else math.nan, crossovers_hz=[float(x) for x in gcs],
-                   gain_margin_db=float(gm), gain_margin_hz=float(gm_f), lower_gain_margin_db=float(lgm),
-                   phase_margin_deg=float(pms[j]) if j is not None else math.nan,
-                   phase_margin_hz=float(gcs[j]) if j is not None else math.nan,
-                   sensitivity_peak_db=float(20 * math.log10(S[k])), sensitivity_peak_hz=float(f[k]),
-                   closed_loop_stable=bool(r < 1.0), max_pole_radius=r)
+    m.closed_loop_stable, m.max_pole_radius = bool(r < 1.0), r
+    return m
 
 
 def _score(m: Margins, req: Requirements) -> float:
@@ -831,13 +856,84 @@ def predict_pes(loop: Loop, spec, disturbance, n: int = 1 << 17) -> dict:
 _CACHE: dict = {}
 
 
+def _cache_dir() -> Path | None:
+    """``$HDD_HIL_CACHE`` or ``~/.cache/hdd-hil``, else the temp dir: designs/, if writable."""
+    import os
+    import tempfile
+
+    for base in (os.environ.get("HDD_HIL_CACHE"),
+                 os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "hdd-hil"),
+                 os.path.join(tempfile.gettempdir(), "hdd-hil")):
+        if not base:
+            continue
+        d = Path(base) / "designs"
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            probe = d / f".probe-{os.getpid()}"
+            probe.write_text("")
+            probe.unlink()
+            return d
+        except OSError:
+            continue
+    return None
+
+
+def _key(spec, controller: str, rate_hz: float, delay_fraction: float, crossover_hz) -> str:
+    """A digest of everything a design depends on: the plant, the arguments, the rules
+    file and the code of the design layer itself."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for part in (repr(replace(spec, path="", extras={})), controller, repr(float(rate_hz)), repr(float(delay_fraction)),
+                 repr(crossover_hz), DESIGN_FILE.read_text(), Path(__file__).read_text(),
+                 (Path(__file__).parent / "filters.py").read_text(),
+                 (Path(__file__).parents[1] / "rt_plant" / "linear.py").read_text()):
+        h.update(part.encode())
+        h.update(b"\0")
+    return h.hexdigest()[:32]
+
+
+def _to_json(d: Design) -> dict:
+    return {"law": dict(d.law.__dict__), "structure": d.structure, "params": d.params,
+            "sections": [dict(s.__dict__) for s in d.sections]}
+
+
+def _from_json(doc: dict, spec, controller, rate_hz, delay_fraction) -> Design:
+    law = Law(**doc["law"])
+    sections = tuple(Section(**s) for s in doc["sections"])
+    return evaluate(spec, controller, rate_hz, delay_fraction, law, sections, source="designed",
+                    params=doc["params"], structure=doc["structure"])
+
+
 def cached_design(spec, controller: str, rate_hz: float, delay_fraction: float, crossover_hz=None) -> Design:
-    """:func:`design`, memoised per (plant, controller, rate, delay, crossover) in this process."""
-    key = (spec, controller.lower(), float(rate_hz), float(delay_fraction), crossover_hz,
-           DESIGN_FILE.stat().st_mtime_ns)
-    if key not in _CACHE:
-        _CACHE[key] = design(spec, controller, rate_hz, delay_fraction, crossover_hz=crossover_hz)
-    return _CACHE[key]
+    """:func:`design`, memoised in this process and on disk (:func:`_cache_dir`): a design
+    depends only on the plant, the arguments, ``design.toml`` and this code (the key), so
+    the controller process, ``simulate`` and the tests share one search per plant."""
+    import json
+    import os
+
+    key = _key(spec, controller.lower(), rate_hz, delay_fraction, crossover_hz)
+    if key in _CACHE:
+        return _CACHE[key]
+    d = _cache_dir()
+    path = d / f"{key}.json" if d is not None else None
+    dsg = None
+    if path is not None and path.exists():
+        try:
+            dsg = _from_json(json.loads(path.read_text()), spec, controller.lower(), rate_hz, delay_fraction)
+        except (OSError, ValueError, TypeError, KeyError):
+            dsg = None                                     # a stale or torn file: design again
+    if dsg is None:
+        dsg = design(spec, controller, rate_hz, delay_fraction, crossover_hz=crossover_hz)
+        if path is not None:
+            tmp = path.with_name(f".{key}.{os.getpid()}.tmp")
+            try:
+                tmp.write_text(json.dumps(_to_json(dsg)))
+                os.replace(tmp, path)
+            except OSError:
+                pass
+    _CACHE[key] = dsg
+    return dsg
 
 
 __all__ = ["DiscretePlant", "Law", "Loop", "Margins", "Requirements", "Design", "design", "cached_design",

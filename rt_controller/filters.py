@@ -32,8 +32,8 @@ Designs (the design layer, :mod:`rt_controller.design`, chooses the parameters):
   zeros at the plant's poles p, p*, poles at its zeros q, q*, mapped by z = e^{sT}
   (matched pole-zero), unit gain at DC. Both pairs are stable, so the cancellation keeps
   the loop internally stable; a mismatch leaves a doublet smaller than the plant's;
-* :func:`lowpass` - a second-order Butterworth low-pass, ``scipy.signal.butter(2, fc,
-  fs=fs, output="sos")`` (bilinear, pre-warped: a double zero at Nyquist).
+* :func:`lowpass` - a second-order Butterworth low-pass, what ``scipy.signal.butter(2, fc,
+  fs=fs, output="sos")`` computes (bilinear, pre-warped: a double zero at Nyquist; tested).
 """
 from __future__ import annotations
 
@@ -115,13 +115,21 @@ def doublet(pole: complex, zero: complex, fs: float) -> Section:
 
 
 def lowpass(fc_hz: float, fs: float) -> Section:
-    """Second-order Butterworth low-pass at ``fc_hz`` (scipy.signal.butter, bilinear)."""
-    from scipy.signal import butter
+    """Second-order Butterworth low-pass at ``fc_hz``: the bilinear transform of
+    1/(s^2 + sqrt(2) s + 1) pre-warped at fc, K = tan(pi fc/fs),
 
+        H(z) = K^2 (1 + 2 z^-1 + z^-2) / [(1 + sqrt2 K + K^2) + 2 (K^2 - 1) z^-1 + (1 - sqrt2 K + K^2) z^-2]
+
+    (what ``scipy.signal.butter(2, fc, fs=fs)`` computes, tested; written out because the
+    design layer builds hundreds of them and scipy.signal costs 1.6 s to import)."""
     if not 0.0 < fc_hz < 0.5 * fs:
         raise ValueError(f"low-pass corner {fc_hz:g} Hz must lie within (0, {0.5 * fs:g}) Hz")
-    b0, b1, b2, a0, a1, a2 = (float(v) for v in butter(2, fc_hz, fs=fs, output="sos")[0])
-    return Section(b0=b0 / a0, b1=b1 / a0, b2=b2 / a0, a1=a1 / a0, a2=a2 / a0, kind="lowpass", f_hz=float(fc_hz))
+    K = math.tan(math.pi * fc_hz / fs)
+    r2 = math.sqrt(2.0)
+    a0 = 1.0 + r2 * K + K * K
+    b0 = K * K / a0
+    return Section(b0=b0, b1=2.0 * b0, b2=b0, a1=2.0 * (K * K - 1.0) / a0, a2=(1.0 - r2 * K + K * K) / a0,
+                   kind="lowpass", f_hz=float(fc_hz))
 
 
 def chain_response(sections, f_hz, fs: float) -> np.ndarray:

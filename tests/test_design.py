@@ -280,3 +280,33 @@ def test_state_space_and_frequency_response_agree(setups, controller):
     z = np.exp(2j * np.pi * f * loop.dt)
     ss = np.array([(C @ np.linalg.solve(zz * np.eye(A.shape[0]) - A, B))[0, 0] for zz in z])
     np.testing.assert_allclose(ss, loop.L(f), rtol=1e-6)
+
+
+def test_lowpass_is_scipy_butter():
+    from scipy.signal import butter
+
+    fs = 19926.5
+    for fc in (300.0, 5600.0, 9000.0):
+        s = lowpass(fc, fs)
+        b0, b1, b2, a0, a1, a2 = butter(2, fc, fs=fs, output="sos")[0]
+        np.testing.assert_allclose([s.b0, s.b1, s.b2, s.a1, s.a2], [b0 / a0, b1 / a0, b2 / a0, a1 / a0, a2 / a0],
+                                   rtol=1e-12, atol=1e-15)
+
+
+def test_the_disk_cache_returns_the_same_design(tmp_path, monkeypatch):
+    """A design read back from the cache (another process's) is the one the search makes."""
+    import rt_controller.design as dz
+
+    monkeypatch.setenv("HDD_HIL_CACHE", str(tmp_path))
+    monkeypatch.setattr(dz, "_CACHE", {})
+    spec = load_plant("idcarc_drive")
+    a = dz.cached_design(spec, "arc", 19926.5, 0.2)
+    assert len(list((tmp_path / "designs").glob("*.json"))) == 1
+    monkeypatch.setattr(dz, "_CACHE", {})
+    b = dz.cached_design(spec, "arc", 19926.5, 0.2)
+    assert b is not a and b.params == a.params and b.sections == a.sections and b.law == a.law
+    assert b.margins.gain_margin_db == a.margins.gain_margin_db
+    (tmp_path / "designs" / next((tmp_path / "designs").glob("*.json")).name).write_text("{torn")
+    monkeypatch.setattr(dz, "_CACHE", {})
+    c = dz.cached_design(spec, "arc", 19926.5, 0.2)
+    assert c.params == a.params
