@@ -262,7 +262,10 @@ def lockstep_run(tmp_path_factory: pytest.TempPathFactory):
     log = tmp_path_factory.mktemp("lockstep") / "bus.log"
     req = launcher.RunRequest(controller=RUN["controller"], scenario=RUN["scenario"], mode="lockstep",
                               rate_hz=RUN["rate_hz"], duration_s=RUN["duration_s"], bus="socketcan:vcan0",
-                              bus_log=str(log), timeout_s=10.0 if IN_VM else 2.0)
+                              bus_log=str(log), timeout_s=10.0 if IN_VM else 2.0,
+                              # the guest runs Python ~11x slower (and slower still on a busy host):
+                              # node start-up (imports, the controller's design) takes tens of seconds
+                              ready_timeout_s=150.0 if IN_VM else 60.0)
     start = time.monotonic()
     result = launcher.run(req)
     print(f"lockstep run over {result.bus.spec}: {result.summary['timing']['samples']} samples "
