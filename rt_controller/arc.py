@@ -75,7 +75,8 @@ def load_gains(path: str | Path | None = None) -> Table:
     p = Path(path) if path else GAINS_DIR / "paper.toml"
     if path and not p.exists() and (GAINS_DIR / f"{path}.toml").exists():
         p = GAINS_DIR / f"{path}.toml"
-    return load_toml(p)
+    from .gains_file import checked          # every section parsed once, unknown keys refused
+    return checked(load_toml(p))
 
 
 def adaptive_gains(t: Table, controller: str) -> AdaptiveGains:

@@ -83,7 +83,8 @@ def load_scenario(name_or_path: str, *, plant: str | None = None, rate_hz: float
                   duration_s: float | None = None) -> Scenario:
     path = resolve_scenario_path(name_or_path)
     t = load_toml(path)
-    return parse_scenario(t, plant=plant, rate_hz=rate_hz, duration_s=duration_s)
+    return t.parsed(parse_scenario, plant=plant, rate_hz=rate_hz, duration_s=duration_s,
+                    known=("plant", "rate_hz", "duration_s"))   # unknown keys refused (overridden ones are known)
 
 
 def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Scenario:

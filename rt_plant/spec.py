@@ -173,7 +173,7 @@ def resolve_plant_path(name_or_path: str | Path) -> Path:
 def load_plant(name_or_path: str | Path) -> PlantSpec:
     path = resolve_plant_path(name_or_path)
     t = load_toml(path)
-    return parse_plant(t)
+    return t.parsed(parse_plant)          # parse, then refuse keys nothing asked for
 
 
 def _complex_list(t: Table, key: str) -> list[complex]:
