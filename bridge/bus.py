@@ -22,9 +22,11 @@ drops its own frames by their source address.
 """
 from __future__ import annotations
 
+import errno
 import ipaddress
 import json
 import os
+import random
 import re
 import socket
 import subprocess
@@ -73,6 +75,38 @@ def _bad(text: str, reason: str) -> UserError:
     return UserError(f"bus spec {text!r}: {reason}")
 
 
+#: Where a run's own port is drawn from when the user names none (below Linux's ephemeral range).
+RUN_PORTS = (20000, 32767)
+
+
+def port_is_free(group: str, port: int) -> bool:
+    """Nobody on this host has a UDP socket on ``port`` (any address): a probe bind to it
+    without SO_REUSEADDR succeeds."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind(("0.0.0.0", port))
+        return True
+    except OSError as exc:
+        if exc.errno in (errno.EADDRINUSE, errno.EACCES):
+            return False
+        raise
+    finally:
+        s.close()
+
+
+def free_run_port(group: str = DEFAULT_GROUP, *, rng: random.Random | None = None, tries: int = 200) -> int:
+    """A port for one run's host-local bus, drawn at random from :data:`RUN_PORTS` among those
+    no socket on this host uses, so that two runs never share a bus by accident."""
+    rng = rng or random.SystemRandom()
+    lo, hi = RUN_PORTS
+    for _ in range(tries):
+        port = rng.randint(lo, hi)
+        if port_is_free(group, port):
+            return port
+    raise UserError(f"no free UDP port in {lo}..{hi} for the run's bus after {tries} tries; name one with "
+                    f"--bus udp_multicast:{group}:PORT")
+
+
 def parse_group(text: str, value: str | None) -> tuple[str, int]:
     """``GROUP[:PORT]`` to ``(group, port)``; refuses IPv6, names and non-multicast."""
     if not value:
@@ -104,7 +138,8 @@ def parse_bus_spec(text: str) -> BusSpec:
     interface, sep, channel = spec.partition(":")
     if interface == "udp_multicast":
         group, port = parse_group(text, channel)
-        return BusSpec(interface, f"{group}:{port}")
+        named = bool(channel) and ":" in channel
+        return BusSpec(interface, f"{group}:{port}" if named else group)
     if interface not in can.VALID_INTERFACES:
         raise _bad(text, f"unknown interface {interface!r}; {_FORMS}")
     if not channel:
@@ -205,13 +240,22 @@ def _multicast_choice(group: str, port: int, why: str) -> BusChoice:
     )
 
 
-def choose_bus(spec: str | BusSpec = "auto", *, probe: Probe | None = None) -> BusChoice:
-    """Decide which bus ``spec`` means on this host, without opening it."""
+def choose_bus(spec: str | BusSpec = "auto", *, probe: Probe | None = None, own_port: bool = False) -> BusChoice:
+    """Decide which bus ``spec`` means on this host, without opening it.
+
+    ``own_port`` (the launcher, once per run): a host-local multicast bus whose port the
+    user did not name gets a port of its own, at random among the free ones
+    (:func:`free_run_port`), instead of the default 43113 that standalone nodes share."""
     if isinstance(spec, str):
         spec = parse_bus_spec(spec)
     if spec.interface == "udp_multicast":
-        group, _, port = (spec.channel or "").rpartition(":")
-        return _multicast_choice(group, int(port), "given by the bus spec")
+        group, _, port = (spec.channel or "").partition(":")
+        if port:
+            return _multicast_choice(group, int(port), "given by the bus spec")
+        if own_port:
+            return _multicast_choice(group, free_run_port(group), "given by the bus spec; this run's own port, "
+                                                                  "drawn among the free ones")
+        return _multicast_choice(group, DEFAULT_PORT, "given by the bus spec (default port)")
     if spec.interface != "auto":
         return BusChoice(spec.interface, spec.channel, f"{spec.interface}:{spec.channel}: given by the bus spec")
     probe = probe or SystemProbe()
@@ -234,13 +278,15 @@ def choose_bus(spec: str | BusSpec = "auto", *, probe: Probe | None = None) -> B
     state = probe.netdev_state(DEFAULT_VCAN)
     if state == "up":
         return BusChoice("socketcan", DEFAULT_VCAN, f"socketcan:{DEFAULT_VCAN}: it exists and is up", probed=True)
+    port = free_run_port(DEFAULT_GROUP) if own_port else DEFAULT_PORT
+    own = "; this run's own port" if own_port else ""
     if state == "not-can":
-        return _multicast_choice(DEFAULT_GROUP, DEFAULT_PORT, f"{DEFAULT_VCAN} exists but is not a CAN device")
+        return _multicast_choice(DEFAULT_GROUP, port, f"{DEFAULT_VCAN} exists but is not a CAN device{own}")
     why = probe.create_vcan(DEFAULT_VCAN)
     if why is None:
         done = "created it" if state == "absent" else "brought it up"
         return BusChoice("socketcan", DEFAULT_VCAN, f"socketcan:{DEFAULT_VCAN}: {done} (root)", probed=True)
-    return _multicast_choice(DEFAULT_GROUP, DEFAULT_PORT, f"no {DEFAULT_VCAN} ({state}; {why})")
+    return _multicast_choice(DEFAULT_GROUP, port, f"no {DEFAULT_VCAN} ({state}; {why}){own}")
 
 
 def _refuse_hop_limit(hop_limit: object) -> None:
@@ -257,6 +303,7 @@ def open_bus(
     node: str,
     receive_ids: Iterable[int] | None = _NODE_DEFAULT,
     probe: Probe | None = None,
+    own_port: bool = False,
     **options: Any,
 ) -> tuple[can.BusABC, BusChoice]:
     """Open the servo bus for ``node`` and say which one and why.
@@ -275,14 +322,14 @@ def open_bus(
         if not ids:
             raise ValueError("receive_ids is empty; pass None to receive every id")
         filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
-    choice = choose_bus(spec, probe=probe)
+    choice = choose_bus(spec, probe=probe, own_port=own_port)
     try:
         return _open(choice, node, filters, options), choice
     except (can.CanError, OSError, ValueError, TypeError) as exc:
         failure = f"{choice.spec} could not be opened ({_one_line(exc)})"
         if not choice.probed:
             raise UserError(f"bus {failure}") from None
-    fallback = _multicast_choice(DEFAULT_GROUP, DEFAULT_PORT, failure)
+    fallback = _multicast_choice(DEFAULT_GROUP, free_run_port(DEFAULT_GROUP) if own_port else DEFAULT_PORT, failure)
     try:
         return _open(fallback, node, filters, options), fallback
     except (can.CanError, OSError, ValueError, TypeError) as exc:

@@ -1,8 +1,9 @@
 """``hdd-hil run``, ``hdd-hil replay`` and the real-time ``demo`` (registered by
 :func:`register`; the lead's cli.py calls it from ``build_parser``).
 
-Exit status: 0 done; 2 a user mistake (one line); 3 a node failed or the run did
-not finish (the reason on stderr, after the summary when there is one).
+Exit status: 0 done; 2 a user mistake (one line); 3 a node failed, a fault ended the
+run, it was interrupted (SIGINT / SIGTERM) or did not finish (the reason on stderr, after
+the summary when there is one, and in the summary's ``outcome``).
 """
 from __future__ import annotations
 
@@ -20,13 +21,39 @@ def _positive(text: str) -> float:
 
 
 def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if not 0 <= v < 2**32:
-        raise argparse.ArgumentTypeError(f"expected 0 .. 2**32-1, got {v}")
-    return v
+    from .rtnode import parse_seed
+
+    return parse_seed(text)
+
+
+def _duration(text: str) -> float:
+    from .rtnode import bounded_duration
+
+    return bounded_duration(text)
+
+
+def _seconds(text: str) -> float:
+    from .rtnode import bounded_seconds
+
+    return bounded_seconds(text)
+
+
+def _rate(text: str) -> float:
+    from .rtnode import bounded_rate
+
+    return bounded_rate(text)
+
+
+def _data_id(text: str) -> int:
+    from .rtnode import parse_data_id
+
+    return parse_data_id(text)
+
+
+def _watchdog(text: str):
+    from .rtnode import parse_watchdog
+
+    return parse_watchdog(text)
 
 
 def register(sub) -> None:
@@ -36,12 +63,13 @@ def register(sub) -> None:
                                    "start them together, wait, and print one summary (docs/realtime.md).")
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
     p.add_argument("--scenario", required=True, help="scenario TOML file or shipped name")
-    p.add_argument("--rate", type=_positive, metavar="HZ", help="servo rate (default: the scenario's)")
+    p.add_argument("--rate", type=_rate, metavar="HZ", help="servo rate (default: the scenario's)")
     p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
                    help="realtime (default): ticks on the clock; lockstep: each command awaited (deterministic)")
     p.add_argument("--bus", default="auto", help="auto | socketcan:vcan0 | udp_multicast[:GROUP[:PORT]] | "
-                                                 "INTERFACE:CHANNEL (default auto)")
-    p.add_argument("--duration", type=_positive, metavar="S", help="run length (default: the scenario's)")
+                                                 "INTERFACE:CHANNEL (default auto; on the host-local bus each "
+                                                 "run gets a free port of its own unless PORT is named)")
+    p.add_argument("--duration", type=_duration, metavar="S", help="run length (default: the scenario's; at most 3600)")
     p.add_argument("--bus-log", metavar="FILE", help="record every frame (.log candump, .blf, .asc)")
     p.add_argument("--seed", type=_seed, help="plant noise seed (default: the scenario's)")
     p.add_argument("--plant", help="plant file or shipped name (default: the scenario's)")
@@ -49,8 +77,13 @@ def register(sub) -> None:
     p.add_argument("--wall-clock", action="store_true",
                    help="a fixed wall-clock grid: stalls of the plant process count as deadline misses too "
                         "(default: the plant's virtual clock pauses while the plant itself lost the CPU)")
-    p.add_argument("--timeout", type=_positive, default=2.0, metavar="S",
+    p.add_argument("--timeout", type=_seconds, default=2.0, metavar="S",
                    help="a node gives up when its peer is silent this long (default 2 s)")
+    p.add_argument("--watchdog-periods", type=_watchdog, default=40, metavar="N",
+                   help="the plant puts the coil in the safe state (0 A) after N periods without a command, "
+                        "until commands come back; 'none': never (default 40)")
+    p.add_argument("--data-id", type=_data_id, default=None, metavar="N",
+                   help="the run's E2E data ID, 1..65535 (default: a random one per run)")
     p.add_argument("--json", action="store_true", help="print the JSON summary")
     add_telemetry_arguments(p)
     p.set_defaults(func=cmd_run)
@@ -61,9 +94,11 @@ def register(sub) -> None:
     p.add_argument("file", help="bus log written by `hdd-hil run --bus-log` (or any tool)")
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
     p.add_argument("--scenario", required=True, help="the scenario the log was recorded with")
-    p.add_argument("--rate", type=_positive, metavar="HZ", help="servo rate (default: the scenario's)")
-    p.add_argument("--duration", type=_positive, metavar="S", help="run length (default: the scenario's)")
+    p.add_argument("--rate", type=_rate, metavar="HZ", help="servo rate (default: the scenario's)")
+    p.add_argument("--duration", type=_duration, metavar="S", help="run length (default: the scenario's)")
     p.add_argument("--plant", help="plant file or shipped name (default: the scenario's)")
+    p.add_argument("--data-id", type=_data_id, default=None, metavar="N",
+                   help="the data ID the log's run used (default: found from the log's control frames)")
     p.add_argument("--json", action="store_true", help="print the JSON report")
     p.set_defaults(func=cmd_replay)
 
@@ -116,8 +151,8 @@ def telemetry_options(args):
         return None
     if args.web_port is not None and not args.serve:
         raise UserError("--web-port needs --serve")
-    if not args.telemetry_wait >= 0:
-        raise UserError(f"--telemetry-wait {args.telemetry_wait:g}: expected >= 0 s")
+    if not 0 <= args.telemetry_wait <= 600:
+        raise UserError(f"--telemetry-wait {args.telemetry_wait:g}: expected 0 .. 600 s")
     return TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=args.rig or "rig0",
                             connect=list(args.zenoh_connect or []), listen=list(args.zenoh_listen or []),
                             port=args.zenoh_port, mode=args.zenoh_mode, web_port=args.web_port,
@@ -130,7 +165,8 @@ def _request(args):
     return RunRequest(controller=args.controller, scenario=args.scenario, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, bus=args.bus, bus_log=args.bus_log, seed=args.seed,
                       plant=args.plant, rt=args.rt, timeout_s=args.timeout,
-                      wall_clock=args.wall_clock, telemetry=telemetry_options(args))
+                      wall_clock=args.wall_clock, telemetry=telemetry_options(args), data_id=args.data_id,
+                      watchdog_periods=args.watchdog_periods)
 
 
 def _run_and_print(req, as_json: bool):
@@ -172,7 +208,7 @@ def cmd_replay(args) -> int:
     from .replay import format_report, replay
 
     doc = replay(args.file, controller=args.controller, scenario=args.scenario, rate_hz=args.rate,
-                 duration_s=args.duration, plant=args.plant)
+                 duration_s=args.duration, plant=args.plant, data_id=args.data_id)
     print_json(doc) if args.json else print(format_report(doc))
     return 0
 

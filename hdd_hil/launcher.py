@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+import secrets
 import shutil
 import signal
 import subprocess
@@ -27,6 +28,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,7 +41,7 @@ from bridge.bus import BusChoice, open_bus
 from bridge.buslog import open_bus_log
 from hdd_hil import rtnode
 from hdd_hil.errors import UserError
-from hdd_hil.rt import summarize_us
+from hdd_hil.rt import child_env, summarize_us
 from rt_controller.scenario import Scenario, load_scenario
 from rt_controller.simulate import CONTROLLERS, Record, quantize_position_array, summarize
 
@@ -118,6 +120,10 @@ class RunRequest:
     wall_clock: bool = False
     plant_core: int | None = field(default_factory=lambda: rtnode.default_core("plant"))
     controller_core: int | None = field(default_factory=lambda: rtnode.default_core("controller"))
+    #: the run's E2E data ID (None: a random one, this run's own)
+    data_id: int | None = None
+    #: the plant's watchdog: periods without a command before the safe state (None: never)
+    watchdog_periods: int | None = 40
     #: extra command-line arguments for each node (e.g. telemetry options)
     plant_args: list[str] = field(default_factory=list)
     controller_args: list[str] = field(default_factory=list)
@@ -175,15 +181,26 @@ def _validate(req: RunRequest) -> Scenario:
         raise UserError(f"--mode {req.mode!r}: choose one of {', '.join(MODES)}")
     if req.controller.lower() not in CONTROLLERS:
         raise UserError(f"--controller {req.controller!r}: choose one of {', '.join(CONTROLLERS)}")
-    if req.duration_s is not None and not req.duration_s > 0:
-        raise UserError(f"--duration {req.duration_s:g}: must be > 0 s")
-    if not req.timeout_s > 0:
-        raise UserError(f"--timeout {req.timeout_s:g}: must be > 0 s")
+    if req.duration_s is not None and not rtnode.MIN_DURATION_S <= req.duration_s <= rtnode.MAX_DURATION_S:
+        raise UserError(f"--duration {req.duration_s:g}: expected {rtnode.MIN_DURATION_S:g} .. "
+                        f"{rtnode.MAX_DURATION_S:g} s")
+    if not 0 < req.timeout_s <= rtnode.MAX_TIMEOUT_S:
+        raise UserError(f"--timeout {req.timeout_s:g}: expected > 0 and <= {rtnode.MAX_TIMEOUT_S:g} s")
     if req.seed is not None and not 0 <= req.seed < 2**32:
         raise UserError(f"--seed {req.seed}: expected 0 .. 2**32-1")
+    if req.data_id is not None:
+        try:
+            codec.check_data_id(req.data_id)
+        except ValueError as exc:
+            raise UserError(f"--data-id: {exc}") from None
+    if req.watchdog_periods is not None and not 1 <= req.watchdog_periods <= 10_000_000:
+        raise UserError(f"--watchdog-periods {req.watchdog_periods}: expected 1 .. 10000000 or none")
     if req.telemetry is not None:
         _validate_telemetry(req.telemetry)
-    return load_scenario(req.scenario, plant=req.plant, rate_hz=req.rate_hz, duration_s=req.duration_s)
+    scn = load_scenario(req.scenario, plant=req.plant, rate_hz=req.rate_hz, duration_s=req.duration_s)
+    if not scn.duration_s <= rtnode.MAX_DURATION_S:
+        raise UserError(f"{scn.path}: duration {scn.duration_s:g} s: a run lasts at most {rtnode.MAX_DURATION_S:g} s")
+    return scn
 
 
 def _validate_telemetry(t: TelemetryOptions) -> None:
@@ -301,32 +318,111 @@ def _node_args(req: RunRequest, spec: str, records: Path, core: int | None) -> l
     return args
 
 
+class Interrupted(Exception):
+    """SIGINT / SIGTERM reached the launcher during a run (raised by its handler)."""
+
+
+@contextmanager
+def _signals_interrupt():
+    """While a run is on, SIGINT and SIGTERM raise :class:`Interrupted` in the launcher's main
+    thread (elsewhere they are left alone); the previous handlers come back afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, _frame):
+        raise Interrupted(signal.Signals(signum).name)
+    saved = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, h in saved.items():
+            signal.signal(sig, h)
+
+
+def _stop_nodes(bus, cdc, nodes: dict[str, "_Node"], grace_s: float = 0.6) -> str:
+    """RunControl STOP (the documented way to end a run), then SIGTERM, then SIGKILL to any
+    node still running; returns what it took."""
+    how = []
+    if bus is not None:
+        try:
+            bus.send(rtnode.run_control_frame(cdc, codec.RUN_STOP))
+            how.append("RunControl STOP")
+        except can.CanError:
+            pass
+    deadline = time.monotonic() + grace_s
+    while any(n.proc.poll() is None for n in nodes.values()) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    for sig, wait_s in ((signal.SIGTERM, 0.3), (signal.SIGKILL, 1.0)):
+        left = [n for n in nodes.values() if n.proc.poll() is None]
+        if not left:
+            break
+        for n in left:
+            n.proc.send_signal(sig)
+        how.append(f"{sig.name} to {', '.join(n.name for n in left)}")
+        deadline = time.monotonic() + wait_s
+        while any(n.proc.poll() is None for n in left) and time.monotonic() < deadline:
+            time.sleep(0.01)
+    return ", then ".join(how)
+
+
+def new_data_id() -> int:
+    """A run's E2E data ID, at random (1..65535)."""
+    return secrets.randbelow(codec.DATA_ID_MAX) + 1
+
+
 def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
         on_start: Callable[[dict[str, _Node], BusChoice], None] | None = None,
         on_recorder: Callable[[dict], None] | None = None,
         keep_dir: str | Path | None = None) -> RunResult:
-    """Run both nodes and merge their records; :class:`RunFailed` when a node fails.
+    """Run both nodes and merge their records; :class:`RunFailed` when a node fails, a fault
+    ended the run or it was interrupted (then ``RunFailed.summary`` holds what was merged).
 
     ``on_bus(choice)`` is called once the bus is chosen (the CLI prints the line);
     ``on_recorder(ready)`` once the telemetry recorder is subscribed, before the nodes
     start (``ready["web_url"]`` with ``serve``); ``on_start(nodes, choice)`` right after
     START was sent (tests use it to kill a node or to put junk on the bus).
-    ``keep_dir``: keep the record files there.
+    ``keep_dir``: keep the record files there (else a temporary directory, always removed).
+
+    Each run gets its own data ID (:func:`new_data_id`; ``req.data_id`` to name one), handed
+    to the nodes in their environment, and, on the host-local bus, its own port unless the
+    bus spec names one.  SIGINT / SIGTERM: RunControl STOP, the nodes save their records,
+    the partial summary is merged and raised with the reason (:class:`RunFailed`).
     """
     scn = _validate(req)
     writer = open_bus_log(req.bus_log) if req.bus_log else None   # fail on a bad suffix before starting
     if writer is not None:
         writer.stop()
-    bus, choice = open_bus(req.bus, node="launcher", receive_ids=None)
+    data_id = req.data_id if req.data_id is not None else new_data_id()
+    cdc = codec.ServoCodec(data_id)
+    with _signals_interrupt():
+        try:
+            return _run(req, scn, cdc, on_bus, on_start, on_recorder, keep_dir)
+        except Interrupted as exc:      # before the nodes were there: nothing to merge
+            raise RunFailed(f"interrupted by {exc} before the run started") from None
+
+
+def _run(req, scn, cdc, on_bus, on_start, on_recorder, keep_dir) -> RunResult:
+    bus, choice = open_bus(req.bus, node="launcher", receive_ids=None, own_port=True)
     if on_bus is not None:
         on_bus(choice)
     work = Path(keep_dir) if keep_dir else Path(tempfile.mkdtemp(prefix="hdd-hil-run-"))
+    try:
+        return _run_in(req, scn, cdc, bus, choice, work, bool(keep_dir), on_start, on_recorder)
+    finally:
+        if not keep_dir:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def _run_in(req, scn, cdc, bus, choice, work: Path, keep: bool, on_start, on_recorder) -> RunResult:
     work.mkdir(parents=True, exist_ok=True)
     frames: list[can.Message] | None = [] if req.bus_log else None
     nodes: dict[str, _Node] = {}
     tel = req.telemetry
     recorder = ready = report = None
+    interrupted = None
     t_start = time.monotonic()
+    env = child_env(PYTHONUNBUFFERED="1", **{rtnode.DATA_ID_ENV: str(cdc.data_id)})
     try:
         if tel is not None and tel.recorder:
             # idle timeout: covers the nodes' start-up; the launcher stops it itself after the run
@@ -341,25 +437,23 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
                  ["--controller", req.controller] + list(req.controller_args)),
                 ("plant", "rt_plant", req.plant_core,
                  (["--seed", str(req.seed)] if req.seed is not None else [])
-                 + (["--wall-clock"] if req.wall_clock else []) + list(req.plant_args))):
+                 + (["--wall-clock"] if req.wall_clock else [])
+                 + ["--watchdog-periods", "none" if req.watchdog_periods is None else str(req.watchdog_periods)]
+                 + list(req.plant_args))):
             records = work / f"{name}.npz"
             stderr = work / f"{name}.stderr"
             cmd = [sys.executable, "-m", module] + _node_args(req, choice.spec, records, core) + extra
             with open(stderr, "wb") as err:
-                proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=err, stderr=err,
-                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=err, stderr=err, env=env)
             nodes[name] = _Node(name, proc, records, stderr)
-        _await_ready(bus, nodes, req.ready_timeout_s, frames)
+        _await_ready(bus, cdc, nodes, req.ready_timeout_s, frames)
         seed = scn.seed if req.seed is None else req.seed
-        bus.send(rtnode.run_control_frame(codec.RUN_START, seed))
+        bus.send(rtnode.run_control_frame(cdc, codec.RUN_START, seed))
         if on_start is not None:
             on_start(nodes, choice)
         limit = 30.0 + 3.0 * scn.duration_s + req.timeout_s * 3 + (scn.n_steps * 2e-3 if req.mode == "lockstep" else 0)
         listener = None
-        if frames is None:
-            bus.shutdown()
-            bus = None
-        else:
+        if frames is not None:
             listener = _Listener(bus, frames)
             listener.start()
         try:
@@ -367,6 +461,10 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
         finally:
             if listener is not None:
                 listener.finish()
+    except Interrupted as exc:
+        interrupted = f"interrupted by {exc}"
+        how = _stop_nodes(bus, cdc, nodes)
+        interrupted += f" ({how})" if how else ""
     except BaseException:
         for node in nodes.values():
             if node.proc.poll() is None:
@@ -376,11 +474,10 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
             recorder.stop(10.0)          # closes the .rrd with what it got
         raise
     finally:
-        if bus is not None:
-            bus.shutdown()
+        bus.shutdown()
     wall = time.monotonic() - t_start
     if recorder is not None:
-        report = _finish_recorder(recorder, nodes, tel)
+        report = _finish_recorder(recorder, nodes, tel, quick=interrupted is not None)
     n_logged = None
     if req.bus_log and frames is not None:
         with open_bus_log(req.bus_log) as w:
@@ -389,6 +486,8 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
                 w(m)
         n_logged = len(frames)
     failures = [f"{n.name} {n.describe_exit()}" for n in nodes.values() if n.proc.returncode != 0]
+    if interrupted:
+        failures.insert(0, interrupted)
     loaded = {}
     for name, node in nodes.items():
         if node.records.exists():
@@ -398,8 +497,6 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
                 failures.append(f"{name} records unreadable ({exc})")
     if recorder is not None and report is None:
         failures.append("telemetry recorder: no report (" + _recorder_exit(recorder, work) + ")")
-    if not keep_dir:
-        shutil.rmtree(work, ignore_errors=True)
     summary = None
     result = None
     if "plant" in loaded and "controller" not in loaded:    # the controller died: merge what the plant saw
@@ -408,10 +505,18 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
         loaded["controller"] = (ControllerRecords(scn.n_steps).columns,
                                 {"status": "no records", "reason": nodes["controller"].describe_exit(),
                                  "controller": req.controller.upper(), "counts": {}})
+    if "controller" in loaded and "plant" not in loaded:    # the plant died: what the controller saw
+        from rt_plant.emulator import PlantRecords
+
+        loaded["plant"] = (PlantRecords(scn.n_steps).columns,
+                           {"status": "no records", "reason": nodes["plant"].describe_exit(), "mode": req.mode,
+                            "seed": scn.seed if req.seed is None else req.seed, "n_run": 0, "n_valid": 0,
+                            "n_steps": scn.n_steps, "diverged": False, "counts": {}})
     if "plant" in loaded and "controller" in loaded:
         (pc, pm), (cc, cm) = loaded["plant"], loaded["controller"]
         summary, record = summarize_run(scn, req, choice, pc, pm, cc, cm)
         summary["details"]["wall_s"] = wall
+        summary["details"]["data_id_source"] = "given" if req.data_id is not None else "random, this run's own"
         if n_logged is not None:
             logged_pos = sum(1 for m in frames if m.arbitration_id == codec.ID_POSITION_SAMPLE)
             logged_cmd = sum(1 for m in frames if m.arbitration_id == codec.ID_CURRENT_COMMAND)
@@ -422,22 +527,38 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
             summary["telemetry"] = summarize_telemetry(tel, pc, pm, cc, cm, report, ready)
         result = RunResult(summary, scn, record, pc, pm, cc, cm, choice, n_logged, report, ready)
     if failures:
-        raise RunFailed("; ".join(failures), summary)
+        reason = "; ".join(failures)
+        if summary is not None:
+            summary["outcome"] = outcome(summary, reason, interrupted)
+        raise RunFailed(reason, summary)
     if result is None:
         raise RunFailed("no records from " + " and ".join(n for n in ("plant", "controller") if n not in loaded))
+    summary["outcome"] = outcome(summary, None, None)
     return result
 
 
-def _finish_recorder(rp, nodes: dict[str, _Node], tel: TelemetryOptions) -> dict | None:
+def outcome(summary: dict, reason: str | None, interrupted: str | None) -> dict:
+    """The ``outcome`` of a run summary: ``status`` ``completed`` (exit 0), ``failed`` (a node
+    failed or a fault ended the run: exit 3) or ``interrupted`` (SIGINT / SIGTERM: exit 3),
+    the ``reason`` and the ``fault`` a node reported (or None), and ``exit_status``."""
+    d = summary.get("details", {})
+    faults = [v for v in (d.get("plant", {}).get("fault"), d.get("controller", {}).get("fault")) if v]
+    status = "completed" if reason is None else ("interrupted" if interrupted else "failed")
+    return {"status": status, "reason": reason, "fault": "; ".join(faults) or None,
+            "exit_status": 0 if reason is None else 3}
+
+
+def _finish_recorder(rp, nodes: dict[str, _Node], tel: TelemetryOptions, quick: bool = False) -> dict | None:
     """The recorder's report: it stops by itself once the four streams sent their end
-    markers; when a node failed (no end marker will come) it is stopped after a short grace."""
-    if all(n.proc.returncode == 0 for n in nodes.values()):
+    markers; when a node failed (no end marker will come) it is stopped after a short grace
+    (``quick``, an interrupted run: a shorter one)."""
+    if not quick and all(n.proc.returncode == 0 for n in nodes.values()):
         return rp.wait(tel.report_timeout_s)
     try:
-        rp.proc.wait(timeout=2.0)
+        rp.proc.wait(timeout=0.3 if quick else 2.0)
     except subprocess.TimeoutExpired:
         pass
-    return rp.stop(20.0)
+    return rp.stop(5.0 if quick else 20.0)
 
 
 def _recorder_exit(rp, work: Path) -> str:
@@ -449,7 +570,7 @@ def _recorder_exit(rp, work: Path) -> str:
     return f"exit {rc}" + (f": {lines[-1]}" if lines else "")
 
 
-def _await_ready(bus: can.BusABC, nodes: dict[str, _Node], timeout_s: float,
+def _await_ready(bus: can.BusABC, cdc: codec.ServoCodec, nodes: dict[str, _Node], timeout_s: float,
                  frames: list[can.Message] | None) -> None:
     want = {codec.ID_HEARTBEAT_PLANT: "plant", codec.ID_HEARTBEAT_CONTROLLER: "controller"}
     seen: set[str] = set()
@@ -470,8 +591,10 @@ def _await_ready(bus: can.BusABC, nodes: dict[str, _Node], timeout_s: float,
             raise RunFailed(f"the bus is in use by another run (servo frames 0x{msg.arbitration_id:03X} before "
                             "the start); choose another --bus, e.g. udp_multicast:239.74.163.2:PORT")
         name = want.get(msg.arbitration_id)
-        if name and msg.dlc == codec.DLC and codec.decode_heartbeat(msg.data)[0] == codec.STATE_READY:
-            seen.add(name)
+        if name:
+            cause, state, *_ = cdc.read_heartbeat(msg)
+            if not cause and state == codec.STATE_READY:
+                seen.add(name)
 
 
 def _await_exit(nodes: dict[str, _Node], limit_s: float) -> None:

@@ -2,7 +2,10 @@
 
 The bus log's PositionSample frames (0x110), in file order, are the stream: the
 16-bit sequence number is unwrapped into the sample index k (a frame not newer than
-the last one, modulo 2**16, is stale and skipped).  A fresh controller
+the last one, modulo 2**16, is stale and skipped).  Every frame is checked end to end
+as the nodes check it, with the data ID of the run that wrote the log: given
+(``data_id``), or found from the log's control frames (:func:`bridge.codec.find_data_id`);
+a frame that does not check is counted ``bad`` and skipped.  A fresh controller
 (:func:`rt_controller.simulate.make_controller`, as in ``simulate`` and ``run``)
 is stepped on each ``(y_m, k)``; its command, quantized as the bus quantizes it
 (:func:`bridge.codec.quantize_current`), is compared with the logged CurrentCommand
@@ -26,70 +29,80 @@ from rt_controller.scenario import load_scenario
 from rt_controller.simulate import make_controller
 
 
-def read_servo_stream(path: str | Path) -> dict:
+def log_data_id(frames: list) -> int:
+    """The data ID under which the control frames (RunControl, heartbeats) of ``frames`` check;
+    :class:`UserError` when there are none or none checks."""
+    control = [(m.arbitration_id, bytes(m.data)) for m in frames
+               if not m.is_extended_id and not m.is_remote_frame and not m.is_error_frame
+               and m.arbitration_id in (codec.ID_RUN_CONTROL, codec.ID_HEARTBEAT_PLANT, codec.ID_HEARTBEAT_CONTROLLER)
+               and len(m.data) == 8][:8]
+    if not control:
+        raise UserError("no RunControl or heartbeat frame in the log to find its data ID from: pass --data-id")
+    found = codec.find_data_id(control)
+    if not found:
+        raise UserError("the log's control frames check under no data ID (not a log of this bus, or damaged): "
+                        "pass --data-id")
+    return found[0]
+
+
+def read_servo_stream(path: str | Path, data_id: int | None = None) -> dict:
     """Positions and commands of a bus log, by unwrapped sample index."""
     pos_k: list[int] = []
     pos_y: list[float] = []
     cmds: dict[int, float] = {}
     stale = other = bad = 0
-    last_k, last16 = -1, 0xFFFF
+    last_k = -1
     cmd_seq: list[tuple[int, float]] = []
-    for msg in read_bus_log(path):
+    frames = list(read_bus_log(path))
+    if not any(m.arbitration_id == codec.ID_POSITION_SAMPLE for m in frames):
+        raise UserError(f"{path}: no PositionSample frames (id 0x{codec.ID_POSITION_SAMPLE:03X}) in the log")
+    try:
+        cdc = codec.ServoCodec(data_id if data_id is not None else log_data_id(frames))
+    except UserError as exc:
+        raise UserError(f"{path}: {exc}") from None
+    for msg in frames:
         aid = msg.arbitration_id
-        if msg.is_extended_id:
+        if codec.frame_kind_fault(msg):
             bad += 1
             continue
         if aid == codec.ID_POSITION_SAMPLE:
-            if msg.dlc != codec.DLC:
+            # the first frame's k is its seq (a log may start anywhere in epoch 0), then unwrapped
+            cause, k, y_m, _flags = cdc.read_position_sample(msg, last_k if last_k >= 0 else 0x7FFF)
+            if cause:
                 bad += 1
                 continue
-            seq, y_m, _flags, _ctr = codec.decode_position_sample(bytes(msg.data))
-            if last_k < 0:                     # the first frame: k = its seq
-                last_k = seq
-            else:
-                d = (seq - last16) & 0xFFFF
-                if d == 0 or d >= 0x8000:
-                    stale += 1
-                    continue
-                last_k += d
-            last16 = seq
-            pos_k.append(last_k)
+            if last_k >= 0 and k <= last_k:
+                stale += 1
+                continue
+            last_k = k
+            pos_k.append(k)
             pos_y.append(y_m)
         elif aid == codec.ID_CURRENT_COMMAND:
-            if msg.dlc != codec.DLC:
+            cause, j, u, _mode, _status = cdc.read_current_command(msg, last_k if last_k >= 0 else 0)
+            if cause:
                 bad += 1
                 continue
-            seq, u, _mode, _status = codec.decode_current_command(bytes(msg.data))
-            cmd_seq.append((seq, u))
+            cmd_seq.append((j, u))
         else:
             other += 1
-    # commands by the sample they answer: the newest sample with that seq at or before
-    # the command's place is ambiguous only after 65536 samples; map seq -> k via the
-    # position stream (each seq's most recent k)
-    by_seq: dict[int, list[int]] = {}
-    for k in pos_k:
-        by_seq.setdefault(k & 0xFFFF, []).append(k)
-    used: dict[int, int] = {}
+    # commands by the sample they answer (unwrapped by the codec, checked with its epoch)
+    known = set(pos_k)
     dup = 0
-    for seq, u in cmd_seq:
-        ks = by_seq.get(seq)
-        if not ks:
+    for j, u in cmd_seq:
+        if j not in known:
             other += 1
-            continue
-        i = used.get(seq, 0)
-        if i >= len(ks):
+        elif j in cmds:
             dup += 1
-            continue
-        used[seq] = i + 1
-        cmds[ks[i]] = u
+        else:
+            cmds[j] = u
     return {"k": np.array(pos_k, dtype=np.int64), "y_m": np.array(pos_y), "commands": cmds,
             "stale": stale, "other": other, "bad": bad, "duplicate_commands": dup}
 
 
 def replay(path: str | Path, *, controller: str, scenario: str, rate_hz: float | None = None,
-           duration_s: float | None = None, plant: str | None = None) -> dict:
+           duration_s: float | None = None, plant: str | None = None, data_id: int | None = None) -> dict:
     """Replay the log at ``path``; the report (keys in docs/realtime.md)."""
-    stream = read_servo_stream(path)
+    stream = read_servo_stream(path, data_id)
     ks, ys, cmds = stream["k"], stream["y_m"], stream["commands"]
     if ks.size == 0:
         raise UserError(f"{path}: no PositionSample frames (id 0x{codec.ID_POSITION_SAMPLE:03X}) in the log")

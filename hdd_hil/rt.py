@@ -150,6 +150,36 @@ def set_timer_slack_ns(ns: int) -> bool:
         return False
 
 
+#: Environment variable a launcher sets to its pid: a child started by it that finds another
+#: parent (the launcher died before the child armed :func:`die_with_parent`) exits at once.
+PARENT_ENV = "HDD_HIL_PARENT_PID"
+
+
+def die_with_parent(sig: int = 15) -> bool:
+    """Ask the kernel to send ``sig`` (default SIGTERM) to this process when the thread that
+    started it exits (``prctl(PR_SET_PDEATHSIG)``): a node, sidecar or recorder never
+    outlives its launcher.  Armed only in a child the project started (:data:`PARENT_ENV`
+    set, :func:`child_env`); if that parent is already gone, ``sig`` is raised at once.
+    Returns False where prctl is unavailable or nothing was armed."""
+    PR_SET_PDEATHSIG = 1
+    if not os.environ.get(PARENT_ENV):
+        return False
+    try:
+        ok = _get_libc().prctl(PR_SET_PDEATHSIG, ctypes.c_ulong(int(sig)), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+    want = os.environ.get(PARENT_ENV)
+    if ok and want and want.isdigit() and os.getppid() != int(want):
+        os.kill(os.getpid(), sig)
+    return ok
+
+
+def child_env(**extra: str) -> dict[str, str]:
+    """The environment for a child process this one starts (and that calls
+    :func:`die_with_parent`): this environment, :data:`PARENT_ENV` = this pid, ``extra``."""
+    return {**os.environ, PARENT_ENV: str(os.getpid()), **extra}
+
+
 def get_timer_slack_ns() -> int | None:
     PR_GET_TIMERSLACK = 30
     try:

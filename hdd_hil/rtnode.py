@@ -17,8 +17,16 @@ Handshake (over the servo bus itself)::
 
 A controller that misses START starts on the first PositionSample instead.
 
+Every frame is checked end to end with the run's data ID (:class:`bridge.codec.ServoCodec`;
+``--data-id``, or ``HDD_HIL_DATA_ID`` in the environment, which is how the launcher hands
+it over: unlike a command line, another user cannot read it with ``ps``).  A frame that
+does not check is counted by cause (``counts["rejected"]``) and never acted on; a
+RunControl STOP from anyone without the data ID does nothing.
+
 Exit status of a node: 0 done, 2 usage error, 3 the run failed (the reason is the
-last line on stderr and ``meta["reason"]`` in the records file).
+last line on stderr and ``meta["reason"]`` in the records file).  SIGTERM and SIGINT end
+the loop like a fault (:class:`Interrupted`): the records written so far are saved.
+A node dies with its launcher (``PR_SET_PDEATHSIG``, :func:`hdd_hil.rt.die_with_parent`).
 """
 from __future__ import annotations
 
@@ -26,6 +34,7 @@ import argparse
 import importlib
 import json
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -39,7 +48,7 @@ import numpy as np
 from bridge import codec
 from bridge.bus import open_bus
 from hdd_hil.errors import UserError
-from hdd_hil.rt import Waiter, lock_memory, pin_to_core
+from hdd_hil.rt import Waiter, die_with_parent, lock_memory, pin_to_core
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -51,12 +60,40 @@ START_LEAD_NS = 20_000_000
 HEARTBEAT_PERIOD_S = 0.1
 
 #: Every identifier of the servo bus (bridge/servo_bus.dbc).
-KNOWN_IDS = frozenset({codec.ID_RUN_CONTROL, codec.ID_CURRENT_COMMAND, codec.ID_POSITION_SAMPLE,
-                       codec.ID_HEARTBEAT_PLANT, codec.ID_HEARTBEAT_CONTROLLER})
+KNOWN_IDS = codec.SERVO_IDS
+#: Where the launcher puts the run's data ID for its nodes.
+DATA_ID_ENV = "HDD_HIL_DATA_ID"
 
 
 class NodeFailure(Exception):
     """The run cannot go on (timeout, STOP before start, ...): exit 3 with this reason."""
+
+
+class Interrupted(Exception):
+    """SIGTERM / SIGINT arrived (raised from the handler :func:`on_signals` installs)."""
+
+
+def on_signals() -> None:
+    """SIGTERM and SIGINT raise :class:`Interrupted` in the main thread: the loops end like
+    on a fault and the node saves what it has."""
+    def handler(signum, _frame):
+        raise Interrupted(f"interrupted by {signal.Signals(signum).name}")
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, handler)
+
+
+def new_rejected() -> list[int]:
+    """Per-cause counters of rejected frames, indexed like :data:`bridge.codec.CAUSES`."""
+    return [0] * len(codec.CAUSES)
+
+
+def rejected_dict(rej: list[int]) -> dict[str, int]:
+    return {name: int(n) for name, n in zip(codec.CAUSES[1:], rej[1:])}
+
+
+def bad_count(rej: list[int]) -> int:
+    """Frames that were damaged or not ours (:data:`bridge.codec.BAD_CAUSES`)."""
+    return sum(rej[codec.CAUSES.index(c)] for c in codec.BAD_CAUSES)
 
 
 # ----------------------------------------------------------------------- options
@@ -69,6 +106,47 @@ def parse_core(text: str) -> int | None:
         raise argparse.ArgumentTypeError(f"expected a core number or 'none', got {text!r}") from None
 
 
+def parse_data_id(text: str) -> int:
+    try:
+        return codec.check_data_id(int(text, 0))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc) if "data ID" in str(exc) else f"expected an integer, got {text!r}") \
+            from None
+
+
+def parse_watchdog(text: str) -> int | None:
+    if text.lower() in ("none", "off", "never"):
+        return None
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of periods or 'none', got {text!r}") from None
+    if not 1 <= v <= 10_000_000:
+        raise argparse.ArgumentTypeError(f"expected 1 .. 10000000 periods, got {v}")
+    return v
+
+
+def parse_seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= v < 2**32:
+        raise argparse.ArgumentTypeError(f"expected 0 .. 2**32-1, got {v}")
+    return v
+
+
+def env_data_id() -> int:
+    """The data ID from :data:`DATA_ID_ENV`, else the default; :class:`UserError` if malformed."""
+    text = os.environ.get(DATA_ID_ENV)
+    if not text:
+        return codec.DEFAULT_DATA_ID
+    try:
+        return codec.check_data_id(int(text, 0))
+    except ValueError:
+        raise UserError(f"environment {DATA_ID_ENV}={text!r}: expected an integer 1..65535") from None
+
+
 def default_core(node: str) -> int | None:
     """Plant on core 0, controller on core 1, when there are two cores; else unpinned."""
     if (os.cpu_count() or 1) < 2:
@@ -79,25 +157,75 @@ def default_core(node: str) -> int | None:
 def add_common_args(ap: argparse.ArgumentParser, node: str) -> None:
     ap.add_argument("--scenario", required=True, help="scenario TOML file or shipped name")
     ap.add_argument("--plant", help="plant file or shipped name (default: the scenario's)")
-    ap.add_argument("--rate", type=float, metavar="HZ", help="servo rate (default: the scenario's)")
-    ap.add_argument("--duration", type=float, metavar="S", help="run length (default: the scenario's)")
-    ap.add_argument("--seed", type=int, help="plant noise seed (default: the scenario's)")
+    ap.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the scenario's)")
+    ap.add_argument("--duration", type=bounded_duration, metavar="S", help="run length (default: the scenario's)")
+    ap.add_argument("--seed", type=parse_seed, help="plant noise seed (default: the scenario's)")
     ap.add_argument("--bus", default="auto", help="bus spec (default auto; see docs/servo-bus.md)")
+    ap.add_argument("--data-id", type=parse_data_id, default=None, metavar="N",
+                    help=f"the run's E2E data ID, 1..65535 (default: ${DATA_ID_ENV}, else "
+                         f"{codec.DEFAULT_DATA_ID}; the launcher gives each run its own)")
     ap.add_argument("--core", type=parse_core, default=default_core(node),
                     help=f"CPU core to pin to, or 'none' (default {default_core(node)})")
     ap.add_argument("--rt", action="store_true",
                     help="SCHED_FIFO for the sleeping phase of each wait (warns when refused)")
-    ap.add_argument("--spin-us", type=float, default=200.0,
+    ap.add_argument("--spin-us", type=bounded_us, default=200.0,
                     help="spin (do not sleep) this close to a deadline (default 200 us: at servo "
                          "rates every wait spins)")
-    ap.add_argument("--timeout", type=float, default=2.0, metavar="S",
+    ap.add_argument("--timeout", type=bounded_seconds, default=2.0, metavar="S",
                     help="give up when the peer is silent this long (default 2 s)")
-    ap.add_argument("--ready-timeout", type=float, default=60.0, metavar="S",
+    ap.add_argument("--ready-timeout", type=bounded_seconds, default=60.0, metavar="S",
                     help="give up when no START comes within this (default 60 s)")
     ap.add_argument("--records", metavar="NPZ", help="write the per-sample records here")
     ap.add_argument("--publisher", metavar="MODULE:FACTORY",
                     help="telemetry publisher factory, called as FACTORY(records, meta) -> "
                          "callable(k) (with an optional close()); see docs/realtime.md")
+
+
+#: Bounds of the options every run takes (one line and exit 2 beyond them).
+MAX_DURATION_S = 3600.0          # an hour of samples: 72 M periods at 20 kHz, ~12 GB of records
+MIN_DURATION_S = 1e-3
+MAX_TIMEOUT_S = 3600.0
+RATE_RANGE_HZ = (5_000.0, 50_000.0)
+
+
+def _number(text: str) -> float:
+    import math
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
+def bounded_duration(text: str) -> float:
+    v = _number(text)
+    if not MIN_DURATION_S <= v <= MAX_DURATION_S:
+        raise argparse.ArgumentTypeError(f"{text}: expected {MIN_DURATION_S:g} .. {MAX_DURATION_S:g} s")
+    return v
+
+
+def bounded_seconds(text: str) -> float:
+    v = _number(text)
+    if not 0 < v <= MAX_TIMEOUT_S:
+        raise argparse.ArgumentTypeError(f"{text}: expected > 0 and <= {MAX_TIMEOUT_S:g} s")
+    return v
+
+
+def bounded_rate(text: str) -> float:
+    v = _number(text)
+    lo, hi = RATE_RANGE_HZ
+    if not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(f"{text}: the servo rate must be within {lo:g} .. {hi:g} Hz")
+    return v
+
+
+def bounded_us(text: str) -> float:
+    v = _number(text)
+    if not 0 <= v <= 1e6:
+        raise argparse.ArgumentTypeError(f"{text}: expected 0 .. 1e6 us")
+    return v
 
 
 @dataclass
@@ -116,6 +244,7 @@ class NodeOptions:
     ready_timeout_s: float = 60.0
     records: str | None = None
     publisher_factory: object = None
+    data_id: int = codec.DEFAULT_DATA_ID
 
 
 def common_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -123,20 +252,23 @@ def common_options(args: argparse.Namespace) -> dict[str, Any]:
     return dict(scenario=args.scenario, plant=args.plant, rate_hz=args.rate, duration_s=args.duration,
                 bus=args.bus, core=args.core, rt=args.rt, spin_us=args.spin_us, timeout_s=args.timeout,
                 ready_timeout_s=args.ready_timeout, records=args.records,
-                publisher_factory=load_publisher(args.publisher))
+                publisher_factory=load_publisher(args.publisher),
+                data_id=args.data_id if args.data_id is not None else env_data_id())
 
 
 def run_main(node: str, body: Callable[[], int]) -> int:
     """A node main's error handling: a user mistake or a node failure is one line and an
-    exit status, never a traceback."""
+    exit status, never a traceback.  Arms :func:`die_with_parent` and :func:`on_signals` first."""
+    die_with_parent()
+    on_signals()
     try:
         return body()
-    except (UserError, NodeFailure) as exc:
+    except (UserError, NodeFailure, Interrupted) as exc:
         say(node, f"error: {exc}")
         return EXIT_USAGE if isinstance(exc, UserError) else EXIT_FAILED
     except KeyboardInterrupt:
         say(node, "interrupted")
-        return 130
+        return EXIT_FAILED
 
 
 def load_publisher(spec: str | None) -> Callable | None:
@@ -205,35 +337,46 @@ def frame(arbitration_id: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, dlc=len(data))
 
 
-def heartbeat_frame(node_id: int, state: int, rt: bool, misses: int, t_boot_ns: int) -> can.Message:
+def heartbeat_frame(cdc: codec.ServoCodec, node_id: int, state: int, rt: bool, misses: int, t_boot_ns: int,
+                    safe_state: bool = False) -> can.Message:
     up_ms = (time.monotonic_ns() - t_boot_ns) // 1_000_000
-    return frame(codec.heartbeat_id(node_id),
-                 codec.encode_heartbeat(state, codec.HB_REALTIME if rt else 0, misses, up_ms))
+    flags = (codec.HB_REALTIME if rt else 0) | (codec.HB_SAFE_STATE if safe_state else 0)
+    return frame(codec.heartbeat_id(node_id), cdc.encode_heartbeat(node_id, state, flags, misses, up_ms))
 
 
-def run_control_frame(command: int, seed: int = 0, target: int = codec.TARGET_ALL) -> can.Message:
-    return frame(codec.ID_RUN_CONTROL, codec.encode_run_control(command, 0, seed & 0xFFFFFFFF, target))
+def run_control_frame(cdc: codec.ServoCodec, command: int, seed: int = 0,
+                      target: int = codec.TARGET_ALL) -> can.Message:
+    return frame(codec.ID_RUN_CONTROL, cdc.encode_run_control(command, seed & 0xFFFFFFFF, target))
 
 
-def classify(msg: can.Message, consumes: frozenset[int]) -> str:
-    """``"bad"`` (an id not on the servo bus, or one this node consumes with the wrong
-    DLC) or ``"other"`` (a servo-bus frame meant for someone else)."""
-    aid = msg.arbitration_id
-    if msg.is_extended_id or aid not in KNOWN_IDS:
-        return "bad"
-    if aid in consumes and msg.dlc != codec.DLC:
-        return "bad"
-    return "other"
+def classify(msg: can.Message, rej: list[int]) -> None:
+    """Count a frame no reader of this node took: a frame that is not a servo-bus data frame
+    (an unknown or 29-bit id, remote, error or FD frame) in ``rej`` by cause; a servo frame
+    meant for someone else is not counted here (the caller counts ``other``)."""
+    cause = codec.frame_kind_fault(msg)
+    if not cause and msg.arbitration_id not in KNOWN_IDS:
+        cause = codec.REJ_UNKNOWN_ID
+    rej[cause] += 1
 
 
-def wait_for_start(bus: can.BusABC, node: str, node_id: int, *, rt: bool, t_boot_ns: int,
-                   timeout_s: float, counts: dict[str, int], consumes: frozenset[int],
+def is_foreign(msg: can.Message) -> int:
+    """0 for a classic data frame with a servo-bus id, else the cause to count."""
+    cause = codec.frame_kind_fault(msg)
+    if not cause and msg.arbitration_id not in KNOWN_IDS:
+        return codec.REJ_UNKNOWN_ID
+    return cause
+
+
+def wait_for_start(bus: can.BusABC, node: str, node_id: int, *, cdc: codec.ServoCodec, rt: bool, t_boot_ns: int,
+                   timeout_s: float, counts: dict[str, int], rej: list[int], consumes: frozenset[int],
                    autostart_peer: int | None = None, seed: int = 0) -> can.Message | None:
-    """Send READY heartbeats until RunControl START (for ``node_id`` or all) arrives.
+    """Send READY heartbeats until RunControl START (for ``node_id`` or all, checked with the
+    run's data ID) arrives.
 
     Returns None, or (controller) the first PositionSample when it comes before START.
     ``autostart_peer``: send START ourselves once that node's READY heartbeat is seen.
-    Raises :class:`NodeFailure` on STOP or when ``timeout_s`` passes.
+    Raises :class:`NodeFailure` on STOP or when ``timeout_s`` passes.  Frames that do not
+    check are counted in ``rej``; servo frames of another run in ``counts["stale"]``.
     """
     deadline = time.monotonic() + timeout_s
     next_hb = 0.0
@@ -241,20 +384,24 @@ def wait_for_start(bus: can.BusABC, node: str, node_id: int, *, rt: bool, t_boot
     while True:
         now = time.monotonic()
         if now >= next_hb:
-            bus.send(heartbeat_frame(node_id, codec.STATE_READY, rt, 0, t_boot_ns))
+            bus.send(heartbeat_frame(cdc, node_id, codec.STATE_READY, rt, 0, t_boot_ns))
             next_hb = now + HEARTBEAT_PERIOD_S
         if now > deadline:
             raise NodeFailure(f"no RunControl START within {timeout_s:g} s (is the launcher or the peer running "
-                              f"on the same bus?)")
+                              f"on the same bus, with the same data ID?)")
         msg = bus.recv(0.01)
         if msg is None:
             continue
+        cause = is_foreign(msg)
+        if cause:
+            rej[cause] += 1
+            continue
         aid = msg.arbitration_id
-        if msg.is_extended_id or aid not in KNOWN_IDS or (aid in consumes and msg.dlc != codec.DLC):
-            counts["bad"] += 1
-        elif aid == codec.ID_RUN_CONTROL:
-            cmd, target, _scenario, _seed = codec.decode_run_control(msg.data)
-            if target not in (codec.TARGET_ALL, node_id):
+        if aid == codec.ID_RUN_CONTROL:
+            cause, cmd, target, _seed, _ctr = cdc.read_run_control(msg)
+            if cause:
+                rej[cause] += 1
+            elif target not in (codec.TARGET_ALL, node_id):
                 counts["other"] += 1
             elif cmd == codec.RUN_START:
                 return None
@@ -262,14 +409,19 @@ def wait_for_start(bus: can.BusABC, node: str, node_id: int, *, rt: bool, t_boot
                 raise NodeFailure("RunControl STOP before the start")
             else:
                 counts["other"] += 1
-        elif aid == peer_hb and msg.dlc == codec.DLC:
-            state = codec.decode_heartbeat(msg.data)[0]
-            if state == codec.STATE_READY:
-                bus.send(run_control_frame(codec.RUN_START, seed))
+        elif aid == peer_hb:
+            cause, state, *_ = cdc.read_heartbeat(msg)
+            if cause:
+                rej[cause] += 1
+            elif state == codec.STATE_READY:
+                bus.send(run_control_frame(cdc, codec.RUN_START, seed))
                 return None
-            counts["other"] += 1
+            else:
+                counts["other"] += 1
         elif aid == codec.ID_POSITION_SAMPLE and node == "controller":
-            return msg
+            if cdc.read_position_sample(msg, -1)[0] == 0:
+                return msg
+            counts["stale"] += 1        # a sample that does not check from the start: another run's
         elif aid in consumes:
             counts["stale"] += 1        # a servo frame of an earlier run
         else:

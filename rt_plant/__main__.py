@@ -20,6 +20,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--slip-us", type=float, metavar="US",
                     help="a gap longer than this in the plant's own loop (it lost the CPU) pauses its virtual "
                          "clock instead of counting against the controller (default: half a period)")
+    ap.add_argument("--watchdog-periods", type=rtnode.parse_watchdog, default=40, metavar="N",
+                    help="after N consecutive periods without a command, put the coil in the safe state "
+                         "(0 A) until commands come back; 'none': never (default 40)")
     ap.add_argument("--wall-clock", action="store_true",
                     help="never slip: a fixed wall-clock grid, every stall of either process counts")
     from telemetry.hooks import add_node_options
@@ -33,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
         from telemetry.hooks import factory_from_args, telemetry_requested
 
         opts = PlantOptions(**rtnode.common_options(args), mode=args.mode, seed=args.seed,
-                            autostart=args.autostart, slip_us=math.inf if args.wall_clock else args.slip_us)
+                            autostart=args.autostart, slip_us=math.inf if args.wall_clock else args.slip_us,
+                            watchdog_periods=args.watchdog_periods)
         emu = PlantEmulator(opts)
         if telemetry_requested(args):
             opts.publisher_factory = factory_from_args(args, "plant", emu.scn, meta={"seed": emu.seed},

@@ -35,9 +35,10 @@ import can
 import numpy as np
 
 from bridge import codec
-from bridge.codec import (DLC, ID_CURRENT_COMMAND, ID_HEARTBEAT_CONTROLLER, ID_RUN_CONTROL, NODE_CONTROLLER,
-                          NODE_PLANT, PS_LATE_COMMAND, PS_REALTIME, RUN_STOP, STATE_FAULT, STATE_RUNNING,
-                          STATE_STOPPED, decode_current_command, encode_position_sample, quantize_position)
+from bridge.codec import (CURRENT_LSB_A, ID_CURRENT_COMMAND, ID_HEARTBEAT_CONTROLLER, ID_RUN_CONTROL,
+                          NODE_CONTROLLER, NODE_PLANT, PS_LATE_COMMAND, PS_REALTIME, PS_SAFE_STATE, REJ_IMPLAUSIBLE,
+                          REJ_SEQUENCE, RUN_STOP, STATE_FAULT, STATE_RUNNING, STATE_STOPPED, TARGET_ALL,
+                          quantize_position)
 from hdd_hil import rtnode
 from hdd_hil.rt import clock_ns, gc_frozen
 from hdd_hil.rtnode import NodeFailure, filled, say
@@ -58,6 +59,8 @@ class PlantOptions(rtnode.NodeOptions):
     #: a gap longer than this in the plant's own loop (it lost the CPU) pauses the
     #: virtual clock (the grid slips); None: half a period; math.inf: never (wall clock)
     slip_us: float | None = None
+    #: consecutive periods without a command applied before the safe state (0 A); None: never
+    watchdog_periods: int | None = 40
     extra: dict = field(default_factory=dict)
 
 
@@ -78,28 +81,33 @@ class PlantRecords:
     ``pub_ns``       cost of the telemetry publisher call after period k (0: none)
     ``slip_ns``      how far the grid slipped in period k because the plant itself lost the
                      CPU (virtual time paused; 0 normally)
-    ``u``            command in force in period k after its switch [A] (decoded, quantized)
+    ``u``            current in force in period k after its switch [A], as applied (decoded,
+                     quantized; 0 in the safe state)
+    ``safe``         1 when period k ran in the safe state (watchdog tripped)
+    ``rejected``     frames rejected so far, all causes, at the end of period k
     ``y`` ``y_m_raw`` ``rro`` ``nrro`` ``f_d``  sample k: true and measured position before
                      quantization [m], runout parts [m], force disturbance [A]
     ``y_d`` ``target`` reference and target at sample k [m] (precomputed)
     """
 
     INT_COLUMNS = ("grid_ns", "tick_ns", "sent_ns", "arrival_ns", "arrival_period", "applied_seq", "done_ns",
-                   "pub_ns", "slip_ns")
+                   "pub_ns", "slip_ns", "rejected")
     FLOAT_COLUMNS = ("tau", "u", "y", "y_m_raw", "rro", "nrro", "f_d", "y_d", "target")
 
     def __init__(self, n: int):
         self.n = n
         for name in self.INT_COLUMNS:
-            setattr(self, name, filled(n, np.int64, 0 if name in ("pub_ns", "slip_ns") else -1))
+            setattr(self, name, filled(n, np.int64, 0 if name in ("pub_ns", "slip_ns", "rejected") else -1))
         for name in self.FLOAT_COLUMNS:
             setattr(self, name, filled(n, np.float64, math.nan))
         self.miss = filled(n, np.uint8, 0)
+        self.safe = filled(n, np.uint8, 0)
 
     @property
     def columns(self) -> dict[str, np.ndarray]:
         cols = {name: getattr(self, name) for name in self.INT_COLUMNS + self.FLOAT_COLUMNS}
         cols["miss"] = self.miss
+        cols["safe"] = self.safe
         return cols
 
 
@@ -126,11 +134,16 @@ class PlantEmulator:
             self.rec.target[k] = target_at(k * dt)
         self.counts = {"pos_sent": 0, "cmd_received": 0, "on_time": 0, "late_applied": 0, "superseded": 0,
                        "stale": 0, "bad": 0, "other": 0, "after_end": 0, "misses": 0, "held": 0,
-                       "max_consecutive_held": 0}
+                       "max_consecutive_held": 0, "safe_entries": 0, "safe_periods": 0}
+        self.rej = rtnode.new_rejected()
+        self.codec = codec.ServoCodec(opts.data_id)
+        #: the amplifier limit, with one LSB for the quantization of a command clamped at it
+        self.i_lim = float(scn.plant.current_limit) + CURRENT_LSB_A
         self.meta: dict = {"node": NODE, "mode": opts.mode, "scenario": scn.name, "seed": self.seed,
                            "rate_hz": scn.rate_hz, "n_steps": self.n, "delay_fraction": scn.delay_fraction,
                            "status": "booting", "reason": "", "n_run": 0, "n_valid": 0, "diverged": False,
-                           "stopped_by": ""}
+                           "stopped_by": "", "fault": "", "watchdog_periods": opts.watchdog_periods,
+                           "current_limit_a": float(scn.plant.current_limit)}
         self.bus = None
         self.publisher = None
         self._carry = None
@@ -150,8 +163,9 @@ class PlantEmulator:
                 self.publisher = o.publisher_factory(self.rec, self.meta)
             self._warm_up()
             with gc_frozen():
-                rtnode.wait_for_start(self.bus, NODE, NODE_PLANT, rt=self.waiter.rt, t_boot_ns=self.t_boot,
-                                      timeout_s=o.ready_timeout_s, counts=self.counts, consumes=CONSUMES,
+                rtnode.wait_for_start(self.bus, NODE, NODE_PLANT, cdc=self.codec, rt=self.waiter.rt,
+                                      t_boot_ns=self.t_boot, timeout_s=o.ready_timeout_s, counts=self.counts,
+                                      rej=self.rej, consumes=CONSUMES,
                                       autostart_peer=NODE_CONTROLLER if o.autostart else None,
                                       seed=self.seed)
                 self.meta["status"] = "running"
@@ -163,22 +177,24 @@ class PlantEmulator:
                 raise NodeFailure(reason)
             self.meta["status"] = "done"
             status = rtnode.EXIT_OK
-        except NodeFailure as exc:
+        except (NodeFailure, rtnode.Interrupted) as exc:
             self.meta["status"] = "failed"
             self.meta["reason"] = str(exc)
         finally:
-            if self.publisher is not None and hasattr(self.publisher, "close"):
-                self.publisher.close()
-            self._save()
-            if self.bus is not None:
-                if status != rtnode.EXIT_OK:
-                    self._send_quietly(rtnode.heartbeat_frame(NODE_PLANT, STATE_FAULT, False,
-                                                              self.counts["misses"], self.t_boot))
-                self.bus.shutdown()
+            try:
+                if self.publisher is not None and hasattr(self.publisher, "close"):
+                    self.publisher.close()
+            finally:
+                self._save()
+                if self.bus is not None:
+                    if status != rtnode.EXIT_OK:
+                        self._send_quietly(rtnode.heartbeat_frame(self.codec, NODE_PLANT, STATE_FAULT, False,
+                                                                  self.counts["misses"], self.t_boot))
+                    self.bus.shutdown()
         c = self.counts
         if status == rtnode.EXIT_OK:
             say(NODE, f"done: {self.meta['n_run']} samples, {c['misses']} deadline misses, "
-                      f"{c['stale']} stale, {c['bad']} bad frames"
+                      f"{c['stale']} stale, {c['bad']} bad frames, {c['safe_entries']} safe-state entries"
                       + (", diverged" if self.meta["diverged"] else ""))
         else:
             say(NODE, f"error: {self.meta['reason']}")
@@ -191,6 +207,8 @@ class PlantEmulator:
             pass
 
     def _save(self) -> None:
+        self.counts["bad"] = rtnode.bad_count(self.rej)
+        self.counts["rejected"] = rtnode.rejected_dict(self.rej)
         if not self.opts.records:
             return
         self.meta["counts"] = dict(self.counts)
@@ -200,33 +218,46 @@ class PlantEmulator:
         """Tell the controller to stop, drain what is still on its way, STOPPED heartbeat."""
         bus = self.bus
         c = self.counts
+        cdc = self.codec
         self.meta["t_end_ns"] = clock_ns()
-        bus.send(rtnode.run_control_frame(RUN_STOP))
+        self._send_quietly(rtnode.run_control_frame(cdc, RUN_STOP))
         deadline = time.monotonic() + (0.5 if reason else 1.0)
         arr, n = self.rec.arrival_ns, self.n
-        last16 = (self.meta["n_run"] - 1) & 0xFFFF
+        last = self.meta["n_run"] - 1
         carry, self._carry = self._carry, None
+        rej = self.rej
         while time.monotonic() < deadline:
             msg, carry = (carry, None) if carry is not None else (bus.recv(0.02), None)
             if msg is None:
                 continue
+            cause = rtnode.is_foreign(msg)
+            if cause:
+                rej[cause] += 1
+                continue
             aid = msg.arbitration_id
-            if aid == ID_CURRENT_COMMAND and msg.dlc == DLC and not msg.is_extended_id:
+            if aid == ID_CURRENT_COMMAND:
+                cause, j, u, _mode, _st = cdc.read_current_command(msg, last)
+                if cause:
+                    rej[cause] += 1
+                    continue
                 c["cmd_received"] += 1
                 c["after_end"] += 1
-                seq = decode_current_command(msg.data)[0]
-                j = self.meta["n_run"] - 1 - ((last16 - seq) & 0xFFFF)
                 if 0 <= j < n and arr[j] < 0:
                     arr[j] = clock_ns()
                     self.rec.arrival_period[j] = self.meta["n_run"]
-            elif aid == ID_HEARTBEAT_CONTROLLER and msg.dlc == DLC and not msg.is_extended_id:
-                if codec.decode_heartbeat(msg.data)[0] in (STATE_STOPPED, STATE_FAULT):
+            elif aid == ID_HEARTBEAT_CONTROLLER:
+                cause, state, *_ = cdc.read_heartbeat(msg)
+                if cause:
+                    rej[cause] += 1
+                elif state in (STATE_STOPPED, STATE_FAULT):
                     break
-                c["other"] += 1
+                else:
+                    c["other"] += 1
             else:
-                c[rtnode.classify(msg, CONSUMES)] += 1
-        self._send_quietly(rtnode.heartbeat_frame(NODE_PLANT, STATE_STOPPED if not reason else STATE_FAULT,
-                                                  self.waiter.rt, c["misses"], self.t_boot))
+                c["other"] += 1
+        self._send_quietly(rtnode.heartbeat_frame(cdc, NODE_PLANT, STATE_STOPPED if not reason else STATE_FAULT,
+                                                  self.waiter.rt, c["misses"], self.t_boot,
+                                                  safe_state=bool(self.meta.get("safe_at_end"))))
 
     def _warm_up(self) -> None:
         """Run every path of the loop once before the start (first calls are slow:
@@ -234,10 +265,13 @@ class PlantEmulator:
         scn = self.scn
         scratch = Plant(scn.plant, scn.dt, scn.disturbance, delay_fraction=scn.delay_fraction, horizon=64)
         scratch.reset(self.seed)
+        cdc = codec.ServoCodec(self.codec.data_id)
+        m = rtnode.frame(ID_CURRENT_COMMAND, bytes(8))
         for i in range(48):
             s = scratch.step(1e-4 * ((i % 5) - 2), None if i % 3 == 0 else 0.1 + 0.01 * (i % 7))
-            payload = encode_position_sample(i, s[1], PS_REALTIME, 0)
-            decode_current_command(payload)
+            cdc.encode_position_sample(i, s[1], PS_REALTIME)
+            m.data = bytearray(cdc.encode_current_command(i, 1e-4 * (i % 3), 3, 0))
+            cdc.read_current_command(m, i)
             quantize_position(s[1])
         for _ in range(200):
             self.bus.recv(0)
@@ -258,32 +292,41 @@ class PlantEmulator:
         A_grid, A_tick, A_sent, A_arr, A_arrp = rec.grid_ns, rec.tick_ns, rec.sent_ns, rec.arrival_ns, rec.arrival_period
         A_app, A_tau, A_miss, A_done, A_pub, A_u = rec.applied_seq, rec.tau, rec.miss, rec.done_ns, rec.pub_ns, rec.u
         A_y, A_ym, A_rro, A_nrro, A_fd, A_yd = rec.y, rec.y_m_raw, rec.rro, rec.nrro, rec.f_d, rec.y_d
+        A_safe, A_rej = rec.safe, rec.rejected
         bus = self.bus
         recv, send = bus.recv, bus.send
-        out = rtnode.frame(codec.ID_POSITION_SAMPLE, bytes(DLC))
-        enc, dec, quant = encode_position_sample, decode_current_command, quantize_position
+        cdc = self.codec
+        out = rtnode.frame(codec.ID_POSITION_SAMPLE, bytes(8))
+        enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command, quantize_position
+        readrc, readhb = cdc.read_run_control, cdc.read_heartbeat
         step = self.plant.step
         wait = self.waiter.wait_until
         clock = self.clock
         pub = self.publisher
-        CMD, DLC8, RUN = ID_CURRENT_COMMAND, DLC, ID_RUN_CONTROL
+        CMD, RUN, HBC = ID_CURRENT_COMMAND, ID_RUN_CONTROL, ID_HEARTBEAT_CONTROLLER
         LIM = DIVERGE_M
+        ILIM = self.i_lim
         rate = self.scn.rate_hz
         Tf = 1e9 / rate
         inv_T = rate / 1e9
         max_held = max(1, int(math.ceil(self.opts.timeout_s * rate)))
+        wd = self.opts.watchdog_periods
+        wd = n + max_held + 1 if wd is None else max(1, int(wd))
         hb_every = max(1, int(rate * rtnode.HEARTBEAT_PERIOD_S))
         hb_next = hb_every
-        classify = rtnode.classify
+        foreign = rtnode.is_foreign
+        rej = self.rej
+        nrej = sum(rej)
         c = self.counts
         slip_us = self.opts.slip_us
         slip_ns = (1 << 62) if slip_us == math.inf else int((slip_us if slip_us is not None else 0.5e6 / rate) * 1000)
         self.meta["slip_us"] = None if slip_ns == (1 << 62) else slip_ns / 1000
         A_slip = rec.slip_ns
         slips = 0
+        R_SEQ, R_IMP = REJ_SEQUENCE, REJ_IMPLAUSIBLE
 
         ym, div = self._first_sample()
-        payload = enc(0, ym, PS_REALTIME, 0)
+        payload = enc(0, ym, PS_REALTIME)
         t0 = clock() + rtnode.START_LEAD_NS
         self.meta["t0_ns"] = t0
         carry = None
@@ -293,8 +336,11 @@ class PlantEmulator:
         u_hold = 0.0
         held = max_run = 0
         misses = late = superseded = stale = cmd_rx = 0
+        safe = False
+        safe_entries = safe_periods = 0
         stop = False
         reason = None
+        fault = ""
         k = 0
         try:
             while k < n:
@@ -337,19 +383,27 @@ class PlantEmulator:
                     if t_a >= nxt:              # arrived after this period: the next one's
                         carry, t_c = msg, t_a
                         break
-                    if msg.arbitration_id == CMD and msg.dlc == DLC8 and not msg.is_extended_id:
-                        cmd_rx += 1
-                        seq, u, _mode, _status = dec(msg.data)
-                        age = (k - seq) & 0xFFFF
-                        if age == 0:
+                    aid = msg.arbitration_id
+                    if aid == CMD:
+                        cause, j, u, _mode, _status = readc(msg, k)
+                        if cause or not -ILIM <= u <= ILIM:
+                            rej[cause or R_IMP] += 1
+                            nrej += 1
+                            continue
+                        if j == k:
+                            cmd_rx += 1
                             tau = (t_a - grid) * inv_T
                             s = step(u, tau)
                             t_d = clock()
                             stepped = True
                             break
-                        j = k - age
-                        if age < 0x8000 and j > last_applied and (not pend or j > pj):   # late, and newer
-                            if A_arr[j] < 0:
+                        if j > k:                      # for a sample not sent yet
+                            rej[R_SEQ] += 1
+                            nrej += 1
+                            continue
+                        cmd_rx += 1
+                        if j > last_applied and (not pend or j > pj) and (not safe or j == k - 1):
+                            if A_arr[j] < 0:           # late, and newer
                                 A_arr[j] = t_a
                                 A_arrp[j] = k
                             if pend:
@@ -358,13 +412,31 @@ class PlantEmulator:
                             pu, ptau, pj = u, (t_a - grid) * inv_T, j
                         else:
                             stale += 1
-                    elif msg.arbitration_id == RUN and msg.dlc == DLC8 and not msg.is_extended_id:
-                        if codec.decode_run_control(msg.data)[0] == RUN_STOP:
+                    elif aid == RUN:
+                        cause, cmd, target, _seed, _ctr = readrc(msg)
+                        if cause:
+                            rej[cause] += 1
+                            nrej += 1
+                        elif cmd == RUN_STOP and (target == TARGET_ALL or target == NODE_PLANT):
                             stop = True
                         else:
                             c["other"] += 1
+                    elif aid == HBC:
+                        cause, state, *_ = readhb(msg)
+                        if cause:
+                            rej[cause] += 1
+                            nrej += 1
+                        elif state == STATE_FAULT:
+                            fault = "the controller reported FAULT (its heartbeat)"
+                        else:
+                            c["other"] += 1
                     else:
-                        c[classify(msg, CONSUMES)] += 1
+                        cause = foreign(msg)
+                        if cause:
+                            rej[cause] += 1
+                            nrej += 1
+                        else:
+                            c["other"] += 1
                 # ---- after the time-critical part: bookkeeping ----
                 if stepped:
                     A_arr[k] = t_a
@@ -374,6 +446,7 @@ class PlantEmulator:
                     u_hold = u
                     last_applied = k
                     held = 0
+                    safe = False
                     if pend:
                         superseded += 1
                 else:
@@ -387,11 +460,16 @@ class PlantEmulator:
                         last_applied = pj
                         late += 1
                         held = 0
+                        safe = False
                     else:
-                        s = step(u_hold, None)   # held: no switch, the arrival fraction is moot
                         held += 1
                         if held > max_run:
                             max_run = held
+                        if held >= wd and not safe:   # the watchdog: the safe state from this period on
+                            safe = True
+                            safe_entries += 1
+                            u_hold = 0.0
+                        s = step(u_hold, None)   # held: no switch, the arrival fraction is moot
                         if held >= max_held:
                             reason = (f"no command from the controller for {held} periods "
                                       f"({held / rate:.2f} s, since sample {k - held + 1}); "
@@ -401,6 +479,10 @@ class PlantEmulator:
                 A_tick[k] = now
                 A_sent[k] = t_sent
                 A_done[k] = t_d
+                A_rej[k] = nrej
+                if safe:
+                    A_safe[k] = 1
+                    safe_periods += 1
                 k1 = k + 1
                 ym = s[1]
                 if k1 < n:
@@ -409,10 +491,12 @@ class PlantEmulator:
                     A_rro[k1] = s[2]
                     A_nrro[k1] = s[3]
                     A_fd[k1] = s[4]
-                    payload = enc(k1, ym, PS_REALTIME if stepped else PS_REALTIME | PS_LATE_COMMAND, held)
+                    payload = enc(k1, ym, (PS_REALTIME if stepped else PS_REALTIME | PS_LATE_COMMAND)
+                                  | (PS_SAFE_STATE if safe else 0))
                 if k1 >= hb_next:
                     hb_next += hb_every
-                    send(rtnode.heartbeat_frame(NODE_PLANT, STATE_RUNNING, self.waiter.rt, misses, self.t_boot))
+                    send(rtnode.heartbeat_frame(cdc, NODE_PLANT, STATE_RUNNING, self.waiter.rt, misses, self.t_boot,
+                                                safe))
                 # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
                 if pub is not None:
                     tp = clock()
@@ -422,17 +506,24 @@ class PlantEmulator:
                 if div:          # sample k-1 was beyond DIVERGE_M of the reference: stop, as simulate does
                     self.meta["diverged"] = True
                     break
-                if reason is not None or stop:
+                if reason is not None or stop or fault:
                     break
                 if k < n:
                     div = not (abs(quant(ym) - A_yd[k]) <= LIM)
         except ValueError as exc:      # a non-finite position cannot be encoded
             reason = f"sample {k}: {exc}"
+        except rtnode.Interrupted as exc:
+            reason = f"{exc} at sample {k}"
+            self.meta["stopped_by"] = str(exc).split()[-1]
+        if fault and reason is None:
+            reason = f"{fault} at sample {k}"
+            self.meta["fault"] = fault
         c.update(cmd_received=c["cmd_received"] + cmd_rx, misses=misses, late_applied=late,
                  superseded=superseded, stale=c["stale"] + stale, held=int(np.count_nonzero(A_app[:k] < 0)),
                  max_consecutive_held=max_run, pos_sent=int(np.count_nonzero(A_sent >= 0)),
                  on_time=int(np.count_nonzero(A_app[:k] == np.arange(k))), slips=slips,
-                 slipped_us=float(A_slip[:k].sum()) / 1000)
+                 slipped_us=float(A_slip[:k].sum()) / 1000, safe_entries=safe_entries, safe_periods=safe_periods)
+        self.meta["safe_at_end"] = safe
         self.meta["n_run"] = k
         self.meta["n_valid"] = k
         self._carry = carry
@@ -446,29 +537,36 @@ class PlantEmulator:
         n = self.n
         rec = self.rec
         A_grid, A_tick, A_sent, A_arr, A_arrp = rec.grid_ns, rec.tick_ns, rec.sent_ns, rec.arrival_ns, rec.arrival_period
-        A_app, A_done, A_pub, A_u = rec.applied_seq, rec.done_ns, rec.pub_ns, rec.u
+        A_app, A_done, A_pub, A_u, A_rej = rec.applied_seq, rec.done_ns, rec.pub_ns, rec.u, rec.rejected
         A_y, A_ym, A_rro, A_nrro, A_fd, A_yd = rec.y, rec.y_m_raw, rec.rro, rec.nrro, rec.f_d, rec.y_d
         bus = self.bus
         recv, send = bus.recv, bus.send
-        out = rtnode.frame(codec.ID_POSITION_SAMPLE, bytes(DLC))
-        enc, dec, quant = encode_position_sample, decode_current_command, quantize_position
+        cdc = self.codec
+        out = rtnode.frame(codec.ID_POSITION_SAMPLE, bytes(8))
+        enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command, quantize_position
+        readrc, readhb = cdc.read_run_control, cdc.read_heartbeat
         step = self.plant.step
         clock = self.clock
         pub = self.publisher
-        CMD, DLC8, RUN = ID_CURRENT_COMMAND, DLC, ID_RUN_CONTROL
+        CMD, RUN, HBC = ID_CURRENT_COMMAND, ID_RUN_CONTROL, ID_HEARTBEAT_CONTROLLER
         LIM = DIVERGE_M
+        ILIM = self.i_lim
         timeout_ns = int(self.opts.timeout_s * 1e9)
         hb_every_ns = int(rtnode.HEARTBEAT_PERIOD_S * 1e9)
-        classify = rtnode.classify
+        foreign = rtnode.is_foreign
+        rej = self.rej
+        nrej = sum(rej)
         c = self.counts
+        R_SEQ, R_IMP = REJ_SEQUENCE, REJ_IMPLAUSIBLE
 
         ym, div = self._first_sample()
-        payload = enc(0, ym, 0, 0)
+        payload = enc(0, ym, 0)
         self.meta["t0_ns"] = clock()
         hb_next = self.meta["t0_ns"] + hb_every_ns
         stale = cmd_rx = 0
         stop = False
         reason = None
+        fault = ""
         k = 0
         try:
             while k < n:
@@ -480,7 +578,6 @@ class PlantEmulator:
                 A_tick[k] = now
                 A_sent[k] = t_sent
                 give_up = t_sent + timeout_ns
-                seq16 = k & 0xFFFF
                 got = False
                 while True:
                     msg = recv(0)
@@ -488,24 +585,53 @@ class PlantEmulator:
                         if clock() > give_up:
                             break
                         continue
-                    if msg.arbitration_id == CMD and msg.dlc == DLC8 and not msg.is_extended_id:
+                    aid = msg.arbitration_id
+                    if aid == CMD:
                         t_a = clock()
+                        cause, j, u, _mode, _status = readc(msg, k)
+                        if cause or not -ILIM <= u <= ILIM:
+                            rej[cause or R_IMP] += 1
+                            nrej += 1
+                            continue
+                        if j > k:
+                            rej[R_SEQ] += 1
+                            nrej += 1
+                            continue
                         cmd_rx += 1
-                        seq, u, _mode, _status = dec(msg.data)
-                        if seq == seq16:
+                        if j == k:
                             s = step(u, None)
                             got = True
                             break
                         stale += 1
-                    elif msg.arbitration_id == RUN and msg.dlc == DLC8 and not msg.is_extended_id:
-                        if codec.decode_run_control(msg.data)[0] == RUN_STOP:
+                    elif aid == RUN:
+                        cause, cmd, target, _seed, _ctr = readrc(msg)
+                        if cause:
+                            rej[cause] += 1
+                            nrej += 1
+                        elif cmd == RUN_STOP and (target == TARGET_ALL or target == NODE_PLANT):
                             stop = True
                             break
-                        c["other"] += 1
+                        else:
+                            c["other"] += 1
+                    elif aid == HBC:
+                        cause, state, *_ = readhb(msg)
+                        if cause:
+                            rej[cause] += 1
+                            nrej += 1
+                        elif state == STATE_FAULT:
+                            fault = "the controller reported FAULT (its heartbeat)"
+                            break
+                        else:
+                            c["other"] += 1
                     else:
-                        c[classify(msg, CONSUMES)] += 1
+                        cause = foreign(msg)
+                        if cause:
+                            rej[cause] += 1
+                            nrej += 1
+                        else:
+                            c["other"] += 1
                 if not got:
-                    if not stop:
+                    if not stop and not fault:
                         reason = (f"no command for sample {k} within {self.opts.timeout_s:g} s; "
                                   "is the controller alive?")
                     break
@@ -515,6 +641,7 @@ class PlantEmulator:
                 A_app[k] = k
                 A_u[k] = u
                 A_done[k] = t_d
+                A_rej[k] = nrej
                 k1 = k + 1
                 ym = s[1]
                 if k1 < n:
@@ -523,10 +650,10 @@ class PlantEmulator:
                     A_rro[k1] = s[2]
                     A_nrro[k1] = s[3]
                     A_fd[k1] = s[4]
-                    payload = enc(k1, ym, 0, 0)
+                    payload = enc(k1, ym, 0)
                 if t_d >= hb_next:
                     hb_next += hb_every_ns
-                    send(rtnode.heartbeat_frame(NODE_PLANT, STATE_RUNNING, self.waiter.rt, 0, self.t_boot))
+                    send(rtnode.heartbeat_frame(cdc, NODE_PLANT, STATE_RUNNING, self.waiter.rt, 0, self.t_boot))
                 # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
                 if pub is not None:
                     tp = clock()
@@ -540,6 +667,12 @@ class PlantEmulator:
                     div = not (abs(quant(ym) - A_yd[k]) <= LIM)
         except ValueError as exc:
             reason = f"sample {k}: {exc}"
+        except rtnode.Interrupted as exc:
+            reason = f"{exc} at sample {k}"
+            self.meta["stopped_by"] = str(exc).split()[-1]
+        if fault and reason is None:
+            reason = f"{fault} at sample {k}"
+            self.meta["fault"] = fault
         c.update(cmd_received=c["cmd_received"] + cmd_rx, stale=c["stale"] + stale,
                  pos_sent=int(np.count_nonzero(A_sent >= 0)), on_time=k)
         self.meta["n_run"] = k

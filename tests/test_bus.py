@@ -23,6 +23,8 @@ from bridge.bus import (
 from bridge.buslog import open_bus_log, read_bus_log
 from hdd_hil.errors import UserError
 
+C = codec.ServoCodec()    # the default data ID
+
 HAVE_VCAN = Path("/sys/class/net/vcan0").exists()
 
 
@@ -57,8 +59,8 @@ class FakeProbe:
         (" auto ", BusSpec("auto")),
         ("socketcan:vcan0", BusSpec("socketcan", "vcan0")),
         ("socketcan:can1", BusSpec("socketcan", "can1")),
-        ("udp_multicast", BusSpec("udp_multicast", f"{DEFAULT_GROUP}:{DEFAULT_PORT}")),
-        ("udp_multicast:239.1.2.3", BusSpec("udp_multicast", f"239.1.2.3:{DEFAULT_PORT}")),
+        ("udp_multicast", BusSpec("udp_multicast", DEFAULT_GROUP)),          # port: chosen by choose_bus
+        ("udp_multicast:239.1.2.3", BusSpec("udp_multicast", "239.1.2.3")),
         ("udp_multicast:239.1.2.3:5000", BusSpec("udp_multicast", "239.1.2.3:5000")),
         ("virtual:servo", BusSpec("virtual", "servo")),
         ("pcan:PCAN_USBBUS1", BusSpec("pcan", "PCAN_USBBUS1")),
@@ -66,6 +68,25 @@ class FakeProbe:
 )
 def test_parse_bus_spec_good(text: str, spec: BusSpec) -> None:
     assert parse_bus_spec(text) == spec
+
+
+def test_a_run_gets_its_own_free_port_unless_one_is_named() -> None:
+    """Standalone nodes share the default port; the launcher (own_port) draws a free one per
+    run, never one a socket on this host holds, and keeps a port the user named."""
+    assert choose_bus("udp_multicast").channel == f"{DEFAULT_GROUP}:{DEFAULT_PORT}"
+    held = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    held.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    held.bind((DEFAULT_GROUP, 0))                      # as a bus's receive socket binds
+    try:
+        from bridge.bus import port_is_free
+
+        assert not port_is_free(DEFAULT_GROUP, held.getsockname()[1])
+        ports = {int(choose_bus("udp_multicast", own_port=True).channel.rsplit(":", 1)[1]) for _ in range(20)}
+        assert len(ports) > 1 and DEFAULT_PORT not in ports and held.getsockname()[1] not in ports
+        assert all(20000 <= q <= 32767 for q in ports)
+    finally:
+        held.close()
+    assert choose_bus("udp_multicast:239.1.2.3:5000", own_port=True).channel == "239.1.2.3:5000"
 
 
 @pytest.mark.parametrize(
@@ -204,8 +225,8 @@ def _controller(spec: str, ready: Any, out: Any) -> None:
         ready.set()
         msg = bus.recv(5.0)  # the plant's heartbeat, sent first, must be filtered out
         assert msg is not None, "no PositionSample"
-        seq, y, flags, ctr = codec.decode_position_sample(msg.data)
-        data = codec.encode_current_command(seq, -y * 1e4, codec.MODE_TRACK_FOLLOW)
+        seq, y, flags = C.decode_position_sample(msg.data)
+        data = C.encode_current_command(seq, -y * 1e4, codec.MODE_TRACK_FOLLOW)
         bus.send(can.Message(arbitration_id=codec.ID_CURRENT_COMMAND, data=data, is_extended_id=False))
         out.put(("got", msg.arbitration_id, seq, y, flags))
         out.put(("after", bus.recv(0.3)))  # its own command must not come back
@@ -223,13 +244,13 @@ def test_two_processes_exchange_and_never_hear_themselves() -> None:
     try:
         assert ready.wait(20), "controller did not start"
         y = 1234 * codec.POSITION_LSB_M
-        hb = codec.encode_heartbeat(codec.STATE_RUNNING, 0, 0, 10)
+        hb = C.encode_heartbeat(codec.NODE_PLANT, codec.STATE_RUNNING, 0, 0, 10)
         plant.send(can.Message(arbitration_id=codec.ID_HEARTBEAT_PLANT, data=hb, is_extended_id=False))
-        ps = codec.encode_position_sample(42, y, codec.PS_REALTIME)
+        ps = C.encode_position_sample(42, y, codec.PS_REALTIME)
         plant.send(can.Message(arbitration_id=codec.ID_POSITION_SAMPLE, data=ps, is_extended_id=False))
         reply = plant.recv(5.0)
         assert reply is not None and reply.arbitration_id == codec.ID_CURRENT_COMMAND
-        seq, u, mode, status = codec.decode_current_command(reply.data)
+        seq, u, mode, status = C.decode_current_command(reply.data, 42)
         assert (seq, mode, status) == (42, codec.MODE_TRACK_FOLLOW, 0)
         assert u == codec.quantize_current(-y * 1e4)
         assert out.get(timeout=5) == ("got", codec.ID_POSITION_SAMPLE, 42, y, codec.PS_REALTIME)
@@ -275,10 +296,10 @@ FRAMES = [
     can.Message(timestamp=1_700_000_000.5 + i * 1e-4, arbitration_id=aid, data=data, is_extended_id=False)
     for i, (aid, data) in enumerate(
         [
-            (codec.ID_POSITION_SAMPLE, codec.encode_position_sample(1, 1e-6, codec.PS_REALTIME)),
-            (codec.ID_CURRENT_COMMAND, codec.encode_current_command(1, -0.25, codec.MODE_SEEK)),
-            (codec.ID_RUN_CONTROL, codec.encode_run_control(codec.RUN_STOP)),
-            (codec.ID_HEARTBEAT_CONTROLLER, codec.encode_heartbeat(codec.STATE_RUNNING, 1, 3, 1234)),
+            (codec.ID_POSITION_SAMPLE, C.encode_position_sample(1, 1e-6, codec.PS_REALTIME)),
+            (codec.ID_CURRENT_COMMAND, C.encode_current_command(1, -0.25, codec.MODE_SEEK)),
+            (codec.ID_RUN_CONTROL, C.encode_run_control(codec.RUN_STOP)),
+            (codec.ID_HEARTBEAT_CONTROLLER, C.encode_heartbeat(codec.NODE_CONTROLLER, codec.STATE_RUNNING, 1, 3, 1234)),
         ]
     )
 ]

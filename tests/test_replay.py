@@ -14,6 +14,8 @@ from hdd_hil.errors import UserError
 from hdd_hil.launcher import RunRequest, run
 from hdd_hil.replay import read_servo_stream, replay
 
+C = codec.ServoCodec()    # the default data ID
+
 
 def _bus() -> str:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -61,15 +63,15 @@ def test_replay_handles_wrap_stale_and_junk(tmp_path) -> None:
         t = 1000.0
         for k in ks:
             w(can.Message(timestamp=t, arbitration_id=codec.ID_POSITION_SAMPLE,
-                          data=codec.encode_position_sample(k, 1e-9 * (k - 65530)), is_extended_id=False))
+                          data=C.encode_position_sample(k, 1e-9 * (k - 65530)), is_extended_id=False))
             w(can.Message(timestamp=t + 1e-5, arbitration_id=codec.ID_CURRENT_COMMAND,
-                          data=codec.encode_current_command(k, 1e-3), is_extended_id=False))
+                          data=C.encode_current_command(k, 1e-3), is_extended_id=False))
             t += 5e-5
         w(can.Message(timestamp=t, arbitration_id=codec.ID_POSITION_SAMPLE,          # duplicate: stale
-                      data=codec.encode_position_sample(ks[-1], 0.0), is_extended_id=False))
+                      data=C.encode_position_sample(ks[-1], 0.0), is_extended_id=False))
         w(can.Message(timestamp=t, arbitration_id=0x555, data=bytes(8), is_extended_id=False))
         w(can.Message(timestamp=t, arbitration_id=codec.ID_POSITION_SAMPLE, data=bytes(3), is_extended_id=False))
-    s = read_servo_stream(path)
+    s = read_servo_stream(path, codec.DEFAULT_DATA_ID)
     assert list(s["k"]) == ks                        # k = the first seq, then unwrapped across 2**16
     assert s["stale"] == 1 and s["bad"] == 1 and s["other"] == 1
     assert sorted(s["commands"]) == ks

@@ -25,6 +25,7 @@ from rt_controller.scenario import load_scenario
 from rt_controller.simulate import quantize_position_array, run_closed_loop, summarize
 
 GROUP = "239.74.163.2"
+C = codec.ServoCodec()    # the default data ID (the nodes built in these tests have it)
 
 
 def free_port() -> int:
@@ -196,10 +197,13 @@ def test_bus_log_readable_and_equal_to_records(logged_run) -> None:
     path, res = logged_run
     frames = list(can.LogReader(path))
     assert len(frames) == res.bus_log_frames
-    pos = [codec.decode_position_sample(bytes(m.data)) for m in frames
-           if m.arbitration_id == codec.ID_POSITION_SAMPLE]
-    cmd = [codec.decode_current_command(bytes(m.data)) for m in frames
-           if m.arbitration_id == codec.ID_CURRENT_COMMAND]
+    from hdd_hil.replay import log_data_id
+
+    cdc = codec.ServoCodec(log_data_id(frames))
+    pos = [cdc.decode_position_sample(bytes(m.data), k - 1) for k, m in
+           enumerate(m for m in frames if m.arbitration_id == codec.ID_POSITION_SAMPLE)]
+    cmd = [cdc.decode_current_command(bytes(m.data), k) for k, m in
+           enumerate(m for m in frames if m.arbitration_id == codec.ID_CURRENT_COMMAND)]
     n = res.summary["timing"]["samples"]
     assert [p[0] for p in pos] == list(range(n))
     assert [c[0] for c in cmd] == list(range(n))
@@ -221,7 +225,7 @@ def test_a_bus_in_use_by_another_run_is_refused() -> None:
         k = 0
         while not stop.is_set():
             other.send(can.Message(arbitration_id=codec.ID_POSITION_SAMPLE,
-                                   data=codec.encode_position_sample(k, 0.0), is_extended_id=False))
+                                   data=C.encode_position_sample(k, 0.0), is_extended_id=False))
             k += 1
             time.sleep(0.005)
 
@@ -253,6 +257,7 @@ class SimWorld:
         self.queue: list = []
         self.order = 0
         self.rt, self.rt_message, self.late_on_entry = False, "simulated", 0
+        self.last_k = -1
 
     def clock(self) -> int:
         self.now += 1000 + self.pending_stall
@@ -271,12 +276,13 @@ class SimWorld:
     def send(self, msg) -> None:
         if msg.arbitration_id != codec.ID_POSITION_SAMPLE:
             return
-        k = codec.decode_position_sample(bytes(msg.data))[0]
+        k = C.decode_position_sample(bytes(msg.data), self.last_k)[0]
+        self.last_k = k
         self.pending_stall = self.stalls.get(k, 0) * 1000
         for delay_us, seq in self.script(k):
             self.order += 1
             frame = can.Message(arbitration_id=codec.ID_CURRENT_COMMAND, is_extended_id=False,
-                                data=codec.encode_current_command(seq, 1e-6 * (seq % 7)))
+                                data=C.encode_current_command(seq, 1e-6 * (seq % 7)))
             self.heapq.heappush(self.queue, (self.now + self.pending_stall + int(delay_us * 1000), self.order, frame))
 
 
@@ -381,7 +387,7 @@ class BacklogBus:
 
     def send(self, msg) -> None:
         if msg.arbitration_id == codec.ID_CURRENT_COMMAND:
-            self.sent.append((self.now, codec.decode_current_command(bytes(msg.data))[0]))
+            self.sent.append((self.now, C.decode_current_command(bytes(msg.data), len(self.sent))[0]))
 
 
 def test_controller_steps_a_backlog_but_sends_only_the_newest(monkeypatch) -> None:
@@ -397,9 +403,9 @@ def test_controller_steps_a_backlog_but_sends_only_the_newest(monkeypatch) -> No
     scn = load_scenario("timing", rate_hz=10_000, duration_s=0.01)
     y = [1e-7 * ((7 * k) % 11 - 5) for k in range(20)]
     at = [k * T for k in range(5)] + [14 * T + T // 4] * 10 + [k * T for k in range(15, 20)]
-    frames = [(t, rtnode_frame(codec.ID_POSITION_SAMPLE, codec.encode_position_sample(k, y[k])))
+    frames = [(t, rtnode_frame(codec.ID_POSITION_SAMPLE, C.encode_position_sample(k, y[k])))
               for k, t in enumerate(at)]
-    frames.append((21 * T, rtnode_frame(codec.ID_RUN_CONTROL, codec.encode_run_control(codec.RUN_STOP))))
+    frames.append((21 * T, rtnode_frame(codec.ID_RUN_CONTROL, C.encode_run_control(codec.RUN_STOP))))
     bus = BacklogBus(frames)
     monkeypatch.setattr(node_mod, "clock_ns", bus.clock)
     node = node_mod.ControllerNode(node_mod.ControllerOptions(scenario="timing", rate_hz=10_000, duration_s=0.01,
@@ -415,7 +421,7 @@ def test_controller_steps_a_backlog_but_sends_only_the_newest(monkeypatch) -> No
     assert np.all(rec.tx_ns[5:14] == -1) and np.all(rec.tx_ns[[*range(5), *range(14, 20)]] > 0)
     # the commands computed are those of the same controller stepped offline on the same samples
     ref = make_controller("idcarc", scn, scn.trajectory())
-    y_q = [codec.decode_position_sample(codec.encode_position_sample(k, y[k]))[1] for k in range(20)]
+    y_q = [C.decode_position_sample(C.encode_position_sample(k, y[k]), k - 1)[1] for k in range(20)]
     assert np.array_equal(rec.u[:20], [ref.step(y_q[k], k) for k in range(20)])
 
 
