@@ -130,6 +130,9 @@ def add_telemetry_arguments(p) -> None:
     g.add_argument("--zenoh-mode", choices=[m for m in MODES if m != "router"], default="peer",
                    help="zenoh mode of the nodes' and the recorder's sessions (default peer; a router is a "
                         "process of its own: python -m telemetry.zenoh_session)")
+    g.add_argument("--zenoh-auth", metavar="FILE", default=None,
+                   help="zenoh user/password authentication for every session of the run (nodes, sidecars, "
+                        "recorder): FILE holds user:password lines, mode 600 (default: none; docs/telemetry.md)")
     g.add_argument("--telemetry-wait", type=float, default=2.0, metavar="S",
                    help="each node waits up to S s for the recorder's subscription before READY (default 2)")
     g.add_argument("--telemetry-inline", action="store_true",
@@ -142,7 +145,7 @@ def telemetry_options(args):
     from .launcher import TelemetryOptions
 
     named = bool(args.zenoh_connect or args.zenoh_listen or args.zenoh_port is not None or args.rig
-                 or args.telemetry_inline)
+                 or args.telemetry_inline or args.zenoh_auth)
     want = bool(args.record or args.serve or args.spawn or args.telemetry)
     if not want:
         if named or args.web_port is not None:
@@ -155,7 +158,7 @@ def telemetry_options(args):
         raise UserError(f"--telemetry-wait {args.telemetry_wait:g}: expected 0 .. 600 s")
     return TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=args.rig or "rig0",
                             connect=list(args.zenoh_connect or []), listen=list(args.zenoh_listen or []),
-                            port=args.zenoh_port, mode=args.zenoh_mode, web_port=args.web_port,
+                            port=args.zenoh_port, mode=args.zenoh_mode, web_port=args.web_port, auth=args.zenoh_auth,
                             wait_s=args.telemetry_wait, inline=args.telemetry_inline)
 
 

@@ -86,6 +86,8 @@ class TelemetryOptions:
     listen: list[str] = field(default_factory=list)
     port: int | None = None
     mode: str = "peer"
+    #: zenoh user/password dictionary file for every session of the run (None: no authentication)
+    auth: str | None = None
     web_port: int | None = None
     #: each node waits up to this long for the recorder's subscription before READY
     wait_s: float = 2.0
@@ -216,6 +218,10 @@ def _validate_telemetry(t: TelemetryOptions) -> None:
                         "python -m telemetry.zenoh_session)")
     if t.port is not None and not 0 < t.port < 65536:
         raise UserError(f"--zenoh-port {t.port}: expected 1..65535")
+    if t.auth:
+        from telemetry.zenoh_session import read_auth_file
+
+        read_auth_file(t.auth)                        # readable, 0600, user:password (UserError otherwise)
     check_endpoints(t.connect, True, "connect")       # syntax; named by the user, so remote is allowed
     check_endpoints(t.listen, True, "listen")
     if t.listen and not t.recorder:
@@ -244,6 +250,8 @@ def _zenoh_args(t: TelemetryOptions, who: str) -> list[str]:
     args = ["--zenoh-mode", t.mode]
     if t.port is not None:
         args += ["--zenoh-port", str(t.port)]
+    if t.auth:
+        args += ["--zenoh-auth", str(Path(t.auth).resolve())]
     connect = list(t.connect)
     if who == "recorder":
         for ep in t.listen:
@@ -274,6 +282,7 @@ def _start_recorder(t: TelemetryOptions, work: Path, timeout_s: float, servo_cor
         rp = RecorderProcess(str(Path(t.record).expanduser()) if t.record else None, serve=t.serve, spawn=t.spawn,
                              rig=t.rig, expect_streams=RIG_STREAMS, timeout_s=timeout_s, web_port=t.web_port,
                              zenoh_args=_zenoh_args(t, "recorder"), workdir=str(work), stdout=out, stderr=err,
+                             env=child_env(),
                              extra_args=["--flush-ms", str(RECORDER_FLUSH_MS_LIVE if (t.serve or t.spawn)
                                                            else RECORDER_FLUSH_MS)])
     finally:
@@ -698,6 +707,7 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
         "cmd_received": int(pcnt.get("cmd_received", 0)),
         "stale": int(pcnt.get("stale", 0)) + int(ccnt.get("stale", 0)),
         "bad": int(pcnt.get("bad", 0)) + int(ccnt.get("bad", 0)),
+        "rejected": _rejected_total(pcnt, ccnt),
     }
     on_time = (pc["applied_seq"][sl] == np.arange(n))
     tau = pc["tau"][sl]
@@ -719,6 +729,12 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
         "samples_lost": int(ccnt.get("lost", 0)),
         "stale": {"plant": int(pcnt.get("stale", 0)), "controller": int(ccnt.get("stale", 0))},
         "bad": {"plant": int(pcnt.get("bad", 0)), "controller": int(ccnt.get("bad", 0))},
+        "rejected": {"plant": dict(pcnt.get("rejected", {})), "controller": dict(ccnt.get("rejected", {}))},
+        "safe_state": {"watchdog_periods": pm.get("watchdog_periods"),
+                       "entries": int(pcnt.get("safe_entries", 0)), "periods": int(pcnt.get("safe_periods", 0)),
+                       "at_end": bool(pm.get("safe_at_end", False)),
+                       "samples_seen_by_controller": int(ccnt.get("safe_samples", 0))},
+        "controller_resyncs": int(ccnt.get("resyncs", 0)),
         "other_frames": int(pcnt.get("other", 0)) + int(ccnt.get("other", 0)),
         "arrival_fraction": ({"p1": float(np.percentile(tau, 1)), "p50": float(np.percentile(tau, 50)),
                               "p99": float(np.percentile(tau, 99))} if realtime and tau.size else None),
@@ -730,8 +746,8 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
                        "controller": _us(cc["pub_ns"][cc["pub_ns"] > 0].astype(float))},
         "settle_time_s": sim.get("settle_time_s", math.nan),
         "diverged": bool(pm.get("diverged", False)),
-        "plant": {k: pm.get(k) for k in ("status", "reason", "core", "rt", "rcvbuf")},
-        "controller": {k: cm.get(k) for k in ("status", "reason", "core", "rt", "rcvbuf", "end")},
+        "plant": {k: pm.get(k) for k in ("status", "reason", "fault", "stopped_by", "core", "rt", "rcvbuf")},
+        "controller": {k: cm.get(k) for k in ("status", "reason", "fault", "core", "rt", "rcvbuf", "end")},
     }
     doc = {
         "bus": {"interface": choice.interface, "channel": choice.channel, "reason": choice.reason},
@@ -747,6 +763,15 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
         "details": details,
     }
     return doc, record
+
+
+def _rejected_total(pcnt: dict, ccnt: dict) -> dict[str, int]:
+    """Rejected frames of both nodes by cause (:data:`bridge.codec.CAUSES`), every cause listed."""
+    out = {name: 0 for name in codec.CAUSES[1:]}
+    for cnt in (pcnt, ccnt):
+        for name, v in (cnt.get("rejected") or {}).items():
+            out[name] = out.get(name, 0) + int(v)
+    return out
 
 
 def _loop_cost(pub_ns: np.ndarray, mask: np.ndarray) -> tuple[float | None, dict]:
@@ -864,6 +889,17 @@ def format_table(doc: dict) -> str:
         lines.append("deadlines none in lockstep (each command awaited, applied at the fixed delay fraction)")
     lines.append(f"frames    position {fr['pos_sent']} sent / {fr['pos_received']} received, command "
                  f"{fr['cmd_sent']} sent / {fr['cmd_received']} received, {fr['stale']} stale, {fr['bad']} bad")
+    rej = {k: v for k, v in (fr.get("rejected") or {}).items() if v}
+    if rej:
+        lines.append("rejected  " + ", ".join(f"{v} {k}" for k, v in rej.items()) + " (never acted on)")
+    ss = d.get("safe_state") or {}
+    if ss.get("entries"):
+        lines.append(f"safe      the plant's watchdog tripped {ss['entries']} times ({ss['periods']} periods at 0 A, "
+                     f"after {ss['watchdog_periods']} periods without a command)"
+                     + ("; still in the safe state at the end" if ss.get("at_end") else ""))
+    oc = doc.get("outcome")
+    if oc and oc.get("status") != "completed":
+        lines.append(f"outcome   {oc['status'].upper()} (exit {oc['exit_status']}): {oc['reason']}")
     if doc.get("telemetry"):
         lines += _telemetry_lines(doc["telemetry"])
     if d.get("bus_log"):

@@ -284,6 +284,21 @@ def load_publisher(spec: str | None) -> Callable | None:
         raise UserError(f"--publisher {spec!r}: {exc}") from None
 
 
+def close_publisher(pub, meta: dict) -> None:
+    """``pub.close(meta)`` (the project's hooks put ``meta`` in their end-of-stream markers), or
+    ``pub.close()`` for a publisher whose close takes nothing; nothing without a close."""
+    close = getattr(pub, "close", None)
+    if close is None:
+        return
+    import inspect
+
+    try:
+        takes = bool(inspect.signature(close).parameters)
+    except (TypeError, ValueError):
+        takes = False
+    close(meta) if takes else close()
+
+
 def say(node: str, text: str) -> None:
     """One status line on stderr (never called inside a loop)."""
     print(f"{node}: {text}", file=sys.stderr, flush=True)

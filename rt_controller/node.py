@@ -132,8 +132,9 @@ class ControllerNode:
         finally:
             self.meta["clamps"] = int(self.ctrl.clamps)     # before the publisher's END markers carry it
             try:
-                if self.publisher is not None and hasattr(self.publisher, "close"):
-                    self.publisher.close()
+                if self.publisher is not None:
+                    rtnode.close_publisher(self.publisher, {"rejected": rtnode.rejected_dict(self.rej),
+                                          "status": self.meta["status"], "reason": self.meta["reason"]})
             finally:
                 self.counts["bad"] = rtnode.bad_count(self.rej)
                 self.counts["rejected"] = rtnode.rejected_dict(self.rej)

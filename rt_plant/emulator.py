@@ -182,8 +182,10 @@ class PlantEmulator:
             self.meta["reason"] = str(exc)
         finally:
             try:
-                if self.publisher is not None and hasattr(self.publisher, "close"):
-                    self.publisher.close()
+                if self.publisher is not None:
+                    rtnode.close_publisher(self.publisher, {"rejected": rtnode.rejected_dict(self.rej),
+                                          "safe_entries": self.counts["safe_entries"],
+                                          "status": self.meta["status"], "reason": self.meta["reason"]})
             finally:
                 self._save()
                 if self.bus is not None:

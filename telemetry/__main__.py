@@ -8,6 +8,9 @@ import sys
 def main(argv=None) -> int:
     from hdd_hil.cli_telemetry import add_record_arguments, cmd_record
     from hdd_hil.errors import UserError
+    from hdd_hil.rt import die_with_parent
+
+    die_with_parent()                   # started by a launcher: never outlive it (SIGTERM: flush, close)
 
     ap = argparse.ArgumentParser(prog="python -m telemetry",
                                  description="The telemetry recorder: zenoh hdd/** -> rerun (hdd-hil record).")

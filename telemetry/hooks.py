@@ -131,6 +131,7 @@ class PlantHook(_BlockHook):
         P[:, 6] = r.y_d[s]
         P[:, 7] = r.target[s]
         P[:, 8] = r.u[s]
+        P[:, 9] = r.safe[s]
         self.w_plant.record_array(k0, P)
         T = self._out_t[:n] if n <= self.block else np.empty((n, self.w_timing.n_channels))
         tick, grid, arr, done = r.tick_ns[s], r.grid_ns[s], r.arrival_ns[s], r.done_ns[s]
@@ -139,6 +140,7 @@ class PlantHook(_BlockHook):
         T[:, 2] = np.where((done >= 0) & (tick >= 0), (done - tick) * 1e-9, math.nan)
         T[:, 3] = self.misses + np.cumsum(np.asarray(r.miss[s]) > 0)
         self.misses = float(T[n - 1, 3])
+        T[:, 4] = r.rejected[s]
         self.w_timing.record_array(k0, T)
 
 
@@ -162,6 +164,7 @@ class ControllerHook(_BlockHook):
         traj, dt, n = scenario.trajectory(), scenario.dt, rec.n
         self.y_d = np.array([traj.at(k * dt)[0] for k in range(n)])
         self.node_meta = node_meta
+        self.rejected = 0.0
 
     def _emit(self, k0: int, k1: int) -> None:
         r, n, s = self.rec, k1 - k0, slice(k0, k1)
@@ -178,6 +181,8 @@ class ControllerHook(_BlockHook):
         T = np.full((n, self.w_timing.n_channels), math.nan)
         rx, enc = r.rx_ns[s], r.enc_ns[s]
         T[:, 2] = np.where((rx >= 0) & (enc >= 0), (enc - rx) * 1e-9, math.nan)
+        T[:, 4] = np.maximum.accumulate(np.maximum(r.rejected[s], self.rejected))   # unseen rows: 0
+        self.rejected = float(T[n - 1, 4]) if n else self.rejected
         self.w_timing.record_array(k0, T)
 
     def close(self, meta: dict | None = None) -> None:

@@ -94,6 +94,7 @@ GROUPS: dict[str, tuple[int, tuple[tuple[str, str], ...]]] = {
         ("reference", "m"),           # y_d: reference trajectory
         ("target", "m"),              # target track position
         ("applied_current", "A"),     # the command in force in period k, as the plant applied it
+        ("safe_state", "1"),          # 1 while the plant's watchdog holds the coil at 0 A
     )),
     "controller": (2, (
         ("current", "A"),             # command sent (clamped, quantized)
@@ -110,6 +111,7 @@ GROUPS: dict[str, tuple[int, tuple[tuple[str, str], ...]]] = {
         ("round_trip", "s"),          # sample sent -> command received (plant side)
         ("compute_time", "s"),        # controller step time
         ("deadline_misses", "1"),     # cumulative missed deadlines of this node
+        ("rejected_frames", "1"),     # cumulative frames this node rejected (E2E, length, kind, ...)
     )),
 }
 GROUP_IDS = {name: gid for name, (gid, _) in GROUPS.items()}

@@ -41,6 +41,8 @@ import time
 
 import numpy as np
 
+from hdd_hil.rt import child_env
+
 ALIGN = 64
 HEADER_BYTES = 64            # int64 progress (samples complete), reserved
 NICE = 10
@@ -190,14 +192,18 @@ def sidecar_factory(node: str, *, rig: str, scenario_args: dict, session_kwargs:
     def factory(rec, node_meta):
         t0 = time.monotonic()
         path, spec, mm, progress = share_records(rec)
-        cfg = {"node": node, "rig": rig, "scenario": scenario_args, "session": session_kwargs or {},
+        session = dict(session_kwargs or {})
+        auth = session.pop("auth", None)
+        if auth:                         # the file, not the password, on the sidecar's command line
+            session["auth_file"] = auth[2]
+        cfg = {"node": node, "rig": rig, "scenario": scenario_args, "session": session,
                "block": block, "meta": meta or {}, "wait_s": wait_s, "cpus": sorted(cpus) if cpus else None,
                "nice": nice, "path": path, "spec": spec,
                "node_meta": {k: node_meta[k] for k in ("controller",) if k in node_meta}}
         try:
             proc = subprocess.Popen([sys.executable, "-m", "telemetry.sidecar", json.dumps(cfg, default=_plain)],
                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None,
-                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                    env=child_env(PYTHONUNBUFFERED="1"))
             try:
                 line = _read_line(proc, start_timeout_s + wait_s)
             except TimeoutError as exc:
@@ -223,8 +229,15 @@ def sidecar_factory(node: str, *, rig: str, scenario_args: dict, session_kwargs:
 
 # ---------------------------------------------------------------- sidecar process
 def main(argv=None) -> int:
+    from hdd_hil.rt import die_with_parent
+
+    die_with_parent()                   # a sidecar never outlives its node
     argv = sys.argv[1:] if argv is None else argv
     cfg = json.loads(argv[0])
+    if cfg["session"].get("auth_file"):
+        from .zenoh_session import read_auth_file
+
+        cfg["session"]["auth"] = read_auth_file(cfg["session"].pop("auth_file"))
     try:
         os.nice(int(cfg.get("nice") or 0))          # before zenoh starts its threads: they inherit it
     except OSError:

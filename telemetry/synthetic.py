@@ -44,12 +44,14 @@ def node_arrays(scn, rec, node: str, timing_seed: int = 7) -> dict:
     misses = np.cumsum(rng.random(n) < 0.0005).astype(float)
     if node == "plant":
         pes = rec.target - rec.y_m
-        g = np.column_stack([rec.y, rec.y_m, pes, rec.rro, rec.nrro, rec.f_d, rec.y_d, rec.target, rec.u])
-        t = np.column_stack([lat, np.abs(rng.normal(60e-6, 15e-6, n)), np.abs(rng.normal(4e-6, 1e-6, n)), misses])
+        g = np.column_stack([rec.y, rec.y_m, pes, rec.rro, rec.nrro, rec.f_d, rec.y_d, rec.target, rec.u,
+                             np.zeros(n)])
+        t = np.column_stack([lat, np.abs(rng.normal(60e-6, 15e-6, n)), np.abs(rng.normal(4e-6, 1e-6, n)), misses,
+                             np.zeros(n)])
         return {"plant": g, "timing": t}
     th = np.asarray(rec.theta).reshape(n, 4)
     g = np.column_stack([rec.u, th[:, 0], th[:, 1], th[:, 2], th[:, 3], rec.p, rec.e, rec.mode])
-    t = np.column_stack([lat, np.zeros(n), np.abs(rng.normal(25e-6, 5e-6, n)), misses])
+    t = np.column_stack([lat, np.zeros(n), np.abs(rng.normal(25e-6, 5e-6, n)), misses, np.zeros(n)])
     return {"controller": g, "timing": t}
 
 

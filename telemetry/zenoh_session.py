@@ -15,7 +15,16 @@ Rules (docs/platform-facts.md, docs/telemetry.md):
   which the CLI passes only when the user named endpoints;
 * ``mode="router"`` gives a zenoh router (a Python session in router mode is a
   router): the "many machines" topology where every node and the recorder
-  connect to it.
+  connect to it;
+* zenoh's shared-memory transport is off: the telemetry goes over loopback TCP, and
+  with it on every session left a ``/dev/shm/<n>.zenoh`` file behind after it closed;
+* ``auth``: ``(user, password, dictionary_file)`` turns on zenoh's user/password
+  authentication (``transport/auth/usrpwd``): a session that cannot present a
+  pair from the hub's dictionary file is refused, so other local users can neither
+  read a run's telemetry from the hub nor inject a rig into its recording.  Without it
+  (the default) any process on this host that can reach the loopback port can
+  subscribe to ``hdd/**`` and publish into it (docs/telemetry.md, "What the default
+  exposes").
 
 A node whose connect endpoint has no listener yet still opens (zenoh retries in
 the background), so a run never fails because no recorder is up; its blocks
@@ -75,8 +84,30 @@ def check_endpoints(endpoints, allow_remote: bool, what: str) -> list[str]:
     return eps
 
 
+def read_auth_file(path: str) -> tuple[str, str, str]:
+    """``(user, password, path)`` from a zenoh user/password dictionary file (lines
+    ``user:password``; the first line is this process's own pair); :class:`UserError`."""
+    import os
+    import stat
+
+    try:
+        st = os.stat(path)
+        with open(path, encoding="utf-8") as f:
+            lines = [ln.strip() for ln in f.read(1 << 16).splitlines() if ln.strip() and not ln.startswith("#")]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"--zenoh-auth {path}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
+    if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise UserError(f"--zenoh-auth {path}: readable by other users (chmod 600 it)")
+    if not lines or ":" not in lines[0]:
+        raise UserError(f"--zenoh-auth {path}: expected lines user:password")
+    user, _, password = lines[0].partition(":")
+    if not user or not password:
+        raise UserError(f"--zenoh-auth {path}: the first line has an empty user or password")
+    return user, password, os.path.abspath(path)
+
+
 def make_config(*, mode: str = "peer", role: str = "node", listen=None, connect=None,
-                allow_remote: bool = False, port: int = DEFAULT_PORT):
+                allow_remote: bool = False, port: int = DEFAULT_PORT, auth: tuple | None = None):
     """The :class:`zenoh.Config` for a session (not opened).
 
     ``listen`` / ``connect``: endpoint lists replacing the defaults (``None``:
@@ -112,6 +143,12 @@ def make_config(*, mode: str = "peer", role: str = "node", listen=None, connect=
     c.insert_json5("listen/exit_on_failure", json.dumps(bool(listen)))
     c.insert_json5("connect/exit_on_failure", "false")
     c.insert_json5("adminspace/enabled", "false")
+    c.insert_json5("transport/shared_memory/enabled", "false")
+    if auth:
+        user, password, dictionary = auth
+        c.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        c.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+        c.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(dictionary))
     # Preallocate the transmission batches: with the default lazy allocation the
     # first put after an idle period (one block every few ms) costs tens of us more.
     c.insert_json5("transport/link/tx/queue/allocation/mode", '"init"')
@@ -122,11 +159,12 @@ def make_config(*, mode: str = "peer", role: str = "node", listen=None, connect=
 
 
 def open_session(*, mode: str = "peer", role: str = "node", listen=None, connect=None,
-                 allow_remote: bool = False, port: int = DEFAULT_PORT):
+                 allow_remote: bool = False, port: int = DEFAULT_PORT, auth: tuple | None = None):
     """Open a zenoh session with :func:`make_config` (see there)."""
     import zenoh
 
-    cfg = make_config(mode=mode, role=role, listen=listen, connect=connect, allow_remote=allow_remote, port=port)
+    cfg = make_config(mode=mode, role=role, listen=listen, connect=connect, allow_remote=allow_remote, port=port,
+                      auth=auth)
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as exc:
@@ -158,6 +196,9 @@ def add_cli_options(parser) -> None:
     g.add_argument("--zenoh-port", metavar="PORT", type=int, default=DEFAULT_PORT,
                    help=f"the local hub port of the loopback defaults (default {DEFAULT_PORT})")
     g.add_argument("--zenoh-mode", choices=MODES, default="peer", help="zenoh session mode (default peer)")
+    g.add_argument("--zenoh-auth", metavar="FILE", default=None,
+                   help="zenoh user/password authentication: FILE holds user:password lines (mode 600); this "
+                        "session presents the first, a hub accepts any (default: none, see docs/telemetry.md)")
 
 
 def session_kwargs_from_args(args, role: str = "node") -> dict:
@@ -170,8 +211,10 @@ def session_kwargs_from_args(args, role: str = "node") -> dict:
     named = bool(listen) or bool(connect)
     if connect and listen is None and role == "hub":
         listen = []                      # a recorder joining a router needs no listener of its own
+    auth_file = getattr(args, "zenoh_auth", None)
     return dict(mode=getattr(args, "zenoh_mode", "peer") or "peer", role=role, listen=listen, connect=connect,
-                allow_remote=named, port=getattr(args, "zenoh_port", DEFAULT_PORT) or DEFAULT_PORT)
+                allow_remote=named, port=getattr(args, "zenoh_port", DEFAULT_PORT) or DEFAULT_PORT,
+                auth=read_auth_file(auth_file) if auth_file else None)
 
 
 def router_main(argv=None) -> int:

@@ -122,7 +122,7 @@ def test_publisher_index_jump_starts_new_block():
     pub = Publisher(s, "r", "plant", {"timing": None}, block=100, period=1e-4)
     rec = pub.writer("timing").record
     for k in list(range(0, 7)) + list(range(50, 53)):
-        rec(k, 0.0, 1.0, 2.0, float(k))
+        rec(k, 0.0, 1.0, 2.0, float(k), 0.0)
     pub.close()
     data = [h for _, h, _ in _decode(s.sent) if h.kind == layout.KIND_DATA]
     assert [(h.first, h.n_samples, h.seq) for h in data] == [(0, 7, 0), (50, 3, 1)]

@@ -96,7 +96,7 @@ def test_indices_from_the_recording_equal_the_processes_own(runs):
     n = results[0]["n"]
     assert doc["samples_analysed"] == n
     assert all(v["received"] == v["expected"] == n for v in doc["samples"].values())
-    assert len(doc["samples"]) == sum(len(layout.GROUPS[g][1]) for g in ("plant", "controller")) + 2 * 4
+    assert len(doc["samples"]) == sum(len(layout.GROUPS[g][1]) for g in ("plant", "controller")) + 2 * len(layout.GROUPS["timing"][1])
     assert doc["gaps"] == [] and doc["complete"] is True
     assert set(doc["timing"]) == {"plant", "controller"}
     assert doc["timing"]["plant"]["round_trip"]["n"] == n

@@ -31,28 +31,29 @@ CANFD_BRS = 0x01
 
 # (id, payload, decoder, decoded) for every message of the servo bus, including the range ends.
 LSB_P, LSB_C = codec.POSITION_LSB_M, codec.CURRENT_LSB_A
+X = codec.ServoCodec(0x1234)
 SERVO_FRAMES = [
-    (codec.ID_POSITION_SAMPLE, codec.encode_position_sample(0x1_0005, codec.POSITION_MAX_M, codec.PS_REALTIME, 3),
-     codec.decode_position_sample, (5, codec.POSITION_MAX_M, codec.PS_REALTIME, 3)),
-    (codec.ID_POSITION_SAMPLE, codec.encode_position_sample(0xFFFF, codec.POSITION_MIN_M, 0, 999),
-     codec.decode_position_sample, (0xFFFF, codec.POSITION_MIN_M, 0, 255)),
-    (codec.ID_POSITION_SAMPLE, codec.encode_position_sample(7, 1.0, codec.PS_LATE_COMMAND, 1),
-     codec.decode_position_sample,
-     (7, codec.POSITION_MAX_M, codec.PS_LATE_COMMAND | codec.PS_SATURATED, 1)),
-    (codec.ID_POSITION_SAMPLE, codec.encode_position_sample(42, -123_456 * LSB_P),
-     codec.decode_position_sample, (42, -123_456 * LSB_P, 0, 0)),
-    (codec.ID_CURRENT_COMMAND, codec.encode_current_command(42, -0.123456789, codec.MODE_SEEK, codec.CC_CLAMPED),
-     codec.decode_current_command, (42, -123_456_789 * LSB_C, codec.MODE_SEEK, codec.CC_CLAMPED)),
-    (codec.ID_CURRENT_COMMAND, codec.encode_current_command(1, math.inf, codec.MODE_TRACK_FOLLOW),
-     codec.decode_current_command, (1, codec.CURRENT_MAX_A, codec.MODE_TRACK_FOLLOW, codec.CC_SATURATED)),
-    (codec.ID_CURRENT_COMMAND, codec.encode_current_command(2, codec.CURRENT_MIN_A),
-     codec.decode_current_command, (2, codec.CURRENT_MIN_A, codec.MODE_IDLE, 0)),
-    (codec.ID_RUN_CONTROL, codec.encode_run_control(codec.RUN_START, 7, 0xDEADBEEF, codec.NODE_PLANT),
-     codec.decode_run_control, (codec.RUN_START, codec.NODE_PLANT, 7, 0xDEADBEEF)),
-    (codec.ID_HEARTBEAT_PLANT, codec.encode_heartbeat(codec.STATE_RUNNING, codec.HB_REALTIME, 65537, 2**32 + 9),
-     codec.decode_heartbeat, (codec.STATE_RUNNING, codec.HB_REALTIME, 1, 9)),
-    (codec.ID_HEARTBEAT_CONTROLLER, codec.encode_heartbeat(codec.STATE_FAULT, 0, 0, 123),
-     codec.decode_heartbeat, (codec.STATE_FAULT, 0, 0, 123)),
+    (codec.ID_POSITION_SAMPLE, X.encode_position_sample(0x1_0005, codec.POSITION_MAX_M, codec.PS_REALTIME),
+     lambda d: X.decode_position_sample(d, 0x1_0004), (0x1_0005, codec.POSITION_MAX_M, codec.PS_REALTIME)),
+    (codec.ID_POSITION_SAMPLE, X.encode_position_sample(0xFFFF, codec.POSITION_MIN_M, codec.PS_SAFE_STATE),
+     lambda d: X.decode_position_sample(d, 0xFFFE), (0xFFFF, codec.POSITION_MIN_M, codec.PS_SAFE_STATE)),
+    (codec.ID_POSITION_SAMPLE, X.encode_position_sample(7, 1.0, codec.PS_LATE_COMMAND),
+     lambda d: X.decode_position_sample(d, 6), (7, codec.POSITION_MAX_M, codec.PS_LATE_COMMAND | codec.PS_SATURATED)),
+    (codec.ID_POSITION_SAMPLE, X.encode_position_sample(42, -123_456 * LSB_P),
+     lambda d: X.decode_position_sample(d, 41), (42, -123_456 * LSB_P, 0)),
+    (codec.ID_CURRENT_COMMAND, X.encode_current_command(42, -0.123456789, codec.MODE_SEEK, codec.CC_CLAMPED),
+     lambda d: X.decode_current_command(d, 42), (42, -123_456_789 * LSB_C, codec.MODE_SEEK, codec.CC_CLAMPED)),
+    (codec.ID_CURRENT_COMMAND, X.encode_current_command(1, math.inf, codec.MODE_TRACK_FOLLOW),
+     lambda d: X.decode_current_command(d, 1), (1, codec.CURRENT_MAX_A, codec.MODE_TRACK_FOLLOW, codec.CC_SATURATED)),
+    (codec.ID_CURRENT_COMMAND, X.encode_current_command(2, codec.CURRENT_MIN_A),
+     lambda d: X.decode_current_command(d, 2), (2, codec.CURRENT_MIN_A, codec.MODE_IDLE, 0)),
+    (codec.ID_RUN_CONTROL, X.encode_run_control(codec.RUN_START, 0xDEADBEEF, codec.NODE_PLANT),
+     lambda d: X.decode_run_control(d)[:3], (codec.RUN_START, codec.NODE_PLANT, 0xDEADBEEF)),
+    (codec.ID_HEARTBEAT_PLANT, X.encode_heartbeat(codec.NODE_PLANT, codec.STATE_RUNNING, codec.HB_REALTIME, 65537,
+                                                  2**24 + 9),
+     lambda d: X.decode_heartbeat(d, codec.NODE_PLANT)[:4], (codec.STATE_RUNNING, codec.HB_REALTIME, 1, 9)),
+    (codec.ID_HEARTBEAT_CONTROLLER, X.encode_heartbeat(codec.NODE_CONTROLLER, codec.STATE_FAULT, 0, 0, 123),
+     lambda d: X.decode_heartbeat(d, codec.NODE_CONTROLLER)[:4], (codec.STATE_FAULT, 0, 0, 123)),
 ]
 
 
@@ -114,10 +115,23 @@ def test_raw_socket_frames_are_decoded_by_the_codec(raw_socket, open_node) -> No
     raw = raw_socket("vcan0")
     plant, _ = open_node("socketcan:vcan0", node="plant")
     ctrl, _ = open_node("socketcan:vcan0", node="controller")
-    # laid out by hand (little-endian), not by the codec under test
-    pos = (0x1234).to_bytes(2, "little") + (-123_456).to_bytes(4, "little", signed=True) + bytes([0x05, 9])
-    cmd = (0xFFFE).to_bytes(2, "little") + (2_000_000_000).to_bytes(4, "little", signed=True) + bytes([3, 0x01])
-    run = bytes([codec.RUN_STOP, 0]) + (513).to_bytes(2, "little") + (0xCAFEF00D).to_bytes(4, "little")
+    # laid out by hand (little-endian), the CRC computed by crccheck-free reference code here,
+    # not by the codec under test
+    def crc(can_id: int, fresh: int, body: bytes) -> int:
+        c = 0
+        for b in bytes([0x34, 0x12, can_id & 0xFF, can_id >> 8, fresh]) + body:
+            c ^= b
+            for _ in range(8):
+                c = ((c << 1) ^ 0x1D) & 0xFF if c & 0x80 else (c << 1) & 0xFF
+        return c
+
+    body = bytes([0x4 | 0x50]) + (0x1234).to_bytes(2, "little") + (-123_456).to_bytes(4, "little", signed=True)
+    pos = bytes([crc(codec.ID_POSITION_SAMPLE, 0, body)]) + body
+    body = bytes([0xE | 3 << 4 | 1 << 6]) + (0xFFFE).to_bytes(2, "little") + (2_000_000_000).to_bytes(4, "little",
+                                                                                                   signed=True)
+    cmd = bytes([crc(codec.ID_CURRENT_COMMAND, 0, body)]) + body
+    body = bytes([codec.RUN_STOP << 4, 0, 0]) + (0xCAFEF00D).to_bytes(4, "little")
+    run = bytes([crc(codec.ID_RUN_CONTROL, 0, body)]) + body
     raw_send(raw, codec.ID_POSITION_SAMPLE, pos)
     raw_send(raw, codec.ID_CURRENT_COMMAND, cmd)
     raw_send(raw, codec.ID_RUN_CONTROL, run)
@@ -130,12 +144,12 @@ def test_raw_socket_frames_are_decoded_by_the_codec(raw_socket, open_node) -> No
         assert msg.channel == "vcan0"
         return msg
 
-    assert codec.decode_position_sample(one(ctrl, codec.ID_POSITION_SAMPLE).data) == (
-        0x1234, -123_456 * LSB_P, codec.PS_REALTIME | codec.PS_SATURATED, 9)
-    assert codec.decode_run_control(one(ctrl, codec.ID_RUN_CONTROL).data) == (codec.RUN_STOP, 0, 513, 0xCAFEF00D)
-    assert codec.decode_current_command(one(plant, codec.ID_CURRENT_COMMAND).data) == (
-        0xFFFE, 2_000_000_000 * LSB_C, codec.MODE_TRACK_FOLLOW, codec.CC_CLAMPED)
-    assert codec.decode_run_control(one(plant, codec.ID_RUN_CONTROL).data) == (codec.RUN_STOP, 0, 513, 0xCAFEF00D)
+    assert X.read_position_sample(one(ctrl, codec.ID_POSITION_SAMPLE), 0x1233) == (
+        0, 0x1234, -123_456 * LSB_P, codec.PS_REALTIME | codec.PS_SATURATED)
+    assert X.read_run_control(one(ctrl, codec.ID_RUN_CONTROL))[:4] == (0, codec.RUN_STOP, 0, 0xCAFEF00D)
+    assert X.read_current_command(one(plant, codec.ID_CURRENT_COMMAND), 0xFFFE) == (
+        0, 0xFFFE, 2_000_000_000 * LSB_C, codec.MODE_TRACK_FOLLOW, codec.CC_CLAMPED)
+    assert X.read_run_control(one(plant, codec.ID_RUN_CONTROL))[:4] == (0, codec.RUN_STOP, 0, 0xCAFEF00D)
 
 
 # --- kernel filters ------------------------------------------------------------------------------
@@ -174,7 +188,7 @@ def test_kernel_filters_deliver_only_the_ids_asked_for(raw_socket, open_node) ->
 def test_a_node_never_receives_its_own_frames(open_node) -> None:
     a, _ = open_node("socketcan:vcan0", node="controller")
     b, _ = open_node("socketcan:vcan0", node="controller")
-    a.send(can.Message(arbitration_id=codec.ID_POSITION_SAMPLE, data=codec.encode_position_sample(1, 0.0),
+    a.send(can.Message(arbitration_id=codec.ID_POSITION_SAMPLE, data=X.encode_position_sample(1, 0.0),
                        is_extended_id=False))
     assert [m.arbitration_id for m in drain(b)] == [codec.ID_POSITION_SAMPLE]
     assert drain(a) == []
