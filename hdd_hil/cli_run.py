@@ -195,6 +195,9 @@ def _run_and_print(req, as_json: bool):
     except RunFailed as exc:
         if exc.summary is not None:
             print_json(exc.summary) if as_json else print(format_table(exc.summary))
+        elif as_json:                  # nothing to merge (no records): still say how it ended
+            print_json({"outcome": {"status": "interrupted" if exc.reason.startswith("interrupted") else "failed",
+                                    "reason": exc.reason, "fault": None, "exit_status": EXIT_RUN_FAILED}})
         print(f"hdd-hil: run failed: {exc.reason}", file=sys.stderr)
         return EXIT_RUN_FAILED, None
     print_json(result.summary) if as_json else print(format_table(result.summary))

@@ -331,25 +331,46 @@ class Interrupted(Exception):
     """SIGINT / SIGTERM reached the launcher during a run (raised by its handler)."""
 
 
+class _Signals:
+    """While a run is on (``armed``), SIGINT and SIGTERM raise :class:`Interrupted` in the
+    launcher's main thread; once the nodes are done (``disarm()``) they are only noted
+    (``late``): the records are being merged and the summary is printed a moment later."""
+
+    def __init__(self):
+        self.armed = True
+        self.late: str | None = None
+
+    def handler(self, signum, _frame):
+        name = signal.Signals(signum).name
+        if self.armed:
+            self.armed = False           # a second signal while stopping the nodes does not cut that short
+            raise Interrupted(name)
+        self.late = name
+
+    def disarm(self) -> None:
+        self.armed = False
+
+
+_NO_SIGNALS = _Signals()
+
+
 @contextmanager
 def _signals_interrupt():
-    """While a run is on, SIGINT and SIGTERM raise :class:`Interrupted` in the launcher's main
-    thread (elsewhere they are left alone); the previous handlers come back afterwards."""
+    """:class:`_Signals` installed for SIGINT and SIGTERM in the main thread (elsewhere they are
+    left alone); the previous handlers come back afterwards."""
+    sigs = _Signals()
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield sigs
         return
-
-    def handler(signum, _frame):
-        raise Interrupted(signal.Signals(signum).name)
-    saved = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    saved = {sig: signal.signal(sig, sigs.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield sigs
     finally:
         for sig, h in saved.items():
             signal.signal(sig, h)
 
 
-def _stop_nodes(bus, cdc, nodes: dict[str, "_Node"], grace_s: float = 0.6) -> str:
+def _stop_nodes(bus, cdc, nodes: dict[str, "_Node"], grace_s: float = 5.0) -> str:
     """RunControl STOP (the documented way to end a run), then SIGTERM, then SIGKILL to any
     node still running; returns what it took."""
     how = []
@@ -362,7 +383,7 @@ def _stop_nodes(bus, cdc, nodes: dict[str, "_Node"], grace_s: float = 0.6) -> st
     deadline = time.monotonic() + grace_s
     while any(n.proc.poll() is None for n in nodes.values()) and time.monotonic() < deadline:
         time.sleep(0.01)
-    for sig, wait_s in ((signal.SIGTERM, 0.3), (signal.SIGKILL, 1.0)):
+    for sig, wait_s in ((signal.SIGTERM, 2.0), (signal.SIGKILL, 1.0)):
         left = [n for n in nodes.values() if n.proc.poll() is None]
         if not left:
             break
@@ -404,32 +425,33 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
         writer.stop()
     data_id = req.data_id if req.data_id is not None else new_data_id()
     cdc = codec.ServoCodec(data_id)
-    with _signals_interrupt():
+    with _signals_interrupt() as sigs:
         try:
-            return _run(req, scn, cdc, on_bus, on_start, on_recorder, keep_dir)
+            return _run(req, scn, cdc, sigs, on_bus, on_start, on_recorder, keep_dir)
         except Interrupted as exc:      # before the nodes were there: nothing to merge
             raise RunFailed(f"interrupted by {exc} before the run started") from None
 
 
-def _run(req, scn, cdc, on_bus, on_start, on_recorder, keep_dir) -> RunResult:
+def _run(req, scn, cdc, sigs, on_bus, on_start, on_recorder, keep_dir) -> RunResult:
     bus, choice = open_bus(req.bus, node="launcher", receive_ids=None, own_port=True)
     if on_bus is not None:
         on_bus(choice)
     work = Path(keep_dir) if keep_dir else Path(tempfile.mkdtemp(prefix="hdd-hil-run-"))
     try:
-        return _run_in(req, scn, cdc, bus, choice, work, bool(keep_dir), on_start, on_recorder)
+        return _run_in(req, scn, cdc, sigs, bus, choice, work, on_start, on_recorder)
     finally:
         if not keep_dir:
             shutil.rmtree(work, ignore_errors=True)
 
 
-def _run_in(req, scn, cdc, bus, choice, work: Path, keep: bool, on_start, on_recorder) -> RunResult:
+def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder) -> RunResult:
     work.mkdir(parents=True, exist_ok=True)
     frames: list[can.Message] | None = [] if req.bus_log else None
     nodes: dict[str, _Node] = {}
     tel = req.telemetry
     recorder = ready = report = None
     interrupted = None
+    started = False
     t_start = time.monotonic()
     env = child_env(PYTHONUNBUFFERED="1", **{rtnode.DATA_ID_ENV: str(cdc.data_id)})
     try:
@@ -458,6 +480,7 @@ def _run_in(req, scn, cdc, bus, choice, work: Path, keep: bool, on_start, on_rec
         _await_ready(bus, cdc, nodes, req.ready_timeout_s, frames)
         seed = scn.seed if req.seed is None else req.seed
         bus.send(rtnode.run_control_frame(cdc, codec.RUN_START, seed))
+        started = True
         if on_start is not None:
             on_start(nodes, choice)
         limit = 30.0 + 3.0 * scn.duration_s + req.timeout_s * 3 + (scn.n_steps * 2e-3 if req.mode == "lockstep" else 0)
@@ -471,9 +494,11 @@ def _run_in(req, scn, cdc, bus, choice, work: Path, keep: bool, on_start, on_rec
             if listener is not None:
                 listener.finish()
     except Interrupted as exc:
-        interrupted = f"interrupted by {exc}"
-        how = _stop_nodes(bus, cdc, nodes)
+        interrupted = f"interrupted by {exc}" + ("" if started else " before the start")
+        # running nodes save their records after STOP; ones not yet READY have nothing to save
+        how = _stop_nodes(bus, cdc, nodes, grace_s=5.0 if started else 0.3)
         interrupted += f" ({how})" if how else ""
+        sigs.disarm()
     except BaseException:
         for node in nodes.values():
             if node.proc.poll() is None:
@@ -483,6 +508,7 @@ def _run_in(req, scn, cdc, bus, choice, work: Path, keep: bool, on_start, on_rec
             recorder.stop(10.0)          # closes the .rrd with what it got
         raise
     finally:
+        sigs.disarm()                    # the nodes are done: from here on a signal only waits for the summary
         bus.shutdown()
     wall = time.monotonic() - t_start
     if recorder is not None:
@@ -508,21 +534,23 @@ def _run_in(req, scn, cdc, bus, choice, work: Path, keep: bool, on_start, on_rec
         failures.append("telemetry recorder: no report (" + _recorder_exit(recorder, work) + ")")
     summary = None
     result = None
-    if "plant" in loaded and "controller" not in loaded:    # the controller died: merge what the plant saw
-        from rt_controller.node import ControllerRecords
+    from rt_controller.node import ControllerRecords
+    from rt_plant.emulator import PlantRecords
 
-        loaded["controller"] = (ControllerRecords(scn.n_steps).columns,
+    if "plant" in loaded and "controller" not in loaded:    # the controller died: merge what the plant saw
+        loaded["controller"] = ({k: v[:0] for k, v in ControllerRecords(0).columns.items()},
                                 {"status": "no records", "reason": nodes["controller"].describe_exit(),
                                  "controller": req.controller.upper(), "counts": {}})
     if "controller" in loaded and "plant" not in loaded:    # the plant died: what the controller saw
-        from rt_plant.emulator import PlantRecords
-
-        loaded["plant"] = (PlantRecords(scn.n_steps).columns,
+        loaded["plant"] = ({k: v[:0] for k, v in PlantRecords(0).columns.items()},
                            {"status": "no records", "reason": nodes["plant"].describe_exit(), "mode": req.mode,
                             "seed": scn.seed if req.seed is None else req.seed, "n_run": 0, "n_valid": 0,
                             "n_steps": scn.n_steps, "diverged": False, "counts": {}})
     if "plant" in loaded and "controller" in loaded:
         (pc, pm), (cc, cm) = loaded["plant"], loaded["controller"]
+        rows = max(len(next(iter(pc.values()), ())), len(next(iter(cc.values()), ())))
+        pc = rtnode.pad_columns(pc, rows, PlantRecords.fill_values())       # the nodes write only the rows
+        cc = rtnode.pad_columns(cc, rows, ControllerRecords.fill_values())  # they reached
         summary, record = summarize_run(scn, req, choice, pc, pm, cc, cm)
         summary["details"]["wall_s"] = wall
         summary["details"]["data_id_source"] = "given" if req.data_id is not None else "random, this run's own"

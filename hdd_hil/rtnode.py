@@ -73,13 +73,26 @@ class Interrupted(Exception):
     """SIGTERM / SIGINT arrived (raised from the handler :func:`on_signals` installs)."""
 
 
+_signals = {"raise": True, "seen": ""}
+
+
 def on_signals() -> None:
-    """SIGTERM and SIGINT raise :class:`Interrupted` in the main thread: the loops end like
-    on a fault and the node saves what it has."""
+    """SIGTERM and SIGINT raise :class:`Interrupted` in the main thread, once: the loops end
+    like on a fault and the node saves what it has; after :func:`quiet_signals` (the loop is
+    over, the records are being written) they are only noted."""
     def handler(signum, _frame):
-        raise Interrupted(f"interrupted by {signal.Signals(signum).name}")
+        name = signal.Signals(signum).name
+        _signals["seen"] = _signals["seen"] or name
+        if _signals["raise"]:
+            _signals["raise"] = False
+            raise Interrupted(f"interrupted by {name}")
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, handler)
+
+
+def quiet_signals() -> None:
+    """From now on SIGTERM / SIGINT do not interrupt (see :func:`on_signals`)."""
+    _signals["raise"] = False
 
 
 def new_rejected() -> list[int]:
@@ -451,11 +464,33 @@ def filled(n: int, dtype, value) -> np.ndarray:
     return a
 
 
-def save_records(path: str | Path, columns: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+def save_records(path: str | Path, columns: dict[str, np.ndarray], meta: dict[str, Any],
+                 rows: int | None = None) -> None:
+    """Write the columns (only their first ``rows`` rows, when given: what the run reached,
+    so an interrupted hour-long run is not written whole) and ``meta`` (``meta["rows"]``)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp.npz")
+    if rows is not None:
+        rows = max(0, int(rows))
+        columns = {k: v[:rows] for k, v in columns.items()}
+        meta = {**meta, "rows": rows}
     np.savez(tmp, __meta__=np.array(json.dumps(meta, default=_json_default)), **columns)
     os.replace(tmp, path)
+
+
+def pad_columns(columns: dict[str, np.ndarray], n: int, fills: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Columns of at least ``n`` rows: shorter ones extended with their ``fills`` value (what a
+    row the node never reached holds: -1, NaN or 0)."""
+    out = {}
+    for k, v in columns.items():
+        if len(v) >= n:
+            out[k] = v
+            continue
+        a = np.empty(n, dtype=v.dtype)
+        a[:len(v)] = v
+        a[len(v):] = fills.get(k, -1)
+        out[k] = a
+    return out
 
 
 def load_records(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:

@@ -73,10 +73,18 @@ class ControllerRecords:
     INT_COLUMNS = ("rx_ns", "enc_ns", "tx_ns", "pub_ns", "stall_ns", "mode", "flags", "rejected")
     FLOAT_COLUMNS = ("u", "p", "y_m", "theta0", "theta1", "theta2", "theta3")
 
+    ZERO_COLUMNS = ("pub_ns", "stall_ns", "rejected")
+
+    @classmethod
+    def fill_values(cls) -> dict:
+        """What a row the controller never reached holds, per column."""
+        return {**{c: 0 if c in cls.ZERO_COLUMNS else -1 for c in cls.INT_COLUMNS},
+                **{c: math.nan for c in cls.FLOAT_COLUMNS}}
+
     def __init__(self, n: int):
         self.n = n
         for name in self.INT_COLUMNS:
-            setattr(self, name, filled(n, np.int64, 0 if name in ("pub_ns", "stall_ns", "rejected") else -1))
+            setattr(self, name, filled(n, np.int64, 0 if name in self.ZERO_COLUMNS else -1))
         for name in self.FLOAT_COLUMNS:
             setattr(self, name, filled(n, np.float64, math.nan))
 
@@ -130,6 +138,7 @@ class ControllerNode:
             self.meta["status"] = "failed"
             self.meta["reason"] = str(exc)
         finally:
+            rtnode.quiet_signals()           # a signal now would cut the records short
             self.meta["clamps"] = int(self.ctrl.clamps)     # before the publisher's END markers carry it
             try:
                 if self.publisher is not None:
@@ -140,7 +149,7 @@ class ControllerNode:
                 self.counts["rejected"] = rtnode.rejected_dict(self.rej)
                 if o.records:
                     self.meta["counts"] = dict(self.counts)
-                    rtnode.save_records(o.records, self.rec.columns, self.meta)
+                    rtnode.save_records(o.records, self.rec.columns, self.meta, rows=self.meta["last_k"] + 1)
                 if self.bus is not None:
                     if status != rtnode.EXIT_OK:
                         try:

@@ -94,10 +94,18 @@ class PlantRecords:
                    "pub_ns", "slip_ns", "rejected")
     FLOAT_COLUMNS = ("tau", "u", "y", "y_m_raw", "rro", "nrro", "f_d", "y_d", "target")
 
+    ZERO_COLUMNS = ("pub_ns", "slip_ns", "rejected", "miss", "safe")
+
+    @classmethod
+    def fill_values(cls) -> dict:
+        """What a row the plant never reached holds, per column."""
+        return {**{c: 0 if c in cls.ZERO_COLUMNS else -1 for c in cls.INT_COLUMNS},
+                **{c: math.nan for c in cls.FLOAT_COLUMNS}, "miss": 0, "safe": 0}
+
     def __init__(self, n: int):
         self.n = n
         for name in self.INT_COLUMNS:
-            setattr(self, name, filled(n, np.int64, 0 if name in ("pub_ns", "slip_ns", "rejected") else -1))
+            setattr(self, name, filled(n, np.int64, 0 if name in self.ZERO_COLUMNS else -1))
         for name in self.FLOAT_COLUMNS:
             setattr(self, name, filled(n, np.float64, math.nan))
         self.miss = filled(n, np.uint8, 0)
@@ -181,6 +189,7 @@ class PlantEmulator:
             self.meta["status"] = "failed"
             self.meta["reason"] = str(exc)
         finally:
+            rtnode.quiet_signals()           # a signal now would cut the records short
             try:
                 if self.publisher is not None:
                     rtnode.close_publisher(self.publisher, {"rejected": rtnode.rejected_dict(self.rej),
@@ -214,7 +223,7 @@ class PlantEmulator:
         if not self.opts.records:
             return
         self.meta["counts"] = dict(self.counts)
-        rtnode.save_records(self.opts.records, self.rec.columns, self.meta)
+        rtnode.save_records(self.opts.records, self.rec.columns, self.meta, rows=self.meta["n_run"])
 
     def _finish(self, reason: str | None) -> None:
         """Tell the controller to stop, drain what is still on its way, STOPPED heartbeat."""

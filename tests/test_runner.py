@@ -79,7 +79,7 @@ def test_run_json_keys_via_cli(capsys) -> None:
     assert set(t) == {"samples", "deadline_misses", "miss_rate", "tick_lateness_us", "round_trip_us", "compute_us"}
     for k in ("tick_lateness_us", "round_trip_us", "compute_us"):
         assert set(t[k]) == {"p50", "p99", "p999", "max"}
-    assert set(doc["frames"]) == {"pos_sent", "pos_received", "cmd_sent", "cmd_received", "stale", "bad"}
+    assert set(doc["frames"]) == {"pos_sent", "pos_received", "cmd_sent", "cmd_received", "stale", "bad", "rejected"}
     assert doc["mode"] == "lockstep" and doc["controller"] == "IDCARC" and doc["scenario"] == "set1"
 
 
