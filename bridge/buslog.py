@@ -45,16 +45,36 @@ def read_bus_log(path: str | Path) -> Iterator[can.Message]:
     The suffix and the file are checked at the call, not at the first frame.
     ``.asc`` timestamps are absolute, as written; the format keeps the start
     time to 1 ms only (frames relative to it to 1 us).
+    A file that is not such a log (garbage, truncated, not UTF-8 text for ``.log``/``.asc``)
+    is one :class:`UserError` line, at the call or at the frame where reading fails.
     """
     path = Path(path)
     kwargs = {"relative_timestamp": False} if _suffix(path) == ".asc" else {}
+    if path.is_dir():
+        raise UserError(f"{path}: is a directory, expected a bus log")
     try:
         reader = can.LogReader(path, **kwargs)
     except OSError as exc:
         raise UserError(f"{path}: cannot read bus log: {exc.strerror or exc}") from None
-    return _frames(reader)
+    except Exception as exc:           # python-can's parsers raise what they meet (header, format)
+        raise UserError(f"{path}: not a readable {path.suffix} bus log ({_why(exc)})") from None
+    return _frames(path, reader)
 
 
-def _frames(reader: can.io.generic.MessageReader) -> Iterator[can.Message]:
-    with reader:
-        yield from reader
+def _why(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())[:160]
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def _frames(path: Path, reader: can.io.generic.MessageReader) -> Iterator[can.Message]:
+    n = 0
+    try:
+        with reader:
+            for msg in reader:
+                n += 1
+                yield msg
+    except UserError:
+        raise
+    except Exception as exc:           # a damaged line or object: python-can raises ValueError, struct.error,
+        # UnicodeDecodeError, BLFParseError, zlib.error, ... depending on the format
+        raise UserError(f"{path}: not a readable {path.suffix} bus log after {n} frames ({_why(exc)})") from None

@@ -12,6 +12,8 @@ import math
 import sys
 
 from .errors import UserError
+from .limits import (OneLineParser, bounded_duration, bounded_freq, bounded_rate, bounded_runs,
+                     parse_seed)
 
 
 def jsonable(o):
@@ -224,7 +226,7 @@ class _VersionAction(argparse.Action):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hdd-hil", description=__doc__.splitlines()[0])
+    ap = OneLineParser(prog="hdd-hil", description=__doc__.splitlines()[0])   # usage errors: one line, exit 2
     ap.add_argument("--version", action=_VersionAction, help="print the version and those of its libraries")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -232,8 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Magnitude and phase of the comprehensive model, the simple design "
                                    "model and the ZOH-discretised model.")
     p.add_argument("--plant", default="idcarc_paper", help="plant TOML file or shipped name (default idcarc_paper)")
-    p.add_argument("--freq", type=positive_float, nargs="+", metavar="HZ", help="frequencies (default: log grid)")
-    p.add_argument("--rate", type=positive_float, metavar="HZ", help="servo sample rate (default: plant's)")
+    p.add_argument("--freq", type=bounded_freq, nargs="+", metavar="HZ", help="frequencies (default: log grid)")
+    p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo sample rate (default: plant's)")
     p.add_argument("--json", action="store_true", help="print the JSON document")
     p.add_argument("--plot", metavar="PNG", help="write a Bode diagram like the paper's Fig. 2")
     p.set_defaults(func=cmd_frf)
@@ -244,9 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", required=True, help=ctrl_help)
     p.add_argument("--scenario", required=True, help="scenario TOML file or shipped name (set1, set2, set3, runout, ...)")
     p.add_argument("--plant", help="plant file or name (default: the scenario's)")
-    p.add_argument("--rate", type=positive_float, metavar="HZ", help="servo rate (default: the scenario's)")
-    p.add_argument("--duration", type=positive_float, metavar="S", help="run length (default: the scenario's)")
-    p.add_argument("--seed", type=int, help="noise seed (default: the scenario's)")
+    p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the scenario's)")
+    p.add_argument("--duration", type=bounded_duration, metavar="S", help="run length (default: the scenario's)")
+    p.add_argument("--seed", type=parse_seed, help="noise seed (default: the scenario's)")
     p.add_argument("--robust", choices=("ks", "smooth"), help="robust term: -k_s p or the Remark's h^2/(4 eps) p")
     p.add_argument("--json", action="store_true", help="print the JSON document")
     p.add_argument("--plot", metavar="PNG", help="write a four-panel plot of the run")
@@ -259,9 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("robust", help="robust performance verification over N perturbed plants at once")
     p.add_argument("--controller", required=True, help=ctrl_help)
-    p.add_argument("--runs", type=int, default=1000, help="number of plants (default 1000)")
+    p.add_argument("--runs", type=bounded_runs, default=1000, help="number of plants (default 1000; at most 100000)")
     p.add_argument("--scenario", default="set2", help="scenario (default set2)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the plant sampling (default 0)")
+    p.add_argument("--seed", type=parse_seed, default=0, help="seed of the plant sampling (default 0)")
     p.add_argument("--json", action="store_true", help="print the JSON document")
     p.set_defaults(func=cmd_robust)
 

@@ -20,28 +20,10 @@ def _positive(text: str) -> float:
     return positive_float(text)
 
 
-def _seed(text: str) -> int:
-    from .rtnode import parse_seed
-
-    return parse_seed(text)
-
-
-def _duration(text: str) -> float:
-    from .rtnode import bounded_duration
-
-    return bounded_duration(text)
-
-
-def _seconds(text: str) -> float:
-    from .rtnode import bounded_seconds
-
-    return bounded_seconds(text)
-
-
-def _rate(text: str) -> float:
-    from .rtnode import bounded_rate
-
-    return bounded_rate(text)
+from .limits import bounded_duration as _duration  # noqa: E402
+from .limits import bounded_rate as _rate  # noqa: E402
+from .limits import bounded_seconds as _seconds  # noqa: E402
+from .limits import parse_seed as _seed  # noqa: E402
 
 
 def _data_id(text: str) -> int:

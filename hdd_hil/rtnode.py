@@ -139,14 +139,7 @@ def parse_watchdog(text: str) -> int | None:
     return v
 
 
-def parse_seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if not 0 <= v < 2**32:
-        raise argparse.ArgumentTypeError(f"expected 0 .. 2**32-1, got {v}")
-    return v
+from hdd_hil.limits import parse_seed  # noqa: E402,F401
 
 
 def env_data_id() -> int:
@@ -194,51 +187,8 @@ def add_common_args(ap: argparse.ArgumentParser, node: str) -> None:
                          "callable(k) (with an optional close()); see docs/realtime.md")
 
 
-#: Bounds of the options every run takes (one line and exit 2 beyond them).
-MAX_DURATION_S = 3600.0          # an hour of samples: 72 M periods at 20 kHz, ~12 GB of records
-MIN_DURATION_S = 1e-3
-MAX_TIMEOUT_S = 3600.0
-RATE_RANGE_HZ = (5_000.0, 50_000.0)
-
-
-def _number(text: str) -> float:
-    import math
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return v
-
-
-def bounded_duration(text: str) -> float:
-    v = _number(text)
-    if not MIN_DURATION_S <= v <= MAX_DURATION_S:
-        raise argparse.ArgumentTypeError(f"{text}: expected {MIN_DURATION_S:g} .. {MAX_DURATION_S:g} s")
-    return v
-
-
-def bounded_seconds(text: str) -> float:
-    v = _number(text)
-    if not 0 < v <= MAX_TIMEOUT_S:
-        raise argparse.ArgumentTypeError(f"{text}: expected > 0 and <= {MAX_TIMEOUT_S:g} s")
-    return v
-
-
-def bounded_rate(text: str) -> float:
-    v = _number(text)
-    lo, hi = RATE_RANGE_HZ
-    if not lo <= v <= hi:
-        raise argparse.ArgumentTypeError(f"{text}: the servo rate must be within {lo:g} .. {hi:g} Hz")
-    return v
-
-
-def bounded_us(text: str) -> float:
-    v = _number(text)
-    if not 0 <= v <= 1e6:
-        raise argparse.ArgumentTypeError(f"{text}: expected 0 .. 1e6 us")
-    return v
+from hdd_hil.limits import (MAX_DURATION_S, MAX_TIMEOUT_S, MIN_DURATION_S, RATE_RANGE_HZ,  # noqa: E402,F401
+                            bounded_duration, bounded_rate, bounded_seconds, bounded_us)
 
 
 @dataclass

@@ -103,6 +103,14 @@ def load_recording(path, rig: str | None = None) -> dict[str, RigData]:
     p = Path(path)
     if not p.is_file():
         raise UserError(f"{path}: no such recording")
+    try:
+        with open(p, "rb") as f:
+            head = f.read(4)
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if len(head) < 4 or not head.startswith(b"RRF"):    # rerun's RRD stream header ("RRF2" for 0.2x .. 0.46)
+        raise UserError(f"{path}: not a rerun recording (no RRD header: {'empty' if not head else repr(head)})")
+    os.environ.setdefault("RUST_LOG", "error")         # rerun's own warnings about a damaged file: our one line
     analytics_off_in_process()
     import rerun as rr
 
@@ -111,7 +119,25 @@ def load_recording(path, rig: str | None = None) -> dict[str, RigData]:
         server = rr.server.Server(host="127.0.0.1", datasets={"recording": [str(p)]})
     except Exception as exc:             # not an .rrd, or an unreadable one
         raise UserError(f"{path}: not a readable rerun recording: {exc}") from None
-    with server:
+    try:
+        with server:
+            _read_rigs(server, rig, rigs)
+    except UserError:
+        raise
+    except Exception as exc:             # an empty, random or damaged file: rerun's readers raise what they meet
+        text = " ".join(str(exc).split())[:160]
+        raise UserError(f"{path}: no hdd-hil telemetry readable in this recording ({type(exc).__name__}: {text})") \
+            from None
+    if rig is not None and rig not in rigs:
+        raise UserError(f"{path}: no rig {rig!r} in this recording")
+    if not rigs:
+        raise UserError(f"{path}: no hdd-hil telemetry in this recording")
+    return rigs
+
+
+def _read_rigs(server, rig: str | None, rigs: dict) -> None:
+    """The reading part of :func:`load_recording`, into ``rigs``."""
+    if True:
         ds = server.client().get_dataset("recording")
         static = ds.reader(index=None).to_arrow_table()
         for name in static.column_names:
@@ -167,11 +193,6 @@ def load_recording(path, rig: str | None = None) -> dict[str, RigData]:
                                   t.column(f"{ev_col}:TextLog:text").to_pylist()):
                 for i, text in enumerate(tx or []):
                     rd.events.append((kk, (lv or ["INFO"])[min(i, len(lv or [""]) - 1)] if lv else "INFO", text))
-    if rig is not None and rig not in rigs:
-        raise UserError(f"{path}: no rig {rig!r} in this recording")
-    if not rigs:
-        raise UserError(f"{path}: no hdd-hil telemetry in this recording")
-    return rigs
 
 
 # ----------------------------------------------------------------------------- analysis

@@ -1,0 +1,91 @@
+"""Bounds of the command-line values (argparse types): a value beyond them is one line and
+exit 2, before anything is allocated or started (issue 13: ``--duration 1e9`` asked numpy
+for 145 TiB, ``--timeout 1e308`` waited forever).  Light: imports nothing of the project."""
+from __future__ import annotations
+
+import argparse
+import math
+
+#: Bounds of the options every run takes (one line and exit 2 beyond them).
+MAX_DURATION_S = 3600.0          # an hour of samples: 72 M periods at 20 kHz, ~12 GB of records
+MIN_DURATION_S = 1e-3
+MAX_TIMEOUT_S = 3600.0
+RATE_RANGE_HZ = (5_000.0, 50_000.0)
+
+
+def _number(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
+def bounded_duration(text: str) -> float:
+    v = _number(text)
+    if not MIN_DURATION_S <= v <= MAX_DURATION_S:
+        raise argparse.ArgumentTypeError(f"{text}: expected {MIN_DURATION_S:g} .. {MAX_DURATION_S:g} s")
+    return v
+
+
+def bounded_seconds(text: str) -> float:
+    v = _number(text)
+    if not 0 < v <= MAX_TIMEOUT_S:
+        raise argparse.ArgumentTypeError(f"{text}: expected > 0 and <= {MAX_TIMEOUT_S:g} s")
+    return v
+
+
+def bounded_rate(text: str) -> float:
+    v = _number(text)
+    lo, hi = RATE_RANGE_HZ
+    if not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(f"{text}: the servo rate must be within {lo:g} .. {hi:g} Hz")
+    return v
+
+
+def bounded_us(text: str) -> float:
+    v = _number(text)
+    if not 0 <= v <= 1e6:
+        raise argparse.ArgumentTypeError(f"{text}: expected 0 .. 1e6 us")
+    return v
+
+
+def parse_seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= v < 2**32:
+        raise argparse.ArgumentTypeError(f"expected 0 .. 2**32-1, got {v}")
+    return v
+
+
+MAX_RUNS = 100_000
+MAX_FREQ_HZ = 1e7
+
+
+def bounded_runs(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 1 <= v <= MAX_RUNS:
+        raise argparse.ArgumentTypeError(f"{text}: expected 1 .. {MAX_RUNS} runs")
+    return v
+
+
+def bounded_freq(text: str) -> float:
+    v = _number(text)
+    if not 0 < v <= MAX_FREQ_HZ:
+        raise argparse.ArgumentTypeError(f"{text}: expected a frequency > 0 and <= {MAX_FREQ_HZ:g} Hz")
+    return v
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line (``PROG: error: ...``) and exit 2,
+    like every other mistake of the command line; ``--help`` still prints the usage."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
