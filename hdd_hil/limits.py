@@ -41,7 +41,7 @@ def bounded_rate(text: str) -> float:
     v = _number(text)
     lo, hi = RATE_RANGE_HZ
     if not lo <= v <= hi:
-        raise argparse.ArgumentTypeError(f"{text}: the servo rate must be within {lo:g} .. {hi:g} Hz")
+        raise argparse.ArgumentTypeError(f"{text} Hz: the servo rate must be within {lo / 1e3:g} kHz .. {hi / 1e3:g} kHz")
     return v
 
 
