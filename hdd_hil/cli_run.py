@@ -61,9 +61,9 @@ def register(sub) -> None:
                         "(default: the plant's virtual clock pauses while the plant itself lost the CPU)")
     p.add_argument("--timeout", type=_seconds, default=2.0, metavar="S",
                    help="a node gives up when its peer is silent this long (default 2 s)")
-    p.add_argument("--watchdog-periods", type=_watchdog, default=40, metavar="N",
+    p.add_argument("--watchdog-periods", type=_watchdog, default=100, metavar="N",
                    help="the plant puts the coil in the safe state (0 A) after N periods without a command, "
-                        "until commands come back; 'none': never (default 40)")
+                        "until commands come back; 'none': never (default 100: 5 ms at 20 kHz)")
     p.add_argument("--data-id", type=_data_id, default=None, metavar="N",
                    help="the run's E2E data ID, 1..65535 (default: a random one per run)")
     p.add_argument("--json", action="store_true", help="print the JSON summary")

@@ -125,7 +125,7 @@ class RunRequest:
     #: the run's E2E data ID (None: a random one, this run's own)
     data_id: int | None = None
     #: the plant's watchdog: periods without a command before the safe state (None: never)
-    watchdog_periods: int | None = 40
+    watchdog_periods: int | None = 100
     #: extra command-line arguments for each node (e.g. telemetry options)
     plant_args: list[str] = field(default_factory=list)
     controller_args: list[str] = field(default_factory=list)
@@ -611,6 +611,7 @@ def _await_ready(bus: can.BusABC, cdc: codec.ServoCodec, nodes: dict[str, _Node]
                  frames: list[can.Message] | None) -> None:
     want = {codec.ID_HEARTBEAT_PLANT: "plant", codec.ID_HEARTBEAT_CONTROLLER: "controller"}
     seen: set[str] = set()
+    last_seq, steps = -1, 0          # another run's plant: PositionSample seqs counting up, one by one
     deadline = time.monotonic() + timeout_s
     while seen != set(nodes):
         for node in nodes.values():
@@ -624,9 +625,13 @@ def _await_ready(bus: can.BusABC, cdc: codec.ServoCodec, nodes: dict[str, _Node]
             continue
         if frames is not None:
             frames.append(msg)
-        if msg.arbitration_id in (codec.ID_POSITION_SAMPLE, codec.ID_CURRENT_COMMAND) and not msg.is_extended_id:
-            raise RunFailed(f"the bus is in use by another run (servo frames 0x{msg.arbitration_id:03X} before "
-                            "the start); choose another --bus, e.g. udp_multicast:239.74.163.2:PORT")
+        if msg.arbitration_id == codec.ID_POSITION_SAMPLE and not codec.frame_kind_fault(msg) and len(msg.data) == 8:
+            seq = int.from_bytes(bytes(msg.data[2:4]), "little")
+            steps = steps + 1 if seq == (last_seq + 1) & 0xFFFF else 0
+            last_seq = seq
+            if steps >= 5:           # junk or a stray frame is counted by the nodes; a live plant is refused
+                raise RunFailed("the bus is in use by another run (its plant's PositionSamples before the start); "
+                                "choose another --bus, e.g. udp_multicast:239.74.163.2:PORT")
         name = want.get(msg.arbitration_id)
         if name:
             cause, state, *_ = cdc.read_heartbeat(msg)

@@ -20,9 +20,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--slip-us", type=float, metavar="US",
                     help="a gap longer than this in the plant's own loop (it lost the CPU) pauses its virtual "
                          "clock instead of counting against the controller (default: half a period)")
-    ap.add_argument("--watchdog-periods", type=rtnode.parse_watchdog, default=40, metavar="N",
+    ap.add_argument("--watchdog-periods", type=rtnode.parse_watchdog, default=100, metavar="N",
                     help="after N consecutive periods without a command, put the coil in the safe state "
-                         "(0 A) until commands come back; 'none': never (default 40)")
+                         "(0 A) until commands come back; 'none': never (default 100)")
     ap.add_argument("--wall-clock", action="store_true",
                     help="never slip: a fixed wall-clock grid, every stall of either process counts")
     from telemetry.hooks import add_node_options

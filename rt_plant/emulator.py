@@ -60,7 +60,7 @@ class PlantOptions(rtnode.NodeOptions):
     #: virtual clock (the grid slips); None: half a period; math.inf: never (wall clock)
     slip_us: float | None = None
     #: consecutive periods without a command applied before the safe state (0 A); None: never
-    watchdog_periods: int | None = 40
+    watchdog_periods: int | None = 100
     extra: dict = field(default_factory=dict)
 
 

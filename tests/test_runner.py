@@ -225,7 +225,8 @@ def test_a_bus_in_use_by_another_run_is_refused() -> None:
         k = 0
         while not stop.is_set():
             other.send(can.Message(arbitration_id=codec.ID_POSITION_SAMPLE,
-                                   data=C.encode_position_sample(k, 0.0), is_extended_id=False))
+                                   data=codec.ServoCodec(0x2222).encode_position_sample(k, 0.0),
+                                   is_extended_id=False))      # another run: another data ID
             k += 1
             time.sleep(0.005)
 
