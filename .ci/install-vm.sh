@@ -4,6 +4,7 @@
 #   qemu-system-x86     qemu-system-x86_64 (TCG; KVM is not used)
 #   linux-image-amd64   a Debian kernel with CAN, CAN_RAW, VCAN, 9p and virtio as modules
 #   busybox-static      the initramfs's shell and tools
+#   can-utils           cansend/candump: the SocketCAN tests put RTR and short frames on vcan0 with them
 # (The harness writes the initramfs cpio itself: no cpio package needed.)
 set -eu
-exec sh "$(dirname "$0")/../tools/apt-ensure.sh" install-vm qemu-system-x86 linux-image-amd64 busybox-static
+exec sh "$(dirname "$0")/../tools/apt-ensure.sh" install-vm qemu-system-x86 linux-image-amd64 busybox-static can-utils

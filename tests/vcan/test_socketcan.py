@@ -356,3 +356,49 @@ def test_bus_log_reads_back_and_decodes_with_the_dbc(lockstep_run) -> None:
     assert {d["realtime"] for d in pos[1:]} == {0}
     beats = [d for i, d in decoded if i in (codec.ID_HEARTBEAT_PLANT, codec.ID_HEARTBEAT_CONTROLLER)]
     assert beats and {d["state"] for d in beats} <= {codec.STATE_READY, codec.STATE_RUNNING, codec.STATE_STOPPED}
+
+
+# --- frames a careless or hostile tool puts on vcan0 (can-utils cansend) ----------------------------
+def test_cansend_rtr_and_short_frames_during_a_lockstep_run() -> None:
+    """``cansend`` of RTR frames and of 3-byte frames on 0x110, 0x100 and 0x010 while a lockstep
+    run is on vcan0: both nodes count them (remote, length) and the run is still exactly the
+    offline simulation."""
+    import shutil
+    import subprocess
+    import threading
+
+    import numpy as np
+
+    if shutil.which("cansend") is None:
+        pytest.skip("cansend (Debian can-utils) not installed; .ci/install-vm.sh installs it")
+    from hdd_hil import launcher
+    from rt_controller.scenario import load_scenario
+    from rt_controller.simulate import run_closed_loop
+
+    frames = ["110#R", "100#R", "010#R", "110#010203", "100#010203", "010#010203"]
+    done = []
+
+    def inject():
+        for f in frames:
+            r = subprocess.run(["cansend", "vcan0", f], capture_output=True, text=True, timeout=60)
+            done.append((f, r.returncode, r.stderr.strip()))
+
+    threads = []
+
+    def on_start(nodes, choice):
+        t = threading.Thread(target=inject, daemon=True)
+        t.start()
+        threads.append(t)
+
+    req = launcher.RunRequest(controller="idcarc", scenario="set1", mode="lockstep", rate_hz=20_000.0,
+                              duration_s=0.25, bus="socketcan:vcan0", timeout_s=10.0 if IN_VM else 2.0)
+    res = launcher.run(req, on_start=on_start)
+    for t in threads:
+        t.join(60)
+    assert [d[1] for d in done] == [0] * len(frames), done
+    rej = res.summary["details"]["rejected"]
+    for node in ("plant", "controller"):
+        assert rej[node]["remote"] >= 2 and rej[node]["length"] >= 2, rej
+    scn = load_scenario("set1", rate_hz=20_000.0, duration_s=0.25)
+    ref = run_closed_loop(scn, "idcarc")
+    assert np.array_equal(res.record.u, ref.u) and np.array_equal(res.record.y_m, ref.y_m)
