@@ -322,6 +322,38 @@ def heartbeat_frame(cdc: codec.ServoCodec, node_id: int, state: int, rt: bool, m
     return frame(codec.heartbeat_id(node_id), cdc.encode_heartbeat(node_id, state, flags, misses, up_ms))
 
 
+def send_fault(bus: can.BusABC, cdc: codec.ServoCodec, node_id: int, rt: bool, misses: int, t_boot_ns: int,
+               safe_state: bool = False) -> None:
+    """Two FAULT heartbeats back to back (consecutive alive counters): the peer acts on a
+    FAULT only when two in a row check (:class:`PeerBeat`), so one random frame that passes the
+    CRC by chance (1 in 4096 with the state nibble) cannot end a run.  Never raises."""
+    for _ in range(2):
+        try:
+            bus.send(heartbeat_frame(cdc, node_id, codec.STATE_FAULT, rt, misses, t_boot_ns, safe_state))
+        except can.CanError:
+            pass
+
+
+class PeerBeat:
+    """The peer's heartbeats as one receiver sees them: ``feed(state, counter)`` is True when
+    this is the second FAULT in a row with consecutive alive counters (:func:`send_fault`)."""
+
+    __slots__ = ("last", "faults")
+
+    def __init__(self):
+        self.last = -1
+        self.faults = 0
+
+    def feed(self, state: int, counter: int) -> bool:
+        follows = self.last >= 0 and counter == (self.last + 1) & 0xF
+        self.last = counter
+        if state != codec.STATE_FAULT:
+            self.faults = 0
+            return False
+        self.faults = self.faults + 1 if (follows and self.faults) else 1
+        return self.faults >= 2
+
+
 def run_control_frame(cdc: codec.ServoCodec, command: int, seed: int = 0,
                       target: int = codec.TARGET_ALL) -> can.Message:
     return frame(codec.ID_RUN_CONTROL, cdc.encode_run_control(command, seed & 0xFFFFFFFF, target))

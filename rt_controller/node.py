@@ -127,9 +127,11 @@ class ControllerNode:
                                               counts=self.counts, rej=self.rej, consumes=CONSUMES)
                 self.meta["status"] = "running"
                 reason = self._loop(first)
-                state = STATE_STOPPED if reason is None else STATE_FAULT
-                self.bus.send(rtnode.heartbeat_frame(self.codec, NODE_CONTROLLER, state, self.sleeper.rt, 0,
-                                                     self.t_boot))
+                if reason is None:
+                    self.bus.send(rtnode.heartbeat_frame(self.codec, NODE_CONTROLLER, STATE_STOPPED, self.sleeper.rt,
+                                                         0, self.t_boot))
+                else:
+                    rtnode.send_fault(self.bus, self.codec, NODE_CONTROLLER, self.sleeper.rt, 0, self.t_boot)
             if reason:
                 raise NodeFailure(reason)
             self.meta["status"] = "done"
@@ -152,11 +154,7 @@ class ControllerNode:
                     rtnode.save_records(o.records, self.rec.columns, self.meta, rows=self.meta["last_k"] + 1)
                 if self.bus is not None:
                     if status != rtnode.EXIT_OK:
-                        try:
-                            self.bus.send(rtnode.heartbeat_frame(self.codec, NODE_CONTROLLER, STATE_FAULT, False,
-                                                                 0, self.t_boot))
-                        except can.CanError:
-                            pass
+                        rtnode.send_fault(self.bus, self.codec, NODE_CONTROLLER, False, 0, self.t_boot)
                     self.bus.shutdown()
         c = self.counts
         if status == rtnode.EXIT_OK:
@@ -215,6 +213,7 @@ class ControllerNode:
         nrej = sum(rej)
         R_SEQ = REJ_SEQUENCE
         c = self.counts
+        peer = rtnode.PeerBeat()
 
         stall_thr = T_ns // 2
         stall = stalls = 0
@@ -257,79 +256,78 @@ class ControllerNode:
                 if aid == POS:
                     t_rx = t
                     cause, k, ym, flags = readp(msg, last_k)
+                    d = k - last_k
                     if cause:
                         rej[cause] += 1
                         nrej += 1
-                        continue
-                    d = k - last_k
-                    if d <= 0 or k >= n:
+                    elif d <= 0 or k >= n:
                         stale += 1
                         t_last = t_rx
-                        continue
-                    if d != 1:
-                        if k != ahead + 1:     # not (yet) a sequence to resynchronise on
-                            ahead = k
-                            rej[R_SEQ] += 1
-                            nrej += 1
-                            continue
-                        resyncs += 1
-                    ahead = -2
-                    u = step(ym, k)
-                    cl = ctrl.clamps
-                    superseded = False
-                    if t_rx - t_sent > T_ns:
-                        # late (more than a period since the last command went out): if a newer
-                        # sample is already queued, this command is superseded before it is sent
-                        # (the plant would only discard it): catch up without sending it
-                        carry = recv(0)
-                        if carry is not None and carry.arbitration_id == POS:
-                            ck = readp(carry, k)
-                            superseded = ck[0] == 0 and ck[1] == k + 1
-                    if superseded:
-                        t_c = clock()
-                        skipped += 1
-                        t_tx = -1
+                    elif d != 1 and k != ahead + 1:     # not (yet) a sequence to resynchronise on
+                        ahead = k
+                        rej[R_SEQ] += 1
+                        nrej += 1
                     else:
-                        out.data = enc(k, u, ctrl.mode, CLAMPED if cl != clamps else 0)
-                        t_c = clock()
-                        send(out)
-                        t_tx = t_sent = clock()
-                    # ---- after the send: records ----
-                    clamps = cl
-                    rx += 1
-                    if d != 1:
-                        lost += d - 1
-                    if flags & SAFE:
-                        safe_samples += 1
-                    last_k = k
-                    t_last = t_rx if t_tx < 0 else t_tx
-                    wake = t_rx + T_ns - spin_ns
-                    A_rx[k] = t_rx
-                    A_enc[k] = t_c
-                    A_tx[k] = t_tx
-                    A_u[k] = u
-                    A_ym[k] = ym
-                    A_flags[k] = flags
-                    A_p[k] = ctrl.p
-                    A_mode[k] = ctrl.mode
-                    A_rej[k] = nrej
-                    th = ctrl.theta_hat
-                    A_t0[k] = th[0]
-                    A_t1[k] = th[1]
-                    A_t2[k] = th[2]
-                    A_t3[k] = th[3]
-                    A_stall[k] = stall
-                    stall = 0
-                    if rx >= hb_next:
-                        hb_next += hb_every
-                        send(rtnode.heartbeat_frame(cdc, NODE_CONTROLLER, STATE_RUNNING, self.sleeper.rt, 0,
-                                                    self.t_boot))
-                    # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
-                    if pub is not None:
-                        tp = clock()
-                        pub(k)
-                        A_pub[k] = clock() - tp
-                    t_p = clock()
+                        if d != 1:
+                            resyncs += 1
+                        ahead = -2
+                        u = step(ym, k)
+                        cl = ctrl.clamps
+                        superseded = False
+                        if t_rx - t_sent > T_ns:
+                            # late (more than a period since the last command went out): if a newer
+                            # sample is already queued, this command is superseded before it is sent
+                            # (the plant would only discard it): catch up without sending it
+                            carry = recv(0)
+                            if carry is not None and carry.arbitration_id == POS:
+                                ck = readp(carry, k)
+                                superseded = ck[0] == 0 and ck[1] == k + 1
+                        if superseded:
+                            t_c = clock()
+                            skipped += 1
+                            t_tx = -1
+                        else:
+                            out.data = enc(k, u, ctrl.mode, CLAMPED if cl != clamps else 0)
+                            t_c = clock()
+                            send(out)
+                            t_tx = t_sent = clock()
+                        # ---- after the send: records ----
+                        clamps = cl
+                        rx += 1
+                        if d != 1:
+                            lost += d - 1
+                        if flags & SAFE:
+                            safe_samples += 1
+                        last_k = k
+                        t_last = t_rx if t_tx < 0 else t_tx
+                        wake = t_rx + T_ns - spin_ns
+                        A_rx[k] = t_rx
+                        A_enc[k] = t_c
+                        A_tx[k] = t_tx
+                        A_u[k] = u
+                        A_ym[k] = ym
+                        A_flags[k] = flags
+                        A_p[k] = ctrl.p
+                        A_mode[k] = ctrl.mode
+                        A_rej[k] = nrej
+                        th = ctrl.theta_hat
+                        A_t0[k] = th[0]
+                        A_t1[k] = th[1]
+                        A_t2[k] = th[2]
+                        A_t3[k] = th[3]
+                        A_stall[k] = stall
+                        stall = 0
+                        if rx >= hb_next:
+                            hb_next += hb_every
+                            send(rtnode.heartbeat_frame(cdc, NODE_CONTROLLER, STATE_RUNNING, self.sleeper.rt, 0,
+                                                        self.t_boot))
+                        # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
+                        if pub is not None:
+                            tp = clock()
+                            pub(k)
+                            A_pub[k] = clock() - tp
+                        t_p = clock()
+                        continue                   # accepted: t_last is fresh
                 elif aid == RUN:
                     cause, cmd, target, _seed, _ctr = readrc(msg)
                     if cause:
@@ -343,12 +341,12 @@ class ControllerNode:
                     elif cmd != RUN_START:
                         c["other"] += 1
                 elif aid == HBP:
-                    cause, state, *_ = readhb(msg)
+                    cause, state, _fl, _mi, _up, ctr = readhb(msg)
                     if cause:
                         rej[cause] += 1
                         nrej += 1
-                    elif state == STATE_FAULT:
-                        self.meta["fault"] = "the plant reported FAULT (its heartbeat)"
+                    elif peer.feed(state, ctr):
+                        self.meta["fault"] = "the plant reported FAULT (its heartbeats)"
                         reason = f"{self.meta['fault']} after sample {last_k}"
                         break
                     else:
@@ -360,6 +358,13 @@ class ControllerNode:
                         nrej += 1
                     else:
                         c["other"] += 1
+                if t - t_last > silence_ns:        # not after an accepted sample: a flood cannot starve it
+                    if last_k == n - 1:
+                        self.meta["end"] = "no STOP seen; the last sample was answered"
+                    else:
+                        reason = (f"no position sample for {self.opts.timeout_s:g} s after sample {last_k} "
+                                  "(other frames came); is the plant alive?")
+                    break
         except ValueError as exc:          # a non-finite command cannot be encoded: never sent
             self.meta["fault"] = f"non-finite command at sample {k}"
             reason = f"the controller computed a non-finite command at sample {k} ({exc}); not sent"

@@ -199,8 +199,7 @@ class PlantEmulator:
                 self._save()
                 if self.bus is not None:
                     if status != rtnode.EXIT_OK:
-                        self._send_quietly(rtnode.heartbeat_frame(self.codec, NODE_PLANT, STATE_FAULT, False,
-                                                                  self.counts["misses"], self.t_boot))
+                        rtnode.send_fault(self.bus, self.codec, NODE_PLANT, False, self.counts["misses"], self.t_boot)
                     self.bus.shutdown()
         c = self.counts
         if status == rtnode.EXIT_OK:
@@ -257,7 +256,7 @@ class PlantEmulator:
                     arr[j] = clock_ns()
                     self.rec.arrival_period[j] = self.meta["n_run"]
             elif aid == ID_HEARTBEAT_CONTROLLER:
-                cause, state, *_ = cdc.read_heartbeat(msg)
+                cause, state, *_ = cdc.read_heartbeat(msg)      # STOPPED or FAULT: the drain may end
                 if cause:
                     rej[cause] += 1
                 elif state in (STATE_STOPPED, STATE_FAULT):
@@ -266,9 +265,12 @@ class PlantEmulator:
                     c["other"] += 1
             else:
                 c["other"] += 1
-        self._send_quietly(rtnode.heartbeat_frame(cdc, NODE_PLANT, STATE_STOPPED if not reason else STATE_FAULT,
-                                                  self.waiter.rt, c["misses"], self.t_boot,
-                                                  safe_state=bool(self.meta.get("safe_at_end"))))
+        if reason:
+            rtnode.send_fault(bus, cdc, NODE_PLANT, self.waiter.rt, c["misses"], self.t_boot,
+                              bool(self.meta.get("safe_at_end")))
+        else:
+            self._send_quietly(rtnode.heartbeat_frame(cdc, NODE_PLANT, STATE_STOPPED, self.waiter.rt, c["misses"],
+                                                      self.t_boot, safe_state=bool(self.meta.get("safe_at_end"))))
 
     def _warm_up(self) -> None:
         """Run every path of the loop once before the start (first calls are slow:
@@ -335,6 +337,7 @@ class PlantEmulator:
         A_slip = rec.slip_ns
         slips = 0
         R_SEQ, R_IMP = REJ_SEQUENCE, REJ_IMPLAUSIBLE
+        peer = rtnode.PeerBeat()
 
         ym, div = self._first_sample()
         payload = enc(0, ym, PS_REALTIME)
@@ -433,12 +436,12 @@ class PlantEmulator:
                         else:
                             c["other"] += 1
                     elif aid == HBC:
-                        cause, state, *_ = readhb(msg)
+                        cause, state, _fl, _mi, _up, ctr = readhb(msg)
                         if cause:
                             rej[cause] += 1
                             nrej += 1
-                        elif state == STATE_FAULT:
-                            fault = "the controller reported FAULT (its heartbeat)"
+                        elif peer.feed(state, ctr):
+                            fault = "the controller reported FAULT (its heartbeats)"
                         else:
                             c["other"] += 1
                     else:
@@ -569,6 +572,7 @@ class PlantEmulator:
         nrej = sum(rej)
         c = self.counts
         R_SEQ, R_IMP = REJ_SEQUENCE, REJ_IMPLAUSIBLE
+        peer = rtnode.PeerBeat()
 
         ym, div = self._first_sample()
         payload = enc(0, ym, 0)
@@ -592,13 +596,13 @@ class PlantEmulator:
                 got = False
                 while True:
                     msg = recv(0)
+                    t_a = clock()
+                    if t_a > give_up:           # checked for every frame: a flood cannot starve it
+                        break
                     if msg is None:
-                        if clock() > give_up:
-                            break
                         continue
                     aid = msg.arbitration_id
                     if aid == CMD:
-                        t_a = clock()
                         cause, j, u, _mode, _status = readc(msg, k)
                         if cause or not -ILIM <= u <= ILIM:
                             rej[cause or R_IMP] += 1
@@ -625,12 +629,12 @@ class PlantEmulator:
                         else:
                             c["other"] += 1
                     elif aid == HBC:
-                        cause, state, *_ = readhb(msg)
+                        cause, state, _fl, _mi, _up, ctr = readhb(msg)
                         if cause:
                             rej[cause] += 1
                             nrej += 1
-                        elif state == STATE_FAULT:
-                            fault = "the controller reported FAULT (its heartbeat)"
+                        elif peer.feed(state, ctr):
+                            fault = "the controller reported FAULT (its heartbeats)"
                             break
                         else:
                             c["other"] += 1

@@ -398,25 +398,29 @@ def _ours(tmp_path: Path) -> list[int]:
     return out
 
 
-def _wait_running(p: subprocess.Popen, tmp_path: Path, timeout_s: float = 60.0) -> None:
+def _wait_running(p: subprocess.Popen, tmp_path: Path, timeout_s: float = 60.0, settle_s: float = 4.0) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and len(_ours(tmp_path)) < 2:
         assert p.poll() is None, p.communicate()
         time.sleep(0.05)
-    time.sleep(4.0)            # past READY and START (warm-up, 20 kHz: several seconds here)
+    time.sleep(settle_s)       # past READY and START (warm-up: several seconds here, more when loaded)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_to_the_launcher_stops_the_run_and_reports(tmp_path: Path, sig: int) -> None:
-    work = tmp_path / "tmp"
-    work.mkdir()
-    p = _launch(work, "--duration", "60")
-    _wait_running(p, work)
-    p.send_signal(sig)
-    out, err = p.communicate(timeout=60)
-    assert p.returncode == 3, err
-    doc = json.loads(out)
-    oc = doc["outcome"]
+    for attempt, settle in enumerate((4.0, 10.0, 20.0)):
+        work = tmp_path / f"tmp{attempt}"
+        work.mkdir()
+        p = _launch(work, "--duration", "60")
+        _wait_running(p, work, settle_s=settle)
+        p.send_signal(sig)
+        out, err = p.communicate(timeout=60)
+        assert p.returncode == 3, err
+        doc = json.loads(out)
+        oc = doc["outcome"]
+        if "before the start" not in oc["reason"]:
+            break              # a loaded machine: the nodes were still warming up; wait longer
+    assert "before the start" not in oc["reason"], oc
     assert oc["status"] == "interrupted" and signal.Signals(sig).name in oc["reason"], oc
     assert "RunControl STOP" in oc["reason"]
     assert doc["details"]["plant"]["stopped_by"] == "RunControl"
