@@ -12,30 +12,18 @@ import sys
 from pathlib import Path
 
 from .errors import EXIT_RUN_FAILED, UserError
+from .limits import bounded_duration as _duration
+from .limits import bounded_rate as _rate
+from .limits import bounded_seconds as _seconds
+from .limits import parse_data_id as _data_id
+from .limits import parse_seed as _seed
+from .limits import parse_watchdog as _watchdog
 
 
 def _positive(text: str) -> float:
     from .cli import positive_float
 
     return positive_float(text)
-
-
-from .limits import bounded_duration as _duration  # noqa: E402
-from .limits import bounded_rate as _rate  # noqa: E402
-from .limits import bounded_seconds as _seconds  # noqa: E402
-from .limits import parse_seed as _seed  # noqa: E402
-
-
-def _data_id(text: str) -> int:
-    from .rtnode import parse_data_id
-
-    return parse_data_id(text)
-
-
-def _watchdog(text: str):
-    from .rtnode import parse_watchdog
-
-    return parse_watchdog(text)
 
 
 def register(sub) -> None:

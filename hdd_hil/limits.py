@@ -1,10 +1,12 @@
 """Bounds of the command-line values (argparse types): a value beyond them is one line and
 exit 2, before anything is allocated or started (issue 13: ``--duration 1e9`` asked numpy
-for 145 TiB, ``--timeout 1e308`` waited forever).  Light: imports nothing of the project."""
+for 145 TiB, ``--timeout 1e308`` waited forever).  Light: only :mod:`bridge.codec` (no python-can)."""
 from __future__ import annotations
 
 import argparse
 import math
+
+from bridge.codec import check_data_id
 
 #: Bounds of the options every run takes (one line and exit 2 beyond them).
 MAX_DURATION_S = 3600.0          # an hour of samples: 72 M periods at 20 kHz, ~12 GB of records
@@ -89,3 +91,23 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def parse_data_id(text: str) -> int:
+    try:
+        return check_data_id(int(text, 0))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc) if "data ID" in str(exc) else f"expected an integer, got {text!r}") \
+            from None
+
+
+def parse_watchdog(text: str) -> int | None:
+    if text.lower() in ("none", "off", "never"):
+        return None
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of periods or 'none', got {text!r}") from None
+    if not 1 <= v <= 10_000_000:
+        raise argparse.ArgumentTypeError(f"expected 1 .. 10000000 periods, got {v}")
+    return v

@@ -48,6 +48,10 @@ import numpy as np
 from bridge import codec
 from bridge.bus import open_bus
 from hdd_hil.errors import UserError
+# the option bounds, re-exported for the node mains and the launcher
+from hdd_hil.limits import (MAX_DURATION_S, MAX_TIMEOUT_S, MIN_DURATION_S, RATE_RANGE_HZ,  # noqa: F401
+                            bounded_duration, bounded_rate, bounded_seconds, bounded_us, parse_data_id,
+                            parse_seed, parse_watchdog)
 from hdd_hil.rt import Waiter, die_with_parent, lock_memory, pin_to_core
 
 EXIT_OK = 0
@@ -119,29 +123,6 @@ def parse_core(text: str) -> int | None:
         raise argparse.ArgumentTypeError(f"expected a core number or 'none', got {text!r}") from None
 
 
-def parse_data_id(text: str) -> int:
-    try:
-        return codec.check_data_id(int(text, 0))
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc) if "data ID" in str(exc) else f"expected an integer, got {text!r}") \
-            from None
-
-
-def parse_watchdog(text: str) -> int | None:
-    if text.lower() in ("none", "off", "never"):
-        return None
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of periods or 'none', got {text!r}") from None
-    if not 1 <= v <= 10_000_000:
-        raise argparse.ArgumentTypeError(f"expected 1 .. 10000000 periods, got {v}")
-    return v
-
-
-from hdd_hil.limits import parse_seed  # noqa: E402,F401
-
-
 def env_data_id() -> int:
     """The data ID from :data:`DATA_ID_ENV`, else the default; :class:`UserError` if malformed."""
     text = os.environ.get(DATA_ID_ENV)
@@ -185,10 +166,6 @@ def add_common_args(ap: argparse.ArgumentParser, node: str) -> None:
     ap.add_argument("--publisher", metavar="MODULE:FACTORY",
                     help="telemetry publisher factory, called as FACTORY(records, meta) -> "
                          "callable(k) (with an optional close()); see docs/realtime.md")
-
-
-from hdd_hil.limits import (MAX_DURATION_S, MAX_TIMEOUT_S, MIN_DURATION_S, RATE_RANGE_HZ,  # noqa: E402,F401
-                            bounded_duration, bounded_rate, bounded_seconds, bounded_us)
 
 
 @dataclass

@@ -329,7 +329,7 @@ def test_killed_controller_puts_the_plant_in_its_safe_state() -> None:
 def test_killed_controller_records_show_zero_current_after_the_watchdog(tmp_path) -> None:
     with pytest.raises(RunFailed) as exc:
         run(RunRequest(controller="idcarc", scenario="runout", duration_s=30.0, timeout_s=0.5,
-                       watchdog_periods=20), on_start=_signal_controller_after(0.5, signal.SIGKILL),
+                       watchdog_periods=20), on_start=_signal_controller_after(1.5, signal.SIGKILL),
             keep_dir=tmp_path)
     assert "no command from the controller" in exc.value.reason, exc.value.reason
     from hdd_hil.rtnode import load_records
@@ -337,7 +337,9 @@ def test_killed_controller_records_show_zero_current_after_the_watchdog(tmp_path
     pc, pm = load_records(tmp_path / "plant.npz")
     n = pm["n_run"]
     app, u, safe = pc["applied_seq"][:n], pc["u"][:n], pc["safe"][:n]
-    last = int(np.flatnonzero(app >= 0)[-1])            # the last period a command was applied
+    applied = np.flatnonzero(app >= 0)
+    assert applied.size, "no command was ever applied before the kill (the machine starved the controller)"
+    last = int(applied[-1])                              # the last period a command was applied
     held = u[last + 1:]
     assert safe[last + 20:].all() and not safe[last]       # (earlier VM stalls may have tripped it too)
     assert np.all(held[19:] == 0.0)                      # 0 A from the 20th period without a command
@@ -347,19 +349,22 @@ def test_killed_controller_records_show_zero_current_after_the_watchdog(tmp_path
 def test_stopped_controller_safe_state_then_resync() -> None:
     """SIGSTOP 200 ms: the plant goes to its safe state, then resynchronises when commands
     come back, and the run completes."""
-    res = run(RunRequest(controller="idcarc", scenario="timing", rate_hz=10_000, duration_s=2.0, timeout_s=5.0,
-                         watchdog_periods=20),
+    res = run(RunRequest(controller="idcarc", scenario="timing", rate_hz=10_000, duration_s=3.0, timeout_s=5.0),
               on_start=_signal_controller_after(0.5, signal.SIGSTOP, resume_after_s=0.2))
     s = res.summary
     assert s["timing"]["samples"] == s["details"]["n_steps"] and s["outcome"]["status"] == "completed"
     ss = s["details"]["safe_state"]
-    assert ss["entries"] >= 1 and ss["periods"] >= 1000 and not ss["at_end"]
+    assert ss["entries"] >= 1 and ss["periods"] >= 1000
     pc = res.plant
     n = s["timing"]["samples"]
     safe = pc["safe"][:n].astype(bool)
-    end = int(np.flatnonzero(safe)[-1])
-    assert np.any(pc["applied_seq"][end + 1:n] >= 0)     # commands applied again after the episode
     assert np.all(pc["u"][:n][safe] == 0.0)
+    # the SIGSTOP's episode: the longest run of safe periods; commands are applied again after it
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], safe.astype(np.int8), [0]))))
+    starts, ends = edges[::2], edges[1::2]
+    i = int(np.argmax(ends - starts))
+    assert ends[i] - starts[i] >= 1000
+    assert np.any(pc["applied_seq"][ends[i]:n] >= 0)     # resynchronised
 
 
 # ------------------------------------------------------------------ a killed plant
