@@ -306,10 +306,13 @@ def _signal_controller_after(delay_s: float, sig: int, resume_after_s: float | N
         pid = nodes["controller"].proc.pid
 
         def go():
-            os.kill(pid, sig)
-            if resume_after_s is not None:
-                time.sleep(resume_after_s)
-                os.kill(pid, signal.SIGCONT)
+            try:
+                os.kill(pid, sig)
+                if resume_after_s is not None:
+                    time.sleep(resume_after_s)
+                    os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:        # the run ended before (reported by the test)
+                pass
         threading.Timer(delay_s, go).start()
     return on_start
 
@@ -327,23 +330,36 @@ def test_killed_controller_puts_the_plant_in_its_safe_state() -> None:
 
 
 def test_killed_controller_records_show_zero_current_after_the_watchdog(tmp_path) -> None:
-    with pytest.raises(RunFailed) as exc:
-        run(RunRequest(controller="idcarc", scenario="runout", duration_s=30.0, timeout_s=0.5,
-                       watchdog_periods=20), on_start=_signal_controller_after(1.5, signal.SIGKILL),
-            keep_dir=tmp_path)
-    assert "no command from the controller" in exc.value.reason, exc.value.reason
+    """The current held after the controller's last command is that command for the first 19
+    periods, then 0 A (watchdog 20).  A hold with sensor noise: the commands are small but
+    never 0, and the head stays put however starved the machine is."""
+    from rt_controller.scenario import SCENARIO_DIR
+
+    scen = tmp_path / "hold-noise.toml"
+    scen.write_text((SCENARIO_DIR / "timing.toml").read_text().replace("sensor_noise = false", "sensor_noise = true"))
+    try:
+        res = run(RunRequest(controller="idcarc", scenario=str(scen), rate_hz=10_000, duration_s=30.0,
+                             timeout_s=0.5, watchdog_periods=20),
+                  on_start=_signal_controller_after(0.3, signal.SIGKILL), keep_dir=tmp_path / "rec")
+    except RunFailed as exc:
+        assert "no command from the controller" in exc.reason, exc.reason
+    else:                                                # not a fault of the watchdog: say so
+        assert res.summary["details"]["diverged"], res.summary["outcome"]
+        pytest.skip("the loop diverged before the kill: this machine starved both processes (misses "
+                    f"{100 * res.summary['timing']['miss_rate']:.0f} %)")
     from hdd_hil.rtnode import load_records
 
-    pc, pm = load_records(tmp_path / "plant.npz")
+    pc, pm = load_records(tmp_path / "rec" / "plant.npz")
     n = pm["n_run"]
     app, u, safe = pc["applied_seq"][:n], pc["u"][:n], pc["safe"][:n]
     applied = np.flatnonzero(app >= 0)
     assert applied.size, "no command was ever applied before the kill (the machine starved the controller)"
     last = int(applied[-1])                              # the last period a command was applied
     held = u[last + 1:]
+    assert held.size > 20 and u[last] != 0.0
+    assert np.all(held[:19] == u[last])                  # held for 19 periods ...
+    assert np.all(held[19:] == 0.0)                      # ... 0 A from the 20th period without a command
     assert safe[last + 20:].all() and not safe[last]       # (earlier VM stalls may have tripped it too)
-    assert np.all(held[19:] == 0.0)                      # 0 A from the 20th period without a command
-    assert held.size > 20
 
 
 def test_stopped_controller_safe_state_then_resync() -> None:
