@@ -338,15 +338,16 @@ def test_killed_controller_records_show_zero_current_after_the_watchdog(tmp_path
     scen = tmp_path / "hold-noise.toml"
     scen.write_text((SCENARIO_DIR / "timing.toml").read_text().replace("sensor_noise = false", "sensor_noise = true"))
     try:
-        res = run(RunRequest(controller="idcarc", scenario=str(scen), rate_hz=10_000, duration_s=30.0,
-                             timeout_s=0.5, watchdog_periods=20),
-                  on_start=_signal_controller_after(0.3, signal.SIGKILL), keep_dir=tmp_path / "rec")
+        summary = run(RunRequest(controller="idcarc", scenario=str(scen), rate_hz=10_000, duration_s=30.0,
+                                 timeout_s=0.5, watchdog_periods=20),
+                      on_start=_signal_controller_after(0.3, signal.SIGKILL), keep_dir=tmp_path / "rec").summary
+        reason = ""
     except RunFailed as exc:
-        assert "no command from the controller" in exc.reason, exc.reason
-    else:                                                # not a fault of the watchdog: say so
-        assert res.summary["details"]["diverged"], res.summary["outcome"]
+        summary, reason = exc.summary, exc.reason
+    if summary is not None and summary["details"]["diverged"]:     # not the watchdog's doing: say so
         pytest.skip("the loop diverged before the kill: this machine starved both processes (misses "
-                    f"{100 * res.summary['timing']['miss_rate']:.0f} %)")
+                    f"{100 * summary['timing']['miss_rate']:.0f} %)")
+    assert "no command from the controller" in reason, reason
     from hdd_hil.rtnode import load_records
 
     pc, pm = load_records(tmp_path / "rec" / "plant.npz")
