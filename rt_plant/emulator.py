@@ -150,7 +150,8 @@ class PlantEmulator:
         self.meta: dict = {"node": NODE, "mode": opts.mode, "scenario": scn.name, "seed": self.seed,
                            "rate_hz": scn.rate_hz, "n_steps": self.n, "delay_fraction": scn.delay_fraction,
                            "status": "booting", "reason": "", "n_run": 0, "n_valid": 0, "diverged": False,
-                           "stopped_by": "", "fault": "", "watchdog_periods": opts.watchdog_periods,
+                           "stopped_by": "", "fault": "",
+                           "watchdog_periods": opts.watchdog_periods if opts.mode == "realtime" else None,
                            "current_limit_a": float(scn.plant.current_limit)}
         self.bus = None
         self.publisher = None
