@@ -7,7 +7,6 @@ the summary when there is one, and in the summary's ``outcome``).
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -18,12 +17,6 @@ from .limits import bounded_seconds as _seconds
 from .limits import parse_data_id as _data_id
 from .limits import parse_seed as _seed
 from .limits import parse_watchdog as _watchdog
-
-
-def _positive(text: str) -> float:
-    from .cli import positive_float
-
-    return positive_float(text)
 
 
 def register(sub) -> None:

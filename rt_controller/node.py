@@ -39,7 +39,7 @@ import numpy as np
 
 from bridge import codec
 from bridge.codec import (CC_CLAMPED, ID_HEARTBEAT_PLANT, ID_POSITION_SAMPLE, ID_RUN_CONTROL, NODE_CONTROLLER,
-                          REJ_SEQUENCE, RUN_START, RUN_STOP, STATE_FAULT, STATE_RUNNING, STATE_STOPPED,
+                          REJ_SEQUENCE, RUN_START, RUN_STOP, STATE_RUNNING, STATE_STOPPED,
                           TARGET_ALL)
 from hdd_hil import rtnode
 from hdd_hil.rt import clock_ns, gc_frozen
