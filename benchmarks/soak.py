@@ -53,14 +53,17 @@ def _children() -> dict[int, list[int]]:
     return kids
 
 
-def _rss_mb(pid: int) -> float | None:
+def _rss_mb(pid: int) -> tuple[float, float] | None:
+    """(VmRSS, RssAnon) in MB: RssAnon is the process's private memory, the part a leak grows;
+    VmRSS also counts shared pages it touched (a sidecar's view of its node's records)."""
+    got = {}
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
+            if line.startswith(("VmRSS:", "RssAnon:")):
+                got[line.split(":")[0]] = int(line.split()[1]) / 1024
     except OSError:
         return None
-    return None
+    return (got["VmRSS"], got.get("RssAnon", got["VmRSS"])) if "VmRSS" in got else None
 
 
 def _name(pid: int) -> str:
@@ -104,16 +107,18 @@ class RssSampler(threading.Thread):
             for p in seen:
                 mb = _rss_mb(p)
                 if mb is not None:
-                    self.samples.setdefault(f"{_name(p)}:{p}", []).append((t, mb))
+                    self.samples.setdefault(f"{_name(p)}:{p}", []).append((t, *mb))
 
     def report(self, skip_min: float = 1.0) -> dict:
         out = {}
         for key, pts in sorted(self.samples.items()):
             a = np.array(pts)
             late = a[a[:, 0] >= skip_min] if np.count_nonzero(a[:, 0] >= skip_min) >= 3 else a
-            slope = float(np.polyfit(late[:, 0], late[:, 1], 1)[0]) if len(late) >= 3 else None
+            fit = len(late) >= 3
             out[key] = {"first_mb": float(a[0, 1]), "last_mb": float(a[-1, 1]), "max_mb": float(a[:, 1].max()),
-                        "samples": len(a), "slope_mb_per_min": slope}
+                        "anon_first_mb": float(a[0, 2]), "anon_last_mb": float(a[-1, 2]), "samples": len(a),
+                        "slope_mb_per_min": float(np.polyfit(late[:, 0], late[:, 1], 1)[0]) if fit else None,
+                        "anon_slope_mb_per_min": float(np.polyfit(late[:, 0], late[:, 2], 1)[0]) if fit else None}
         return out
 
 
@@ -141,8 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     windows = []
     print(f"  floor {a.floor_s / 2:g} s ...", file=sys.stderr, flush=True)
     windows.append(rtbench.floor_windows(a.floor_s / 2, period_us))
-    sampler = RssSampler()
-    sampler.add(os.getpid())
+    sampler = RssSampler()          # the run's processes (this one is the launcher: it loads the records at the end)
 
     def on_recorder(ready):
         if ready.get("pid"):
@@ -225,9 +229,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{fl['controller_core_periods_lost_per_s']:.1f} periods lost/s "
               f"({fl['controller_alone_periods_lost_per_s']:.1f} while the plant core ran)")
         print("  readings: " + ", ".join(f"{k} {v:.2f}" for k, v in doc["readings"].items() if v is not None))
-    print("  RSS [MB]: " + "; ".join(f"{k} {v['first_mb']:.0f} -> {v['last_mb']:.0f} (slope "
-                                    f"{v['slope_mb_per_min'] if v['slope_mb_per_min'] is None else round(v['slope_mb_per_min'], 2)}"
-                                    f" MB/min)" for k, v in doc["rss"].items()))
+    def _s(x):
+        return "-" if x is None else f"{x:.2f}"
+    print("  RSS [MB] (private in brackets): " + "; ".join(
+        f"{k} {v['first_mb']:.0f} -> {v['last_mb']:.0f} ({v['anon_first_mb']:.0f} -> {v['anon_last_mb']:.0f}), slope "
+        f"{_s(v['slope_mb_per_min'])} ({_s(v['anon_slope_mb_per_min'])}) MB/min" for k, v in doc["rss"].items()))
     if other:
         print(f"  other processes used {other.get('cores', 0):.2f} cores during the run")
     return 0 if not failed else 3
