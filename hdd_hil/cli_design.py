@@ -17,7 +17,8 @@ def add_design_arguments(p, crossover: bool = False) -> None:
     p.add_argument("--allow-low-margin", action="store_true",
                    help="run a loop below the required margins (GM 6 dB, PM 30 deg, |S|max 6 dB) anyway")
     if crossover:
-        p.add_argument("--crossover", type=float, metavar="HZ",
+        from .limits import bounded_freq
+        p.add_argument("--crossover", type=bounded_freq, metavar="HZ",
                        help="target crossover (default: the best the margins allow)")
 
 
@@ -50,7 +51,8 @@ def register(sub) -> None:
                                    "harmonics (docs/design.md).")
     p.add_argument("--plant", default="idcarc_drive", help="plant file or shipped name (default idcarc_drive)")
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
-    p.add_argument("--rate", type=float, metavar="HZ", help="servo rate (default: the plant's)")
+    from .limits import bounded_rate
+    p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the plant's)")
     p.add_argument("--delay-fraction", type=float, default=0.2, metavar="X",
                    help="command delay as a fraction of the period (default 0.2, as every scenario)")
     add_design_arguments(p, crossover=True)

@@ -1,32 +1,22 @@
 """``hdd-hil run``, ``hdd-hil replay`` and the real-time ``demo`` (registered by
 :func:`register`; the lead's cli.py calls it from ``build_parser``).
 
-Exit status: 0 done; 2 a user mistake (one line); 3 a node failed or the run did
-not finish (the reason on stderr, after the summary when there is one).
+Exit status: 0 done; 2 a user mistake (one line); 3 a node failed, a fault ended the
+run, it was interrupted (SIGINT / SIGTERM) or did not finish (the reason on stderr, after
+the summary when there is one, and in the summary's ``outcome``).
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 from .errors import EXIT_RUN_FAILED, EXIT_VERDICT, UserError
-
-
-def _positive(text: str) -> float:
-    from .cli import positive_float
-
-    return positive_float(text)
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if not 0 <= v < 2**32:
-        raise argparse.ArgumentTypeError(f"expected 0 .. 2**32-1, got {v}")
-    return v
+from .limits import bounded_duration as _duration
+from .limits import bounded_rate as _rate
+from .limits import bounded_seconds as _seconds
+from .limits import parse_data_id as _data_id
+from .limits import parse_seed as _seed
+from .limits import parse_watchdog as _watchdog
 
 
 def register(sub) -> None:
@@ -36,12 +26,13 @@ def register(sub) -> None:
                                    "start them together, wait, and print one summary (docs/realtime.md).")
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
     p.add_argument("--scenario", required=True, help="scenario TOML file or shipped name")
-    p.add_argument("--rate", type=_positive, metavar="HZ", help="servo rate (default: the scenario's)")
+    p.add_argument("--rate", type=_rate, metavar="HZ", help="servo rate (default: the scenario's)")
     p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
                    help="realtime (default): ticks on the clock; lockstep: each command awaited (deterministic)")
     p.add_argument("--bus", default="auto", help="auto | socketcan:vcan0 | udp_multicast[:GROUP[:PORT]] | "
-                                                 "INTERFACE:CHANNEL (default auto)")
-    p.add_argument("--duration", type=_positive, metavar="S", help="run length (default: the scenario's)")
+                                                 "INTERFACE:CHANNEL (default auto; on the host-local bus each "
+                                                 "run gets a free port of its own unless PORT is named)")
+    p.add_argument("--duration", type=_duration, metavar="S", help="run length (default: the scenario's; at most 3600)")
     p.add_argument("--bus-log", metavar="FILE", help="record every frame (.log candump, .blf, .asc)")
     p.add_argument("--seed", type=_seed, help="plant noise seed (default: the scenario's)")
     p.add_argument("--plant", help="plant file or shipped name (default: the scenario's)")
@@ -49,8 +40,13 @@ def register(sub) -> None:
     p.add_argument("--wall-clock", action="store_true",
                    help="a fixed wall-clock grid: stalls of the plant process count as deadline misses too "
                         "(default: the plant's virtual clock pauses while the plant itself lost the CPU)")
-    p.add_argument("--timeout", type=_positive, default=2.0, metavar="S",
+    p.add_argument("--timeout", type=_seconds, default=2.0, metavar="S",
                    help="a node gives up when its peer is silent this long (default 2 s)")
+    p.add_argument("--watchdog-periods", type=_watchdog, default=100, metavar="N",
+                   help="the plant puts the coil in the safe state (0 A) after N periods without a command, "
+                        "until commands come back; 'none': never (default 100: 5 ms at 20 kHz)")
+    p.add_argument("--data-id", type=_data_id, default=None, metavar="N",
+                   help="the run's E2E data ID, 1..65535 (default: a random one per run)")
     p.add_argument("--json", action="store_true", help="print the JSON summary")
     from .cli_design import add_design_arguments
     add_design_arguments(p)
@@ -63,10 +59,12 @@ def register(sub) -> None:
     p.add_argument("file", help="bus log written by `hdd-hil run --bus-log` (or any tool)")
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
     p.add_argument("--scenario", required=True, help="the scenario the log was recorded with")
-    p.add_argument("--rate", type=_positive, metavar="HZ", help="servo rate (default: the scenario's)")
-    p.add_argument("--duration", type=_positive, metavar="S", help="run length (default: the scenario's)")
+    p.add_argument("--rate", type=_rate, metavar="HZ", help="servo rate (default: the scenario's)")
+    p.add_argument("--duration", type=_duration, metavar="S", help="run length (default: the scenario's)")
     p.add_argument("--plant", help="plant file or shipped name (default: the scenario's)")
     p.add_argument("--gains", metavar="FILE", help="gains file overriding the design (as the run used)")
+    p.add_argument("--data-id", type=_data_id, default=None, metavar="N",
+                   help="the data ID the log's run used (default: found from the log's control frames)")
     p.add_argument("--json", action="store_true", help="print the JSON report")
     p.set_defaults(func=cmd_replay)
 
@@ -98,6 +96,9 @@ def add_telemetry_arguments(p) -> None:
     g.add_argument("--zenoh-mode", choices=[m for m in MODES if m != "router"], default="peer",
                    help="zenoh mode of the nodes' and the recorder's sessions (default peer; a router is a "
                         "process of its own: python -m telemetry.zenoh_session)")
+    g.add_argument("--zenoh-auth", metavar="FILE", default=None,
+                   help="zenoh user/password authentication for every session of the run (nodes, sidecars, "
+                        "recorder): FILE holds user:password lines, mode 600 (default: none; docs/telemetry.md)")
     g.add_argument("--telemetry-wait", type=float, default=2.0, metavar="S",
                    help="each node waits up to S s for the recorder's subscription before READY (default 2)")
     g.add_argument("--telemetry-inline", action="store_true",
@@ -110,7 +111,7 @@ def telemetry_options(args):
     from .launcher import TelemetryOptions
 
     named = bool(args.zenoh_connect or args.zenoh_listen or args.zenoh_port is not None or args.rig
-                 or args.telemetry_inline)
+                 or args.telemetry_inline or args.zenoh_auth)
     want = bool(args.record or args.serve or args.spawn or args.telemetry)
     if not want:
         if named or args.web_port is not None:
@@ -119,11 +120,11 @@ def telemetry_options(args):
         return None
     if args.web_port is not None and not args.serve:
         raise UserError("--web-port needs --serve")
-    if not args.telemetry_wait >= 0:
-        raise UserError(f"--telemetry-wait {args.telemetry_wait:g}: expected >= 0 s")
+    if not 0 <= args.telemetry_wait <= 600:
+        raise UserError(f"--telemetry-wait {args.telemetry_wait:g}: expected 0 .. 600 s")
     return TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=args.rig or "rig0",
                             connect=list(args.zenoh_connect or []), listen=list(args.zenoh_listen or []),
-                            port=args.zenoh_port, mode=args.zenoh_mode, web_port=args.web_port,
+                            port=args.zenoh_port, mode=args.zenoh_mode, web_port=args.web_port, auth=args.zenoh_auth,
                             wait_s=args.telemetry_wait, inline=args.telemetry_inline)
 
 
@@ -139,7 +140,8 @@ def _request(args):
     return RunRequest(controller=args.controller, scenario=args.scenario, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, bus=args.bus, bus_log=args.bus_log, seed=args.seed,
                       plant=args.plant, rt=args.rt, timeout_s=args.timeout,
-                      wall_clock=args.wall_clock, telemetry=telemetry,
+                      wall_clock=args.wall_clock, telemetry=telemetry, data_id=args.data_id,
+                      watchdog_periods=args.watchdog_periods,
                       controller_args=["--gains", args.gains] if args.gains else [])
 
 
@@ -166,6 +168,9 @@ def _run_and_print(req, as_json: bool):
     except RunFailed as exc:
         if exc.summary is not None:
             print_json(exc.summary) if as_json else print(format_table(exc.summary))
+        elif as_json:                  # nothing to merge (no records): still say how it ended
+            print_json({"outcome": {"status": "interrupted" if exc.reason.startswith("interrupted") else "failed",
+                                    "reason": exc.reason, "fault": None, "exit_status": EXIT_RUN_FAILED}})
         print(f"hdd-hil: run failed: {exc.reason}", file=sys.stderr)
         return EXIT_RUN_FAILED, None
     print_json(result.summary) if as_json else print(format_table(result.summary))
@@ -182,7 +187,7 @@ def cmd_replay(args) -> int:
     from .replay import format_report, replay
 
     doc = replay(args.file, controller=args.controller, scenario=args.scenario, rate_hz=args.rate,
-                 duration_s=args.duration, plant=args.plant, gains=args.gains)
+                 duration_s=args.duration, plant=args.plant, data_id=args.data_id, gains=args.gains)
     print_json(doc) if args.json else print(format_report(doc))
     return 0
 

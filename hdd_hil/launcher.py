@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+import secrets
 import shutil
 import signal
 import subprocess
@@ -27,6 +28,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,7 +41,7 @@ from bridge.bus import BusChoice, open_bus
 from bridge.buslog import open_bus_log
 from hdd_hil import rtnode
 from hdd_hil.errors import UserError
-from hdd_hil.rt import summarize_us
+from hdd_hil.rt import child_env, summarize_us
 from rt_controller.scenario import Scenario, load_scenario
 from rt_controller.simulate import CONTROLLERS, Record, quantize_position_array, summarize
 
@@ -84,6 +86,8 @@ class TelemetryOptions:
     listen: list[str] = field(default_factory=list)
     port: int | None = None
     mode: str = "peer"
+    #: zenoh user/password dictionary file for every session of the run (None: no authentication)
+    auth: str | None = None
     web_port: int | None = None
     #: each node waits up to this long for the recorder's subscription before READY
     wait_s: float = 2.0
@@ -118,6 +122,10 @@ class RunRequest:
     wall_clock: bool = False
     plant_core: int | None = field(default_factory=lambda: rtnode.default_core("plant"))
     controller_core: int | None = field(default_factory=lambda: rtnode.default_core("controller"))
+    #: the run's E2E data ID (None: a random one, this run's own)
+    data_id: int | None = None
+    #: the plant's watchdog: periods without a command before the safe state (None: never)
+    watchdog_periods: int | None = 100
     #: extra command-line arguments for each node (e.g. telemetry options)
     plant_args: list[str] = field(default_factory=list)
     controller_args: list[str] = field(default_factory=list)
@@ -175,15 +183,26 @@ def _validate(req: RunRequest) -> Scenario:
         raise UserError(f"--mode {req.mode!r}: choose one of {', '.join(MODES)}")
     if req.controller.lower() not in CONTROLLERS:
         raise UserError(f"--controller {req.controller!r}: choose one of {', '.join(CONTROLLERS)}")
-    if req.duration_s is not None and not req.duration_s > 0:
-        raise UserError(f"--duration {req.duration_s:g}: must be > 0 s")
-    if not req.timeout_s > 0:
-        raise UserError(f"--timeout {req.timeout_s:g}: must be > 0 s")
+    if req.duration_s is not None and not rtnode.MIN_DURATION_S <= req.duration_s <= rtnode.MAX_DURATION_S:
+        raise UserError(f"--duration {req.duration_s:g}: expected {rtnode.MIN_DURATION_S:g} .. "
+                        f"{rtnode.MAX_DURATION_S:g} s")
+    if not 0 < req.timeout_s <= rtnode.MAX_TIMEOUT_S:
+        raise UserError(f"--timeout {req.timeout_s:g}: expected > 0 and <= {rtnode.MAX_TIMEOUT_S:g} s")
     if req.seed is not None and not 0 <= req.seed < 2**32:
         raise UserError(f"--seed {req.seed}: expected 0 .. 2**32-1")
+    if req.data_id is not None:
+        try:
+            codec.check_data_id(req.data_id)
+        except ValueError as exc:
+            raise UserError(f"--data-id: {exc}") from None
+    if req.watchdog_periods is not None and not 1 <= req.watchdog_periods <= 10_000_000:
+        raise UserError(f"--watchdog-periods {req.watchdog_periods}: expected 1 .. 10000000 or none")
     if req.telemetry is not None:
         _validate_telemetry(req.telemetry)
-    return load_scenario(req.scenario, plant=req.plant, rate_hz=req.rate_hz, duration_s=req.duration_s)
+    scn = load_scenario(req.scenario, plant=req.plant, rate_hz=req.rate_hz, duration_s=req.duration_s)
+    if not scn.duration_s <= rtnode.MAX_DURATION_S:
+        raise UserError(f"{scn.path}: duration {scn.duration_s:g} s: a run lasts at most {rtnode.MAX_DURATION_S:g} s")
+    return scn
 
 
 def _validate_telemetry(t: TelemetryOptions) -> None:
@@ -199,6 +218,10 @@ def _validate_telemetry(t: TelemetryOptions) -> None:
                         "python -m telemetry.zenoh_session)")
     if t.port is not None and not 0 < t.port < 65536:
         raise UserError(f"--zenoh-port {t.port}: expected 1..65535")
+    if t.auth:
+        from telemetry.zenoh_session import read_auth_file
+
+        read_auth_file(t.auth)                        # readable, 0600, user:password (UserError otherwise)
     check_endpoints(t.connect, True, "connect")       # syntax; named by the user, so remote is allowed
     check_endpoints(t.listen, True, "listen")
     if t.listen and not t.recorder:
@@ -227,6 +250,8 @@ def _zenoh_args(t: TelemetryOptions, who: str) -> list[str]:
     args = ["--zenoh-mode", t.mode]
     if t.port is not None:
         args += ["--zenoh-port", str(t.port)]
+    if t.auth:
+        args += ["--zenoh-auth", str(Path(t.auth).resolve())]
     connect = list(t.connect)
     if who == "recorder":
         for ep in t.listen:
@@ -257,6 +282,7 @@ def _start_recorder(t: TelemetryOptions, work: Path, timeout_s: float, servo_cor
         rp = RecorderProcess(str(Path(t.record).expanduser()) if t.record else None, serve=t.serve, spawn=t.spawn,
                              rig=t.rig, expect_streams=RIG_STREAMS, timeout_s=timeout_s, web_port=t.web_port,
                              zenoh_args=_zenoh_args(t, "recorder"), workdir=str(work), stdout=out, stderr=err,
+                             env=child_env(),
                              extra_args=["--flush-ms", str(RECORDER_FLUSH_MS_LIVE if (t.serve or t.spawn)
                                                            else RECORDER_FLUSH_MS)])
     finally:
@@ -301,32 +327,133 @@ def _node_args(req: RunRequest, spec: str, records: Path, core: int | None) -> l
     return args
 
 
+class Interrupted(Exception):
+    """SIGINT / SIGTERM reached the launcher during a run (raised by its handler)."""
+
+
+class _Signals:
+    """While a run is on (``armed``), SIGINT and SIGTERM raise :class:`Interrupted` in the
+    launcher's main thread; once the nodes are done (``disarm()``) they are only noted
+    (``late``): the records are being merged and the summary is printed a moment later."""
+
+    def __init__(self):
+        self.armed = True
+        self.late: str | None = None
+
+    def handler(self, signum, _frame):
+        name = signal.Signals(signum).name
+        if self.armed:
+            self.armed = False           # a second signal while stopping the nodes does not cut that short
+            raise Interrupted(name)
+        self.late = name
+
+    def disarm(self) -> None:
+        self.armed = False
+
+
+_NO_SIGNALS = _Signals()
+
+
+@contextmanager
+def _signals_interrupt():
+    """:class:`_Signals` installed for SIGINT and SIGTERM in the main thread (elsewhere they are
+    left alone); the previous handlers come back afterwards."""
+    sigs = _Signals()
+    if threading.current_thread() is not threading.main_thread():
+        yield sigs
+        return
+    saved = {sig: signal.signal(sig, sigs.handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield sigs
+    finally:
+        for sig, h in saved.items():
+            signal.signal(sig, h)
+
+
+def _stop_nodes(bus, cdc, nodes: dict[str, "_Node"], grace_s: float = 5.0) -> str:
+    """RunControl STOP (the documented way to end a run), then SIGTERM, then SIGKILL to any
+    node still running; returns what it took."""
+    how = []
+    if bus is not None:
+        try:
+            bus.send(rtnode.run_control_frame(cdc, codec.RUN_STOP))
+            how.append("RunControl STOP")
+        except can.CanError:
+            pass
+    deadline = time.monotonic() + grace_s
+    while any(n.proc.poll() is None for n in nodes.values()) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    for sig, wait_s in ((signal.SIGTERM, 2.0), (signal.SIGKILL, 1.0)):
+        left = [n for n in nodes.values() if n.proc.poll() is None]
+        if not left:
+            break
+        for n in left:
+            n.proc.send_signal(sig)
+        how.append(f"{sig.name} to {', '.join(n.name for n in left)}")
+        deadline = time.monotonic() + wait_s
+        while any(n.proc.poll() is None for n in left) and time.monotonic() < deadline:
+            time.sleep(0.01)
+    return ", then ".join(how)
+
+
+def new_data_id() -> int:
+    """A run's E2E data ID, at random (1..65535)."""
+    return secrets.randbelow(codec.DATA_ID_MAX) + 1
+
+
 def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
         on_start: Callable[[dict[str, _Node], BusChoice], None] | None = None,
         on_recorder: Callable[[dict], None] | None = None,
         keep_dir: str | Path | None = None) -> RunResult:
-    """Run both nodes and merge their records; :class:`RunFailed` when a node fails.
+    """Run both nodes and merge their records; :class:`RunFailed` when a node fails, a fault
+    ended the run or it was interrupted (then ``RunFailed.summary`` holds what was merged).
 
     ``on_bus(choice)`` is called once the bus is chosen (the CLI prints the line);
     ``on_recorder(ready)`` once the telemetry recorder is subscribed, before the nodes
     start (``ready["web_url"]`` with ``serve``); ``on_start(nodes, choice)`` right after
     START was sent (tests use it to kill a node or to put junk on the bus).
-    ``keep_dir``: keep the record files there.
+    ``keep_dir``: keep the record files there (else a temporary directory, always removed).
+
+    Each run gets its own data ID (:func:`new_data_id`; ``req.data_id`` to name one), handed
+    to the nodes in their environment, and, on the host-local bus, its own port unless the
+    bus spec names one.  SIGINT / SIGTERM: RunControl STOP, the nodes save their records,
+    the partial summary is merged and raised with the reason (:class:`RunFailed`).
     """
     scn = _validate(req)
     writer = open_bus_log(req.bus_log) if req.bus_log else None   # fail on a bad suffix before starting
     if writer is not None:
         writer.stop()
-    bus, choice = open_bus(req.bus, node="launcher", receive_ids=None)
+    data_id = req.data_id if req.data_id is not None else new_data_id()
+    cdc = codec.ServoCodec(data_id)
+    with _signals_interrupt() as sigs:
+        try:
+            return _run(req, scn, cdc, sigs, on_bus, on_start, on_recorder, keep_dir)
+        except Interrupted as exc:      # before the nodes were there: nothing to merge
+            raise RunFailed(f"interrupted by {exc} before the run started") from None
+
+
+def _run(req, scn, cdc, sigs, on_bus, on_start, on_recorder, keep_dir) -> RunResult:
+    bus, choice = open_bus(req.bus, node="launcher", receive_ids=None, own_port=True)
     if on_bus is not None:
         on_bus(choice)
     work = Path(keep_dir) if keep_dir else Path(tempfile.mkdtemp(prefix="hdd-hil-run-"))
+    try:
+        return _run_in(req, scn, cdc, sigs, bus, choice, work, on_start, on_recorder)
+    finally:
+        if not keep_dir:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder) -> RunResult:
     work.mkdir(parents=True, exist_ok=True)
     frames: list[can.Message] | None = [] if req.bus_log else None
     nodes: dict[str, _Node] = {}
     tel = req.telemetry
     recorder = ready = report = None
+    interrupted = None
+    started = False
     t_start = time.monotonic()
+    env = child_env(PYTHONUNBUFFERED="1", **{rtnode.DATA_ID_ENV: str(cdc.data_id)})
     try:
         if tel is not None and tel.recorder:
             # idle timeout: covers the nodes' start-up; the launcher stops it itself after the run
@@ -341,25 +468,24 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
                  ["--controller", req.controller] + list(req.controller_args)),
                 ("plant", "rt_plant", req.plant_core,
                  (["--seed", str(req.seed)] if req.seed is not None else [])
-                 + (["--wall-clock"] if req.wall_clock else []) + list(req.plant_args))):
+                 + (["--wall-clock"] if req.wall_clock else [])
+                 + ["--watchdog-periods", "none" if req.watchdog_periods is None else str(req.watchdog_periods)]
+                 + list(req.plant_args))):
             records = work / f"{name}.npz"
             stderr = work / f"{name}.stderr"
             cmd = [sys.executable, "-m", module] + _node_args(req, choice.spec, records, core) + extra
             with open(stderr, "wb") as err:
-                proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=err, stderr=err,
-                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=err, stderr=err, env=env)
             nodes[name] = _Node(name, proc, records, stderr)
-        _await_ready(bus, nodes, req.ready_timeout_s, frames)
+        _await_ready(bus, cdc, nodes, req.ready_timeout_s, frames)
         seed = scn.seed if req.seed is None else req.seed
-        bus.send(rtnode.run_control_frame(codec.RUN_START, seed))
+        bus.send(rtnode.run_control_frame(cdc, codec.RUN_START, seed))
+        started = True
         if on_start is not None:
             on_start(nodes, choice)
         limit = 30.0 + 3.0 * scn.duration_s + req.timeout_s * 3 + (scn.n_steps * 2e-3 if req.mode == "lockstep" else 0)
         listener = None
-        if frames is None:
-            bus.shutdown()
-            bus = None
-        else:
+        if frames is not None:
             listener = _Listener(bus, frames)
             listener.start()
         try:
@@ -367,6 +493,12 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
         finally:
             if listener is not None:
                 listener.finish()
+    except Interrupted as exc:
+        interrupted = f"interrupted by {exc}" + ("" if started else " before the start")
+        # running nodes save their records after STOP; ones not yet READY have nothing to save
+        how = _stop_nodes(bus, cdc, nodes, grace_s=5.0 if started else 0.3)
+        interrupted += f" ({how})" if how else ""
+        sigs.disarm()
     except BaseException:
         for node in nodes.values():
             if node.proc.poll() is None:
@@ -376,11 +508,11 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
             recorder.stop(10.0)          # closes the .rrd with what it got
         raise
     finally:
-        if bus is not None:
-            bus.shutdown()
+        sigs.disarm()                    # the nodes are done: from here on a signal only waits for the summary
+        bus.shutdown()
     wall = time.monotonic() - t_start
     if recorder is not None:
-        report = _finish_recorder(recorder, nodes, tel)
+        report = _finish_recorder(recorder, nodes, tel, quick=interrupted is not None)
     n_logged = None
     if req.bus_log and frames is not None:
         with open_bus_log(req.bus_log) as w:
@@ -389,6 +521,8 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
                 w(m)
         n_logged = len(frames)
     failures = [f"{n.name} {n.describe_exit()}" for n in nodes.values() if n.proc.returncode != 0]
+    if interrupted:
+        failures.insert(0, interrupted)
     loaded = {}
     for name, node in nodes.items():
         if node.records.exists():
@@ -398,20 +532,28 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
                 failures.append(f"{name} records unreadable ({exc})")
     if recorder is not None and report is None:
         failures.append("telemetry recorder: no report (" + _recorder_exit(recorder, work) + ")")
-    if not keep_dir:
-        shutil.rmtree(work, ignore_errors=True)
     summary = None
     result = None
-    if "plant" in loaded and "controller" not in loaded:    # the controller died: merge what the plant saw
-        from rt_controller.node import ControllerRecords
+    from rt_controller.node import ControllerRecords
+    from rt_plant.emulator import PlantRecords
 
-        loaded["controller"] = (ControllerRecords(scn.n_steps).columns,
+    if "plant" in loaded and "controller" not in loaded:    # the controller died: merge what the plant saw
+        loaded["controller"] = ({k: v[:0] for k, v in ControllerRecords(0).columns.items()},
                                 {"status": "no records", "reason": nodes["controller"].describe_exit(),
                                  "controller": req.controller.upper(), "counts": {}})
+    if "controller" in loaded and "plant" not in loaded:    # the plant died: what the controller saw
+        loaded["plant"] = ({k: v[:0] for k, v in PlantRecords(0).columns.items()},
+                           {"status": "no records", "reason": nodes["plant"].describe_exit(), "mode": req.mode,
+                            "seed": scn.seed if req.seed is None else req.seed, "n_run": 0, "n_valid": 0,
+                            "n_steps": scn.n_steps, "diverged": False, "counts": {}})
     if "plant" in loaded and "controller" in loaded:
         (pc, pm), (cc, cm) = loaded["plant"], loaded["controller"]
+        rows = max(len(next(iter(pc.values()), ())), len(next(iter(cc.values()), ())))
+        pc = rtnode.pad_columns(pc, rows, PlantRecords.fill_values())       # the nodes write only the rows
+        cc = rtnode.pad_columns(cc, rows, ControllerRecords.fill_values())  # they reached
         summary, record = summarize_run(scn, req, choice, pc, pm, cc, cm)
         summary["details"]["wall_s"] = wall
+        summary["details"]["data_id_source"] = "given" if req.data_id is not None else "random, this run's own"
         if n_logged is not None:
             logged_pos = sum(1 for m in frames if m.arbitration_id == codec.ID_POSITION_SAMPLE)
             logged_cmd = sum(1 for m in frames if m.arbitration_id == codec.ID_CURRENT_COMMAND)
@@ -422,22 +564,38 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
             summary["telemetry"] = summarize_telemetry(tel, pc, pm, cc, cm, report, ready)
         result = RunResult(summary, scn, record, pc, pm, cc, cm, choice, n_logged, report, ready)
     if failures:
-        raise RunFailed("; ".join(failures), summary)
+        reason = "; ".join(failures)
+        if summary is not None:
+            summary["outcome"] = outcome(summary, reason, interrupted)
+        raise RunFailed(reason, summary)
     if result is None:
         raise RunFailed("no records from " + " and ".join(n for n in ("plant", "controller") if n not in loaded))
+    summary["outcome"] = outcome(summary, None, None)
     return result
 
 
-def _finish_recorder(rp, nodes: dict[str, _Node], tel: TelemetryOptions) -> dict | None:
+def outcome(summary: dict, reason: str | None, interrupted: str | None) -> dict:
+    """The ``outcome`` of a run summary: ``status`` ``completed`` (exit 0), ``failed`` (a node
+    failed or a fault ended the run: exit 3) or ``interrupted`` (SIGINT / SIGTERM: exit 3),
+    the ``reason`` and the ``fault`` a node reported (or None), and ``exit_status``."""
+    d = summary.get("details", {})
+    faults = [v for v in (d.get("plant", {}).get("fault"), d.get("controller", {}).get("fault")) if v]
+    status = "completed" if reason is None else ("interrupted" if interrupted else "failed")
+    return {"status": status, "reason": reason, "fault": "; ".join(faults) or None,
+            "exit_status": 0 if reason is None else 3}
+
+
+def _finish_recorder(rp, nodes: dict[str, _Node], tel: TelemetryOptions, quick: bool = False) -> dict | None:
     """The recorder's report: it stops by itself once the four streams sent their end
-    markers; when a node failed (no end marker will come) it is stopped after a short grace."""
-    if all(n.proc.returncode == 0 for n in nodes.values()):
+    markers; when a node failed (no end marker will come) it is stopped after a short grace
+    (``quick``, an interrupted run: a shorter one)."""
+    if not quick and all(n.proc.returncode == 0 for n in nodes.values()):
         return rp.wait(tel.report_timeout_s)
     try:
-        rp.proc.wait(timeout=2.0)
+        rp.proc.wait(timeout=0.3 if quick else 2.0)
     except subprocess.TimeoutExpired:
         pass
-    return rp.stop(20.0)
+    return rp.stop(5.0 if quick else 20.0)
 
 
 def _recorder_exit(rp, work: Path) -> str:
@@ -449,10 +607,11 @@ def _recorder_exit(rp, work: Path) -> str:
     return f"exit {rc}" + (f": {lines[-1]}" if lines else "")
 
 
-def _await_ready(bus: can.BusABC, nodes: dict[str, _Node], timeout_s: float,
+def _await_ready(bus: can.BusABC, cdc: codec.ServoCodec, nodes: dict[str, _Node], timeout_s: float,
                  frames: list[can.Message] | None) -> None:
     want = {codec.ID_HEARTBEAT_PLANT: "plant", codec.ID_HEARTBEAT_CONTROLLER: "controller"}
     seen: set[str] = set()
+    last_seq, steps = -1, 0          # another run's plant: PositionSample seqs counting up, one by one
     deadline = time.monotonic() + timeout_s
     while seen != set(nodes):
         for node in nodes.values():
@@ -466,12 +625,18 @@ def _await_ready(bus: can.BusABC, nodes: dict[str, _Node], timeout_s: float,
             continue
         if frames is not None:
             frames.append(msg)
-        if msg.arbitration_id in (codec.ID_POSITION_SAMPLE, codec.ID_CURRENT_COMMAND) and not msg.is_extended_id:
-            raise RunFailed(f"the bus is in use by another run (servo frames 0x{msg.arbitration_id:03X} before "
-                            "the start); choose another --bus, e.g. udp_multicast:239.74.163.2:PORT")
+        if msg.arbitration_id == codec.ID_POSITION_SAMPLE and not codec.frame_kind_fault(msg) and len(msg.data) == 8:
+            seq = int.from_bytes(bytes(msg.data[2:4]), "little")
+            steps = steps + 1 if seq == (last_seq + 1) & 0xFFFF else 0
+            last_seq = seq
+            if steps >= 5:           # junk or a stray frame is counted by the nodes; a live plant is refused
+                raise RunFailed("the bus is in use by another run (its plant's PositionSamples before the start); "
+                                "choose another --bus, e.g. udp_multicast:239.74.163.2:PORT")
         name = want.get(msg.arbitration_id)
-        if name and msg.dlc == codec.DLC and codec.decode_heartbeat(msg.data)[0] == codec.STATE_READY:
-            seen.add(name)
+        if name:
+            cause, state, *_ = cdc.read_heartbeat(msg)
+            if not cause and state == codec.STATE_READY:
+                seen.add(name)
 
 
 def _await_exit(nodes: dict[str, _Node], limit_s: float) -> None:
@@ -577,6 +742,7 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
         "cmd_received": int(pcnt.get("cmd_received", 0)),
         "stale": int(pcnt.get("stale", 0)) + int(ccnt.get("stale", 0)),
         "bad": int(pcnt.get("bad", 0)) + int(ccnt.get("bad", 0)),
+        "rejected": _rejected_total(pcnt, ccnt),
     }
     on_time = (pc["applied_seq"][sl] == np.arange(n))
     tau = pc["tau"][sl]
@@ -598,6 +764,12 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
         "samples_lost": int(ccnt.get("lost", 0)),
         "stale": {"plant": int(pcnt.get("stale", 0)), "controller": int(ccnt.get("stale", 0))},
         "bad": {"plant": int(pcnt.get("bad", 0)), "controller": int(ccnt.get("bad", 0))},
+        "rejected": {"plant": dict(pcnt.get("rejected", {})), "controller": dict(ccnt.get("rejected", {}))},
+        "safe_state": {"watchdog_periods": pm.get("watchdog_periods"),
+                       "entries": int(pcnt.get("safe_entries", 0)), "periods": int(pcnt.get("safe_periods", 0)),
+                       "at_end": bool(pm.get("safe_at_end", False)),
+                       "samples_seen_by_controller": int(ccnt.get("safe_samples", 0))},
+        "controller_resyncs": int(ccnt.get("resyncs", 0)),
         "other_frames": int(pcnt.get("other", 0)) + int(ccnt.get("other", 0)),
         "arrival_fraction": ({"p1": float(np.percentile(tau, 1)), "p50": float(np.percentile(tau, 50)),
                               "p99": float(np.percentile(tau, 99))} if realtime and tau.size else None),
@@ -609,8 +781,8 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
                        "controller": _us(cc["pub_ns"][cc["pub_ns"] > 0].astype(float))},
         "settle_time_s": sim.get("settle_time_s", math.nan),
         "diverged": bool(pm.get("diverged", False)),
-        "plant": {k: pm.get(k) for k in ("status", "reason", "core", "rt", "rcvbuf")},
-        "controller": {k: cm.get(k) for k in ("status", "reason", "core", "rt", "rcvbuf", "end")},
+        "plant": {k: pm.get(k) for k in ("status", "reason", "fault", "stopped_by", "core", "rt", "rcvbuf")},
+        "controller": {k: cm.get(k) for k in ("status", "reason", "fault", "core", "rt", "rcvbuf", "end")},
     }
     doc = {
         "bus": {"interface": choice.interface, "channel": choice.channel, "reason": choice.reason},
@@ -631,6 +803,15 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
         "details": details,
     }
     return doc, record
+
+
+def _rejected_total(pcnt: dict, ccnt: dict) -> dict[str, int]:
+    """Rejected frames of both nodes by cause (:data:`bridge.codec.CAUSES`), every cause listed."""
+    out = {name: 0 for name in codec.CAUSES[1:]}
+    for cnt in (pcnt, ccnt):
+        for name, v in (cnt.get("rejected") or {}).items():
+            out[name] = out.get(name, 0) + int(v)
+    return out
 
 
 def _loop_cost(pub_ns: np.ndarray, mask: np.ndarray) -> tuple[float | None, dict]:
@@ -769,6 +950,17 @@ def format_table(doc: dict) -> str:
         lines.append("deadlines none in lockstep (each command awaited, applied at the fixed delay fraction)")
     lines.append(f"frames    position {fr['pos_sent']} sent / {fr['pos_received']} received, command "
                  f"{fr['cmd_sent']} sent / {fr['cmd_received']} received, {fr['stale']} stale, {fr['bad']} bad")
+    rej = {k: v for k, v in (fr.get("rejected") or {}).items() if v}
+    if rej:
+        lines.append("rejected  " + ", ".join(f"{v} {k}" for k, v in rej.items()) + " (never acted on)")
+    ss = d.get("safe_state") or {}
+    if ss.get("entries"):
+        lines.append(f"safe      the plant's watchdog tripped {ss['entries']} times ({ss['periods']} periods at 0 A, "
+                     f"after {ss['watchdog_periods']} periods without a command)"
+                     + ("; still in the safe state at the end" if ss.get("at_end") else ""))
+    oc = doc.get("outcome")
+    if oc and oc.get("status") != "completed":
+        lines.append(f"outcome   {oc['status'].upper()} (exit {oc['exit_status']}): {oc['reason']}")
     if doc.get("telemetry"):
         lines += _telemetry_lines(doc["telemetry"])
     if d.get("bus_log"):

@@ -38,7 +38,16 @@ def gains_names() -> list[str]:
     return sorted(p.stem for p in GAINS_DIR.glob("*.toml"))
 
 
+#: the keys a gains file may set, per section (module doc); anything else is a misspelling
+KEYS = {"adaptive": {"k1", "k_s", "gamma", "theta0", "velocity", "robust", "k2", "eps", "delta_d"},
+        "dcarc": {"k_s"}, "idcarc": {"k_s", "k"},
+        "msc": {"alpha", "accel_fraction", "w_n", "k_s", "k1", "k_i", "switch_tracks", "switch_velocity"},
+        "filters": {"designed", "lowpass_hz", "notch"}}
+NOTCH_KEYS = {"f_hz", "width_hz", "depth_db"}
+
+
 def load_gains_file(name_or_path: str) -> Table:
+    """A gains file, its sections and keys checked (an unknown one is an error naming it)."""
     p = Path(name_or_path)
     if p.suffix != ".toml" and "/" not in name_or_path:
         cand = GAINS_DIR / f"{name_or_path}.toml"
@@ -46,7 +55,22 @@ def load_gains_file(name_or_path: str) -> Table:
             raise UserError(f"--gains {name_or_path!r}: no such file or shipped gains set "
                             f"(shipped: {', '.join(gains_names())})")
         p = cand
-    return load_toml(p)
+    t = load_toml(p)
+    for sec, body in t.data.items():
+        if sec not in KEYS:
+            raise t.error(sec, f"unknown section; a gains file has {', '.join(f'[{k}]' for k in KEYS)}")
+        if not isinstance(body, dict):
+            raise t.error(sec, "expected a table")
+        for key in body:
+            if key not in KEYS[sec]:
+                raise t.error(f"{sec}.{key}", f"unknown key: misspelled, or not a gain of [{sec}] "
+                                              f"({', '.join(sorted(KEYS[sec]))})")
+    if t.has("filters") and t.table("filters").has("notch"):
+        for n in t.table("filters").tables("notch"):
+            for key in n.data:
+                if key not in NOTCH_KEYS:
+                    raise n.error(key, f"unknown key: a notch has {', '.join(sorted(NOTCH_KEYS))}")
+    return t
 
 
 @dataclass
