@@ -376,7 +376,7 @@ def _stop_nodes(bus, cdc, nodes: dict[str, "_Node"], grace_s: float = 5.0) -> st
     how = []
     if bus is not None:
         try:
-            bus.send(rtnode.run_control_frame(cdc, codec.RUN_STOP))
+            rtnode.send_stop(bus, cdc)
             how.append("RunControl STOP")
         except can.CanError:
             pass

@@ -311,6 +311,13 @@ def send_fault(bus: can.BusABC, cdc: codec.ServoCodec, node_id: int, rt: bool, m
             pass
 
 
+def send_stop(bus: can.BusABC, cdc: codec.ServoCodec) -> None:
+    """RunControl STOP twice back to back (consecutive counters): a node still waiting for
+    its START acts only on two in a row (:func:`wait_for_start`); a running one on the first."""
+    for _ in range(2):
+        bus.send(run_control_frame(cdc, codec.RUN_STOP))
+
+
 class PeerBeat:
     """The peer's heartbeats as one receiver sees them: ``feed(state, counter)`` is True when
     this is the second FAULT in a row with consecutive alive counters (:func:`send_fault`)."""
@@ -367,6 +374,7 @@ def wait_for_start(bus: can.BusABC, node: str, node_id: int, *, cdc: codec.Servo
     """
     deadline = time.monotonic() + timeout_s
     next_hb = 0.0
+    stop_ctr = -1                        # the counter of a STOP just seen (see below)
     peer_hb = codec.heartbeat_id(autostart_peer) if autostart_peer else -1
     while True:
         now = time.monotonic()
@@ -385,7 +393,7 @@ def wait_for_start(bus: can.BusABC, node: str, node_id: int, *, cdc: codec.Servo
             continue
         aid = msg.arbitration_id
         if aid == codec.ID_RUN_CONTROL:
-            cause, cmd, target, _seed, _ctr = cdc.read_run_control(msg)
+            cause, cmd, target, _seed, ctr = cdc.read_run_control(msg)
             if cause:
                 rej[cause] += 1
             elif target not in (codec.TARGET_ALL, node_id):
@@ -393,7 +401,12 @@ def wait_for_start(bus: can.BusABC, node: str, node_id: int, *, cdc: codec.Servo
             elif cmd == codec.RUN_START:
                 return None
             elif cmd == codec.RUN_STOP:
-                raise NodeFailure("RunControl STOP before the start")
+                # before the start only an abort stops a node: two STOPs back to back (consecutive
+                # counters, :func:`send_stop`), so a random frame that passes the E2E check by
+                # chance (1 in ~520 000) cannot end a run that has not begun
+                if stop_ctr >= 0 and ctr == (stop_ctr + 1) & 0xF:
+                    raise NodeFailure("RunControl STOP before the start")
+                stop_ctr = ctr
             else:
                 counts["other"] += 1
         elif aid == peer_hb:
