@@ -275,6 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
     cli_run.register(sub)  # run, replay (hdd_hil/cli_run.py)
     __import__("hdd_hil.cli_telemetry", fromlist=["register"]).register(sub)  # record, review (telemetry)
+    __import__("hdd_hil.cli_busload", fromlist=["register"]).register(sub)  # busload (bridge.wire)
     return ap
 
 
