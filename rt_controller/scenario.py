@@ -95,8 +95,8 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
     if ch.has("coulomb"):
         spec = replace(spec, friction=replace(spec.friction, coulomb=ch.float("coulomb", nonnegative=True)))
     rate = rate_hz or t.float("rate_hz", 0.0, nonnegative=True) or spec.default_rate_hz
-    if not 5_000 <= rate <= 50_000:
-        raise UserError(f"{t.path}: rate {rate:g} Hz: the servo rate must be within 5 kHz .. 50 kHz")
+    if not 5_000 <= rate <= 60_000:
+        raise UserError(f"{t.path}: rate {rate:g} Hz: the servo rate must be within 5 kHz .. 60 kHz")
     delay = t.float("delay_fraction", 0.0, min=0.0)
     if delay >= 1.0:
         raise t.error("delay_fraction", f"must be < 1 (a fraction of the period), got {delay:g}")
