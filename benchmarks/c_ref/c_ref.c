@@ -22,7 +22,8 @@
  *   the gap.  Round trip = command arrival - the moment the spin for tick k returned.
  * The controller answers every sample; when one arrives more than a period after its last
  * send (it lost the CPU), it reads on while newer samples are queued and answers only the
- * newest (rt_controller/node.py's catch-up).
+ * newest (rt_controller/node.py's catch-up).  Stopped (SIGTERM from the plant after its
+ * last period), it counts the samples still queued as received and not answered.
  *
  * Records (RECORDS_FILE, little-endian int64): n, then grid[n], tick[n], arrival[n]
  * (-1 never), slip[n], miss[n]; the plant's and controller's counters on stdout as JSON.
@@ -180,6 +181,12 @@ static int controller(struct bus *b, double period_ns, int ready_fd, int result_
 		sendto(b->tx, out, 8, 0, (struct sockaddr *)&b->dest, sizeof(b->dest));
 		last_tx = now_ns();
 		sent++;
+	}
+	for (int r; (r = poll_bus(b, buf, sizeof(buf))) >= 0;) {   /* count what came after the last answer */
+		if (r == 8)
+			received++, skipped++;
+		else
+			bad++;
 	}
 	char text[256];
 	int n = snprintf(text, sizeof(text),
