@@ -6,7 +6,8 @@ CRC is computed, and stuff bits are inserted where the transmitter would insert 
 
 Classic CAN (11-bit identifier; 29-bit in brackets)::
 
-    SOF | ID[10:0] [| SRR | IDE | ID[17:0]] | RTR | IDE/r1 | r0 | DLC[3:0] | DATA | CRC[14:0]
+    SOF | ID[10:0] | RTR | IDE | r0 [29-bit: SOF | ID[28:18] | SRR | IDE | ID[17:0] | RTR | r1 | r0]
+        | DLC[3:0] | DATA | CRC[14:0]
     \___________________ stuffed: after 5 equal bits one of the opposite value ________/
         | CRC del | ACK slot | ACK del | EOF x 7 | IFS x 3
 
@@ -15,7 +16,7 @@ Classic CAN (11-bit identifier; 29-bit in brackets)::
 
 CAN FD (ISO; "FDF" recessive)::
 
-    SOF | ID[10:0] [| SRR | IDE | ID[17:0]] | RRS | IDE/FDF... | FDF | res | BRS | ESI | DLC | DATA
+    SOF | ID[10:0] | RRS | IDE | FDF | res [29-bit: ... ID[17:0] | RRS | FDF | res] | BRS | ESI | DLC | DATA
     \_____________ dynamic stuffing, as classic, but never after the last DATA bit ______________/
         | FSB SC[2:0] P FSB CRC CRC CRC CRC FSB ... | CRC del | ACK slot | ACK del | EOF x 7 | IFS x 3
           \__ fixed stuff bits (FSB, the complement of the bit before): one before the stuff
@@ -329,7 +330,7 @@ def worst_split(length: int, *, extended: bool = False, brs: bool = True) -> tup
     total = worst_bits(length, fd=True, extended=extended)
     if not brs:
         return total, 0
-    head = 36 if extended else 17            # SOF, ID (, SRR, IDE, ID ext), RRS, IDE/FDF.., res, BRS
+    head = 36 if extended else 17            # SOF .. BRS: 1 + 11 (+ SRR, IDE, 18) + RRS (+ IDE) + FDF, res, BRS
     nominal = head + (head - 2) // 4 + TRAILER_BITS - 1
     return nominal, total - nominal
 
