@@ -501,21 +501,25 @@ class MessageType:
 
 def servo_messages(heartbeat_hz: float = 10.0, *, position_m: float = 0.0, current_a: float = 0.0
                    ) -> list[MessageType]:
-    """Every message of the servo bus as :mod:`bridge.codec` encodes it.  The servo pair
-    carries sample k (``seq`` k) holding ``position_m`` and ``current_a`` (the ``timing``
-    scenario holds track 0 at 0 A); heartbeats count their uptime in ms."""
+    """Every message of the servo bus as :mod:`bridge.codec` encodes it (bus v2, E2E: a
+    ServoCodec with the default data ID; the CRC and the alive counter make the bits of
+    each frame real).  The servo pair carries sample k (``seq`` k) holding ``position_m``
+    and ``current_a`` (the ``timing`` scenario holds track 0 at 0 A); heartbeats count their
+    uptime in ms."""
     c = codec
+    cdc = c.ServoCodec()
     return [
         MessageType("PositionSample", c.ID_POSITION_SAMPLE,
-                    lambda k: c.encode_position_sample(k, position_m, c.PS_REALTIME, 0), True),
+                    lambda k: cdc.encode_position_sample(k, position_m, c.PS_REALTIME), True),
         MessageType("CurrentCommand", c.ID_CURRENT_COMMAND,
-                    lambda k: c.encode_current_command(k, current_a, c.MODE_TRACK_FOLLOW, 0), True),
+                    lambda k: cdc.encode_current_command(k, current_a, c.MODE_TRACK_FOLLOW, 0), True),
         MessageType("Heartbeat_plant", c.ID_HEARTBEAT_PLANT,
-                    lambda k: c.encode_heartbeat(c.STATE_RUNNING, 0, 0, 100 * k), False, heartbeat_hz),
+                    lambda k: cdc.encode_heartbeat(c.NODE_PLANT, c.STATE_RUNNING, 0, 0, 100 * k), False, heartbeat_hz),
         MessageType("Heartbeat_controller", c.ID_HEARTBEAT_CONTROLLER,
-                    lambda k: c.encode_heartbeat(c.STATE_RUNNING, 0, 0, 100 * k), False, heartbeat_hz),
+                    lambda k: cdc.encode_heartbeat(c.NODE_CONTROLLER, c.STATE_RUNNING, 0, 0, 100 * k), False,
+                    heartbeat_hz),
         MessageType("RunControl", c.ID_RUN_CONTROL,
-                    lambda k: c.encode_run_control(c.RUN_START if k % 2 == 0 else c.RUN_STOP, 0, k), False, 0.0),
+                    lambda k: cdc.encode_run_control(c.RUN_START if k % 2 == 0 else c.RUN_STOP, k), False, 0.0),
     ]
 
 

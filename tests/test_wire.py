@@ -95,9 +95,14 @@ def test_classic_known_frames(can_id, hexdata, total, stuffed, crc15) -> None:
     assert f.bits.endswith("1" + "0" + "1" + "1" * 10)        # CRC del, ACK (acknowledged), ACK del, EOF, IFS
 
 
-def test_codec_frames_are_the_known_ones() -> None:
-    assert codec.encode_position_sample(0, 0.0, codec.PS_REALTIME, 0).hex() == CLASSIC[0][1]
-    assert codec.encode_current_command(0, 0.0, codec.MODE_TRACK_FOLLOW, 0).hex() == CLASSIC[1][1]
+def test_the_model_takes_the_codecs_frames() -> None:
+    """servo_messages() encodes with the codec of the running bus (v2, E2E): the same bytes
+    as a ServoCodec with the default data ID, 8 bytes each."""
+    cdc = codec.ServoCodec()
+    msgs = {m.name: m for m in wire.servo_messages()}
+    assert msgs["PositionSample"].encode(0) == cdc.encode_position_sample(0, 0.0, codec.PS_REALTIME)
+    assert msgs["CurrentCommand"].encode(0) == codec.ServoCodec().encode_current_command(0, 0.0, codec.MODE_TRACK_FOLLOW, 0)
+    assert all(len(m.encode(k)) == 8 for m in msgs.values() for k in (0, 1, 77))
 
 
 #: (id, payload hex or length of zeros, extended, brs, total, CRC, stuff count, nominal, data):
@@ -274,7 +279,7 @@ def test_two_classic_frames_do_not_fit_19_9_khz() -> None:
     pos = next(f for f in doc["frames"] if f["name"] == "PositionSample")
     assert pos["bits"]["unstuffed"] == 111 and pos["bits"]["worst"] == 135
     assert 111 <= pos["bits"]["min"] <= pos["bits"]["max"] <= 135
-    first = classic_frame(codec.ID_POSITION_SAMPLE, codec.encode_position_sample(0, 0.0, codec.PS_REALTIME, 0))
+    first = classic_frame(codec.ID_POSITION_SAMPLE, codec.ServoCodec().encode_position_sample(0, 0.0, codec.PS_REALTIME))
     assert pos["bits"]["min"] <= first.total <= pos["bits"]["max"]
 
 

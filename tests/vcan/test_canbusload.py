@@ -117,25 +117,26 @@ def traffic() -> list[tuple[int, bytes]]:
     """Servo frames as the codec encodes them: a hold, random values, the field ends, and
     the other messages of the servo bus."""
     rng = random.Random(14)
+    cdc = codec.ServoCodec()
     frames = []
     for k in range(60):
-        frames.append((codec.ID_POSITION_SAMPLE, codec.encode_position_sample(k, 0.0, codec.PS_REALTIME, 0)))
-        frames.append((codec.ID_CURRENT_COMMAND, codec.encode_current_command(k, 0.0, codec.MODE_TRACK_FOLLOW)))
+        frames.append((codec.ID_POSITION_SAMPLE, cdc.encode_position_sample(k, 0.0, codec.PS_REALTIME)))
+        frames.append((codec.ID_CURRENT_COMMAND, cdc.encode_current_command(k, 0.0, codec.MODE_TRACK_FOLLOW)))
     for k in range(60):
         y = rng.uniform(-1e-3, 1e-3)
         u = rng.uniform(-0.5, 0.5)
         frames.append((codec.ID_POSITION_SAMPLE,
-                       codec.encode_position_sample(rng.randrange(65536), y, rng.randrange(8), rng.randrange(4))))
+                       cdc.encode_position_sample(rng.randrange(65536), y, rng.randrange(8))))
         frames.append((codec.ID_CURRENT_COMMAND,
-                       codec.encode_current_command(rng.randrange(65536), u, rng.randrange(4), rng.randrange(4))))
+                       cdc.encode_current_command(rng.randrange(65536), u, rng.randrange(4), rng.randrange(4))))
     for y in (codec.POSITION_MIN_M, codec.POSITION_MAX_M, 1.0, -1.0, 0.0):
-        frames.append((codec.ID_POSITION_SAMPLE, codec.encode_position_sample(0xFFFF, y, 0xFF, 255)))
+        frames.append((codec.ID_POSITION_SAMPLE, cdc.encode_position_sample(0xFFFF, y, 0xFF)))
     for u in (codec.CURRENT_MIN_A, codec.CURRENT_MAX_A, 10.0):
-        frames.append((codec.ID_CURRENT_COMMAND, codec.encode_current_command(0, u, 0xFF, 0xFF)))
+        frames.append((codec.ID_CURRENT_COMMAND, cdc.encode_current_command(0, u, 0xFF, 0xFF)))
     for node in (codec.NODE_PLANT, codec.NODE_CONTROLLER):
-        frames.append((codec.heartbeat_id(node), codec.encode_heartbeat(codec.STATE_RUNNING, 1, 7, 123_456)))
-    frames.append((codec.ID_RUN_CONTROL, codec.encode_run_control(codec.RUN_START, 3, 0xDEADBEEF)))
-    frames.append((codec.ID_RUN_CONTROL, codec.encode_run_control(codec.RUN_STOP)))
+        frames.append((codec.heartbeat_id(node), cdc.encode_heartbeat(node, codec.STATE_RUNNING, 1, 7, 123_456)))
+    frames.append((codec.ID_RUN_CONTROL, cdc.encode_run_control(codec.RUN_START, 0xDEADBEEF)))
+    frames.append((codec.ID_RUN_CONTROL, cdc.encode_run_control(codec.RUN_STOP)))
     return frames
 
 
