@@ -11,12 +11,26 @@ from .errors import UserError
 
 
 def _nonneg_float(text: str) -> float:
+    """A time option of the recorder: >= 0 and at most an hour (hdd_hil.limits)."""
+    from .limits import MAX_TIMEOUT_S
+
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    if not (math.isfinite(v) and 0 <= v <= MAX_TIMEOUT_S):
+        raise argparse.ArgumentTypeError(f"expected a number within 0 .. {MAX_TIMEOUT_S:g}, got {text!r}")
+    return v
+
+
+def _expect(text: str) -> int:
+    """--expect: how many streams the recorder waits for (1 .. 64)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 1 <= v <= 64:
+        raise argparse.ArgumentTypeError(f"expected 1 .. 64 streams, got {v}")
     return v
 
 
@@ -46,7 +60,7 @@ def add_record_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=_nonneg_float, metavar="S", help="stop after S seconds")
     p.add_argument("--timeout", type=_nonneg_float, default=10.0, metavar="S",
                    help="stop when nothing arrived for S seconds (default 10; 0 = never)")
-    p.add_argument("--expect", type=int, default=None, metavar="N",
+    p.add_argument("--expect", type=_expect, default=None, metavar="N",
                    help="with end-of-stream markers, wait until N streams have ended (e.g. 4 for one rig)")
     p.add_argument("--linger", type=_nonneg_float, default=0.5, metavar="S",
                    help="after the last end-of-stream marker, wait S seconds for new streams (default 0.5)")

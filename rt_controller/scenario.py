@@ -142,7 +142,8 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
         plant=spec, rate_hz=float(rate), duration_s=0.0, delay_fraction=delay,
         seed=t.int("seed", 0, min=0), trajectory_kind=kind, trajectory_table=tt,
         disturbance=dist, pes_skip_revs=t.int("pes_skip_revs", 0, min=0), nominal_plant=nominal)
-    dur = duration_s or t.float("duration_s", nonnegative=True)
+    from hdd_hil.limits import MAX_DURATION_S
+    dur = duration_s or t.float("duration_s", nonnegative=True, max=MAX_DURATION_S)
     if dur == 0.0:
         if kind != "workload":
             raise t.error("duration_s", "must be > 0 (0 means 'the workload's own length', workloads only)")
