@@ -49,9 +49,7 @@ def cmd_frf(args) -> int:
     from rt_plant.spec import load_plant
 
     spec = load_plant(args.plant)
-    rate = args.rate or spec.default_rate_hz
-    if not 5_000 <= rate <= 50_000:
-        raise UserError(f"--rate {rate:g}: the servo rate must be within 5 kHz .. 50 kHz")
+    rate = args.rate or spec.default_rate_hz       # --rate is bounded by its parser, the plant's by the loader
     doc = frf_table(spec, rate, args.freq)
     if args.plot:
         bode_plot(frf_table(spec, rate, None) if args.freq else doc, args.plot)
@@ -60,15 +58,20 @@ def cmd_frf(args) -> int:
         return 0
     feat = features(spec)
     print(f"plant {spec.name!r} ({spec.path}): {spec.description}")
-    print(f"  linear form {feat['form']}, gain {feat['gain']:.6g} (SI: m/A), sample rate {rate:.1f} Hz "
+    print(f"  linear form {feat['form']}, gain {feat['gain']:.6g} (SI: m/A), {len(spec.blocks)} sections, "
+          f"first: {feat['pivot']}; input delay {spec.input_delay_s * 1e6:g} us; sample rate {rate:.1f} Hz "
           f"(spindle {spec.spindle_hz:.2f} Hz x {spec.servo_sectors} sectors by default)")
-    print("  sections: " + "; ".join(f"{m['label']} (zeta {m['zeta']:.3f})" for m in feat["modes"]))
+    zetas = {m["index"]: m["zeta"] for m in feat["modes"]}
+    print("  sections (the indices a perturbation file selects): " + "; ".join(
+        f"[{i}] {b.label}" + (f" (zeta {zetas[i]:.3f})" if i in zetas else "") for i, b in enumerate(spec.blocks)))
     if feat["rhp_zeros"]:
         print("  right-half-plane zeros (non-minimum phase): "
               + ", ".join(f"{re:g}{im:+g}j rad/s" for re, im in feat["rhp_zeros"]))
     d = spec.design
-    print(f"  simple model: J = {d.J:g} A s^2/m, B = {d.B:g} A s/m, A_f = {d.A_f:g} A; "
-          f"current limit {spec.current_limit:g} A")
+    fitted = f" (fitted from the low-frequency response: {', '.join(d.fitted)})" if d.fitted else ""
+    print(f"  simple model: J = {d.J:g} A s^2/m, B = {d.B:g} A s/m" + (f", K = {d.K:g} A/m" if d.K else "")
+          + f", A_f = {d.A_f:g} A{fitted}; current limit {spec.current_limit:g} A; track pitch "
+          f"{spec.track_pitch_m * 1e9:g} nm")
     pts = doc["points"]
     if not args.freq:
         marks = [100, 300, 1000, 2200, 4000, 6900, 9000]
@@ -345,7 +348,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except UserError as exc:
-        print(f"hdd-hil: error: {exc}", file=sys.stderr)
+        for line in str(exc).splitlines() or [""]:      # several mistakes of a file: one line each
+            print(f"hdd-hil: error: {line}", file=sys.stderr)
         return 2
     except BrokenPipeError:
         return 0

@@ -10,6 +10,16 @@ everything built on it; ``has`` only looks).  After parsing, the loader calls
 any key of the file that no parser asked for, at any depth, is an error naming it, so
 a misspelled key is never silently ignored.  A file that is not UTF-8 or not TOML,
 missing, a directory or unreadable is one line too (:func:`load_toml`).
+
+Every problem at once (:meth:`Table.parsed_all`, plant files): the table *collects* the
+problems instead of raising at the first.  A getter whose key is missing or wrong records
+``FILE: key 'k': reason (what is expected); e.g. <an example line>`` and returns the
+example's value (or the default) as a stand-in, so the parse goes on and finds the rest;
+:meth:`Table.problem` records a semantic problem the same way.  At the end every problem,
+and every unknown key (with the nearest known key as a suggestion), is raised as one
+:class:`hdd_hil.errors.UserErrors`: one line per problem.  A check the parser raises
+(``raise t.error(...)``) still stops the parse; what was collected before it is reported
+with it.
 """
 from __future__ import annotations
 
@@ -18,7 +28,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from .errors import UserError, where
+from .errors import UserError, UserErrors, where
 
 
 #: Data files are small; anything larger is refused before it is read whole.
@@ -55,10 +65,92 @@ def load_toml(path: str | Path) -> "Table":
 class Table:
     """A TOML table that knows its file and dotted key prefix, and which keys were asked for."""
 
-    def __init__(self, data: dict[str, Any], path: Path, prefix: str):
+    def __init__(self, data: dict[str, Any], path: Path, prefix: str, collector: "_Collector | None" = None):
         self.data, self.path, self.prefix = data, path, prefix
         self.asked: set[str] = set()
         self.children: dict[str, "Table"] = {}
+        self._collector = collector
+        self._quiet = False      # a stand-in for a missing table: its own keys are not reported
+
+    # -------------------------------------------------- every problem at once
+    def parsed_all(self, parse, *args: Any, examples: dict[str, str] | None = None,
+                   known: tuple[str, ...] = (), **kwargs: Any):
+        """As :meth:`parsed`, but collecting: every missing or wrong key, every
+        :meth:`problem` and every unknown key is reported at once (module doc).
+        ``examples``: an example line per dotted key (array indices as ``[]``:
+        ``"linear.modes[].zeta"``), shown with its problem; its value stands in for a
+        missing or wrong one so that the parse can go on."""
+        col = self._collector = _Collector(self.path, examples or {})
+        for child in self.children.values():
+            child._collector = col
+        try:
+            result = parse(self, *args, **kwargs)
+        except _Abort:
+            raise col.error() from None
+        except UserError as exc:
+            if not any(exc_line.startswith(f"{self.path}: key '{k}'") for k, _ in col.items
+                       for exc_line in [str(exc)]):
+                col.raised(exc)
+            raise col.error() from None
+        self.asked.update(known)
+        for k in self.unknown():
+            col.add(k, "unknown key: misspelled, or not used in this file" + self._suggest(k))
+        if col.items:
+            raise col.error()
+        self._collector = None
+        return result
+
+    def _suggest(self, dotted: str) -> str:
+        import difflib
+
+        parent, _, leaf = dotted.rpartition(".")
+        t = self._find(parent)
+        names = sorted(t.asked) if t is not None else []
+        near = difflib.get_close_matches(leaf, names, n=1, cutoff=0.6)
+        return f"; did you mean '{near[0]}'?" if near else (
+            f"; known here: {', '.join(names)}" if names and len(names) <= 12 else "")
+
+    def _find(self, prefix: str) -> "Table | None":
+        if self.prefix == prefix:
+            return self
+        for c in self.children.values():
+            if prefix == c.prefix or prefix.startswith(c.prefix + ".") or prefix.startswith(c.prefix + "["):
+                hit = c._find(prefix)
+                if hit is not None:
+                    return hit
+        return None
+
+    def problem_count(self) -> int:
+        """How many problems were recorded so far (0 when not collecting)."""
+        return len(self._collector.items) if self._collector is not None else 0
+
+    @property
+    def collecting(self) -> bool:
+        return self._collector is not None
+
+    def problem(self, name: str | None, reason: str) -> None:
+        """A problem with key ``name``: recorded when collecting, else raised at once."""
+        if self._collector is None:
+            raise self.error(name, reason)
+        self._collector.add(self.key(name) if name else (self.prefix or ""), reason)
+
+    def _bad(self, name: str, reason: str, default: Any, stand_in: Any = ...) -> Any:
+        """A missing or wrong value of ``name``: raise, or record it and return a stand-in
+        (the example's value, else ``stand_in``, else the default)."""
+        if self._collector is None:
+            raise self.error(name, reason)
+        key = self.key(name)
+        ex = self._collector.example_value(key)
+        if ex is ...:
+            ex = stand_in if stand_in is not ... else default
+        if self._quiet:                           # inside a missing table: reported as the table
+            if ex is ...:
+                raise _Abort()
+            return ex
+        if ex is ...:
+            raise self.error(name, reason)        # nothing to go on with: stop here
+        self._collector.add(key, reason)
+        return ex
 
     def parsed(self, parse, *args: Any, known: tuple[str, ...] = (), **kwargs: Any):
         """``parse(self, *args, **kwargs)``, then :meth:`reject_unknown`; returns what ``parse`` did.
@@ -89,96 +181,172 @@ class Table:
     def _child(self, v: dict[str, Any], prefix: str) -> "Table":
         t = self.children.get(prefix)
         if t is None or t.data is not v:
-            t = self.children[prefix] = Table(v, self.path, prefix)
+            t = self.children[prefix] = Table(v, self.path, prefix, self._collector)
         return t
 
     def key(self, name: str) -> str:
         return f"{self.prefix}.{name}" if self.prefix else name
 
     def error(self, name: str | None, reason: str) -> UserError:
-        return where(self.path, self.key(name) if name else (self.prefix or None), reason)
+        key = self.key(name) if name else (self.prefix or None)
+        if self._collector is not None and key:
+            reason += self._collector.example_text(key)
+        return where(self.path, key, reason)
 
     def has(self, name: str) -> bool:
         return name in self.data
 
-    def raw(self, name: str, default: Any = ...) -> Any:
+    def raw(self, name: str, default: Any = ..., expect: str = "", stand_in: Any = ...) -> Any:
         self.asked.add(name)
         if name not in self.data:
             if default is ...:
-                raise self.error(name, "missing")
+                return self._bad(name, "missing" + (f", expected {expect}" if expect else ""), default, stand_in)
             return default
         return self.data[name]
 
     def table(self, name: str, default: Any = ...) -> "Table":
-        v = self.raw(name, default)
+        stand = name not in self.data and default is ...
+        v = self.raw(name, default, expect="a table", stand_in={})
         if v is None:
             return None  # type: ignore[return-value]
         if not isinstance(v, dict):
-            raise self.error(name, f"expected a table, got {type(v).__name__}")
-        return self._child(v, self.key(name))
+            stand = True
+            v = self._bad(name, f"expected a table, got {type(v).__name__}", default, {})
+            if not isinstance(v, dict):
+                v = {}
+        t = self._child(v, self.key(name))
+        t._quiet = t._quiet or (stand and self._collector is not None) or self._quiet
+        return t
 
     def tables(self, name: str, default: Any = ...) -> list["Table"]:
-        v = self.raw(name, default)
+        v = self.raw(name, default, expect="an array of tables", stand_in=[])
         if not isinstance(v, list) or not all(isinstance(t, dict) for t in v):
-            raise self.error(name, "expected an array of tables ([[...]])")
+            v = self._bad(name, "expected an array of tables ([[...]] or [{...}, ...])", default, [])
+            if not isinstance(v, list) or not all(isinstance(t, dict) for t in v):
+                v = []
         return [self._child(t, f"{self.key(name)}[{i}]") for i, t in enumerate(v)]
 
     def str(self, name: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> str:
-        v = self.raw(name, default)
+        one_of = f"one of {', '.join(repr(c) for c in choices)}" if choices else "a string"
+        v = self.raw(name, default, expect=one_of, stand_in=choices[0] if choices else "")
         if not isinstance(v, str):
-            raise self.error(name, f"expected a string, got {v!r}")
+            return self._bad(name, f"expected {one_of}, got {v!r}", default, choices[0] if choices else "")
         if choices is not None and v not in choices:
-            raise self.error(name, f"{v!r} is not one of {', '.join(choices)}")
+            return self._bad(name, f"{v!r} is not one of {', '.join(choices)}", default, choices[0])
         return v
 
     def bool(self, name: str, default: Any = ...) -> bool:
-        v = self.raw(name, default)
+        v = self.raw(name, default, expect="true or false", stand_in=False)
         if not isinstance(v, bool):
-            raise self.error(name, f"expected true or false, got {v!r}")
+            return self._bad(name, f"expected true or false, got {v!r}", default, False)
         return v
 
     def int(self, name: str, default: Any = ..., min: int | None = None) -> int:
-        v = self.raw(name, default)
+        what = "an integer" + (f" >= {min}" if min is not None else "")
+        v = self.raw(name, default, expect=what, stand_in=min if min is not None else 1)
         if isinstance(v, bool) or not isinstance(v, int):
-            raise self.error(name, f"expected an integer, got {v!r}")
+            return self._bad(name, f"expected {what}, got {v!r}", default, min if min is not None else 1)
         if min is not None and v < min:
-            raise self.error(name, f"must be >= {min}, got {v}")
+            return self._bad(name, f"must be >= {min}, got {v}", default, min)
         return v
 
     def float(self, name: str, default: Any = ..., *, min: float | None = None,
               max: float | None = None, positive: bool = False,
               nonnegative: bool = False) -> float:
-        v = self.raw(name, default)
+        cond = [c for c, on in (("> 0", positive), (">= 0", nonnegative),
+                                (f">= {min}", min is not None), (f"<= {max}", max is not None)) if on]
+        what = "a number" + (" " + " and ".join(cond) if cond else "")
+        stand = 1.0 if min is None or min <= 1.0 <= (max if max is not None else math.inf) else float(min)
+        if max is not None and stand > max:
+            stand = float(max)
+        v = self.raw(name, default, expect=what, stand_in=stand)
         if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise self.error(name, f"expected a number, got {v!r}")
+            return self._bad(name, f"expected {what}, got {v!r}", default, stand)
         v = float(v)
         if not math.isfinite(v):
-            raise self.error(name, f"must be finite, got {v}")
+            return self._bad(name, f"must be finite, got {v}", default, stand)
         if positive and not v > 0:
-            raise self.error(name, f"must be > 0, got {v}")
+            return self._bad(name, f"must be > 0, got {v}", default, stand)
         if nonnegative and v < 0:
-            raise self.error(name, f"must be >= 0, got {v}")
+            return self._bad(name, f"must be >= 0, got {v}", default, stand)
         if min is not None and v < min:
-            raise self.error(name, f"must be >= {min}, got {v}")
+            return self._bad(name, f"must be >= {min}, got {v}", default, stand)
         if max is not None and v > max:
-            raise self.error(name, f"must be <= {max}, got {v}")
+            return self._bad(name, f"must be <= {max}, got {v}", default, stand)
         return v
 
     def floats(self, name: str, default: Any = ..., length: int | None = None) -> list[float]:
-        v = self.raw(name, default)
+        what = f"an array of {length} numbers" if length else "an array of numbers"
+        stand = [1.0] * (length or 0)
+        v = self.raw(name, default, expect=what, stand_in=stand)
         if not isinstance(v, list):
-            raise self.error(name, f"expected an array of numbers, got {v!r}")
+            return self._bad(name, f"expected {what}, got {v!r}", default, stand)
         out = []
         for i, x in enumerate(v):
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)):
-                raise self.error(f"{name}[{i}]", f"expected a finite number, got {x!r}")
+                return self._bad(name, f"{name}[{i}]: expected a finite number, got {x!r}", default, stand)
             out.append(float(x))
         if length is not None and len(out) != length:
-            raise self.error(name, f"expected {length} numbers, got {len(out)}")
+            return self._bad(name, f"expected {length} numbers, got {len(out)}", default, stand)
         return out
 
     def unit(self, name: str, allowed: tuple[str, ...], default: Any = ...) -> str:
-        v = self.raw(name, default)
+        v = self.raw(name, default, expect=f"one of {', '.join(allowed)}", stand_in=allowed[0])
         if not isinstance(v, str) or v not in allowed:
-            raise self.error(name, f"unit {v!r} not supported; use one of {', '.join(allowed)}")
+            return self._bad(name, f"unit {v!r} not supported; use one of {', '.join(allowed)}", default,
+                             allowed[0])
         return v
+
+
+class _Abort(Exception):
+    """Inside a stand-in table, a value with nothing to stand in for it: stop the parse
+    (the table's own problem is already recorded)."""
+
+
+class _Collector:
+    """The problems of one file being read in collecting mode (:meth:`Table.parsed_all`)."""
+
+    def __init__(self, path: Path, examples: dict[str, str]):
+        self.path, self.examples = path, examples
+        self.items: list[tuple[str, str]] = []
+
+    @staticmethod
+    def _pattern(key: str) -> str:
+        import re
+        return re.sub(r"\[\d+\]", "[]", key)
+
+    def example_line(self, key: str) -> str | None:
+        return self.examples.get(self._pattern(key))
+
+    def example_text(self, key: str) -> str:
+        line = self.example_line(key)
+        return f"; e.g. {line}" if line else ""
+
+    def example_value(self, key: str) -> Any:
+        """The value of the example line of ``key`` (``...`` if none, or unparseable)."""
+        line = self.example_line(key)
+        if not line:
+            return ...
+        body = line.split("]", 1)[1] if line.startswith("[") else line
+        try:
+            return next(iter(tomllib.loads(body.strip()).values()))
+        except (tomllib.TOMLDecodeError, StopIteration):
+            return ...
+
+    def add(self, key: str, reason: str) -> None:
+        if (key, reason) not in self.items:
+            self.items.append((key, reason))
+
+    def raised(self, exc: UserError) -> None:
+        self.items.append(("", str(exc)))
+
+    def error(self) -> UserError:
+        lines = []
+        for key, reason in self.items:
+            if not key and reason.startswith(f"{self.path}"):
+                lines.append(reason)               # a raised error, already located
+            else:
+                lines.append(str(where(self.path, key or None, reason + (self.example_text(key) if key else ""))))
+        if len(lines) == 1:
+            return UserError(lines[0])
+        return UserErrors(lines)

@@ -10,6 +10,15 @@ class UserError(Exception):
     """
 
 
+class UserErrors(UserError):
+    """Several mistakes in one file, reported at once: one line per mistake, each naming
+    the file and the key (:meth:`hdd_hil.config.Table.parsed_all`)."""
+
+    def __init__(self, lines: list[str]):
+        self.lines = list(lines)
+        super().__init__("\n".join(self.lines))
+
+
 def where(path: object, key: str | None, reason: str) -> UserError:
     """``UserError("FILE: key 'a.b': reason")``."""
     loc = f"{path}"

@@ -12,7 +12,7 @@ from bridge.codec import check_data_id
 MAX_DURATION_S = 3600.0          # an hour of samples: 72 M periods at 20 kHz, ~12 GB of records
 MIN_DURATION_S = 1e-3
 MAX_TIMEOUT_S = 3600.0
-RATE_RANGE_HZ = (5_000.0, 50_000.0)
+RATE_RANGE_HZ = (5_000.0, 100_000.0)   # the servo rate of any command (issue 12: 5 .. 100 kHz)
 
 
 def _number(text: str) -> float:

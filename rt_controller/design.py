@@ -3,11 +3,12 @@
 From a plant file, the servo rate f_s = 1/T and the command delay tau T, this module
 
 1. discretises the plant's linear part exactly as the simulation steps it
-   (:mod:`rt_plant.linear`): a command u[k] computed from the sample y[k] acts from
-   t_k + tau T, so per second-order section b (Phi, Gamma = Gamma(T), H = Gamma((1-tau)T))
+   (:class:`rt_plant.discrete.DiscretePlant`): a command u[k] computed from the sample y[k]
+   acts from t_k + tau T + d (d: the plant's input delay), tau + d/T = n + f, so per
+   second-order section b (Phi, Gamma = Gamma(T), H = Gamma((1-f)T))
 
-       x_b[k+1] = Phi_b x_b[k] + H_b u[k] + (Gamma_b - H_b) u[k-1],    y = sum_b c_b x_b
-       G_d(z)   = sum_b c_b (zI - Phi_b)^-1 (H_b + (Gamma_b - H_b) z^-1);
+       x_b[k+1] = Phi_b x_b[k] + H_b u[k-n] + (Gamma_b - H_b) u[k-n-1],    y = sum_b c_b x_b
+       G_d(z)   = z^-n sum_b c_b (zI - Phi_b)^-1 (H_b + (Gamma_b - H_b) z^-1);
 
 2. writes each controller's track-following law as a linear discrete transfer function
    u = -C(z) y (target 0, the reference at rest), with D(z) = (1 - z^-1)/T the backward
@@ -61,7 +62,7 @@ import numpy as np
 
 from hdd_hil.config import Table, load_toml
 from hdd_hil.errors import UserError
-from rt_plant.linear import gamma, zoh
+from rt_plant.discrete import DiscretePlant, section_zeros
 
 from .filters import Section, chain_response, doublet, lowpass, notch
 
@@ -70,76 +71,8 @@ FAMILY = {"arc": "arc", "dcarc": "dcarc", "idcarc": "idcarc", "msc": "msc"}
 
 
 # ----------------------------------------------------------------------------- the plant
-class DiscretePlant:
-    """The plant's linear part as the controller sees it: ZOH with the command delay.
-
-    Built from the section parameters (alpha0, alpha1, n0, n1 per section, as in
-    :class:`rt_plant.plant.PlantParams`), so a perturbed plant of a batch designs the
-    same way as the nominal one.
-    """
-
-    def __init__(self, alpha0, alpha1, n0, n1, dt: float, delay_fraction: float):
-        self.dt, self.tau = float(dt), float(delay_fraction)
-        self.alpha0, self.alpha1 = np.asarray(alpha0, float), np.asarray(alpha1, float)
-        self.n0, self.n1 = np.asarray(n0, float), np.asarray(n1, float)
-        P11, P12, P21, P22, G1, G2 = zoh(self.alpha0, self.alpha1, self.dt)
-        H1, H2 = gamma(self.alpha0, self.alpha1, (1.0 - self.tau) * self.dt)
-        self.P = tuple(np.atleast_1d(np.asarray(v, float)) for v in (P11, P12, P21, P22))
-        self.G = (np.atleast_1d(np.asarray(G1, float)), np.atleast_1d(np.asarray(G2, float)))
-        self.H = (np.atleast_1d(np.asarray(H1, float)), np.atleast_1d(np.asarray(H2, float)))
-
-    @classmethod
-    def from_spec(cls, spec, rate_hz: float, delay_fraction: float) -> "DiscretePlant":
-        b = spec.blocks
-        return cls([x.alpha0 for x in b], [x.alpha1 for x in b], [x.n0 for x in b], [x.n1 for x in b],
-                   1.0 / rate_hz, delay_fraction)
-
-    def _resp(self, z, v1, v2):
-        P11, P12, P21, P22 = (p[None, :] for p in self.P)
-        z = np.asarray(z)[:, None]
-        a, b, c, d = z - P11, -P12, -P21, z - P22
-        det = a * d - b * c
-        x1 = (d * v1[None, :] - b * v2[None, :]) / det
-        x2 = (-c * v1[None, :] + a * v2[None, :]) / det
-        return (self.n0[None, :] * x1 + self.n1[None, :] * x2).sum(axis=1)
-
-    def response_u(self, z) -> np.ndarray:
-        """G_d(z) from the command (module doc)."""
-        zi = 1.0 / np.asarray(z)
-        (H1, H2), (G1, G2) = self.H, self.G
-        return self._resp(z, H1, H2) + zi * self._resp(z, G1 - H1, G2 - H2)
-
-    def response_f(self, z) -> np.ndarray:
-        """From a force held over the period from the tick (F_d, force noise): Gamma(T)."""
-        return self._resp(z, *self.G)
-
-    def statespace(self):
-        """(A, B, C) of x[k+1] = A x + B u[k], y = C x; states: 2 per section, then u[k-1]."""
-        nb = len(self.n0)
-        n = 2 * nb + 1
-        A, B, C = np.zeros((n, n)), np.zeros((n, 1)), np.zeros((1, n))
-        P11, P12, P21, P22 = self.P
-        for b in range(nb):
-            i = 2 * b
-            A[i:i + 2, i:i + 2] = [[P11[b], P12[b]], [P21[b], P22[b]]]
-            A[i, n - 1] = self.G[0][b] - self.H[0][b]
-            A[i + 1, n - 1] = self.G[1][b] - self.H[1][b]
-            B[i, 0], B[i + 1, 0] = self.H[0][b], self.H[1][b]
-            C[0, i], C[0, i + 1] = self.n0[b], self.n1[b]
-        B[n - 1, 0] = 1.0
-        return A, B, C
-
-    def modes(self) -> list[tuple[float, float]]:
-        """(frequency Hz, damping) of every resonant section, folded below Nyquist."""
-        fs = 1.0 / self.dt
-        out = []
-        for a0, a1 in zip(self.alpha0, self.alpha1):
-            if a0 > 0 and a1 * a1 < 4 * a0:
-                f = math.sqrt(a0) / (2 * math.pi)
-                fa = abs(f - round(f / fs) * fs)
-                if 0 < fa < 0.5 * fs:
-                    out.append((fa, a1 / (2 * math.sqrt(a0))))
-        return out
+# DiscretePlant (rt_plant/discrete.py): the sections' exact ZOH with the command delay and
+# the plant's input delay, the same model the plant steps.
 
 
 # ----------------------------------------------------------------------------- the law
@@ -389,10 +322,20 @@ class Rules:
 
 def find_doublets(spec, separation: float) -> list[tuple[complex, complex]]:
     """The plant's doublets: (pole, zero) upper-half-plane pairs within ``separation``
-    (relative distance |q - p| / |p|). Needs the zpk form; a modal plant lists none."""
-    zeros = [z for z in getattr(spec, "zeros", ()) if z.imag > 0]
+    (relative distance |q - p| / |p|), the zero in the left half plane. The poles are the
+    sections'; the zeros those the zpk form lists, or, for a modal plant, the zeros of the
+    modal sum found numerically (:func:`rt_plant.discrete.section_zeros`)."""
+    blocks = spec.blocks
+    poles = [b.lam[0] if b.lam[0].imag > 0 else b.lam[1] for b in blocks
+             if b.alpha0 > 0 and b.alpha1 * b.alpha1 < 4 * b.alpha0]
+    if spec.form == "zpk":
+        zeros = [z for z in spec.zeros if z.imag > 0]
+    else:
+        zz = section_zeros([b.alpha0 for b in blocks], [b.alpha1 for b in blocks], [b.n0 for b in blocks],
+                           [b.n1 for b in blocks])
+        zeros = [complex(z) for z in zz if z.imag > 0]
     out = []
-    for p in (p for p in getattr(spec, "poles", ()) if p.imag > 0):
+    for p in poles:
         if not zeros:
             break
         q = min(zeros, key=lambda z: abs(z - p))
@@ -887,7 +830,8 @@ def _key(spec, controller: str, rate_hz: float, delay_fraction: float, crossover
     for part in (repr(replace(spec, path="", extras={})), controller, repr(float(rate_hz)), repr(float(delay_fraction)),
                  repr(crossover_hz), DESIGN_FILE.read_text(), Path(__file__).read_text(),
                  (Path(__file__).parent / "filters.py").read_text(),
-                 (Path(__file__).parents[1] / "rt_plant" / "linear.py").read_text()):
+                 *((Path(__file__).parents[1] / "rt_plant" / f).read_text()
+                   for f in ("linear.py", "discrete.py", "delay.py"))):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()[:32]
@@ -936,5 +880,5 @@ def cached_design(spec, controller: str, rate_hz: float, delay_fraction: float, 
     return dsg
 
 
-__all__ = ["DiscretePlant", "Law", "Loop", "Margins", "Requirements", "Design", "design", "cached_design",
+__all__ = ["DiscretePlant", "find_doublets", "Law", "Loop", "Margins", "Requirements", "Design", "design", "cached_design",
            "evaluate", "law_from_gains", "predict_pes", "pi_gain_limit", "load_rules", "Table"]

@@ -4,6 +4,21 @@ A scenario names its plant, trajectory, disturbances, duration, sample rate, com
 delay and seed. ``load_scenario`` validates the file (errors name file, key, reason)
 and returns a :class:`Scenario` that builds the plant spec, the disturbance and the
 trajectory for a given sample rate.
+
+Scenarios are written relative to the plant they run on (``--plant`` may name any):
+
+* seeks and holds in tracks (the plant's track pitch); the seek time, when not given, is
+  the shortest minimum-jerk seek within ``margin`` of the plant's current limit (with a
+  pivot spring, K x the seek length is counted against it);
+* force steps as ``amplitude_fraction`` of the plant's current limit (or ``amplitude_a``);
+* Coulomb friction: the plant file's own (default), ``coulomb_scale`` x it,
+  ``coulomb_fraction`` of the current limit, or ``coulomb`` in A;
+* the duration as ``duration_revs`` revolutions of the plant's spindle (or ``duration_s``);
+  ``pes_skip_revs`` likewise;
+* the rate: ``rate_hz`` (0: the plant's spindle x servo sectors), within 5 kHz .. 100 kHz.
+
+The shipped scenarios keep the numbers they had on idcarc_drive (1.409 A limit, 3623 rpm):
+a fraction 3.5486160397445e-4 is the 0.5 mA of Set 2 there exactly (docs/decisions.md D19).
 """
 from __future__ import annotations
 
@@ -13,6 +28,7 @@ from pathlib import Path
 
 from hdd_hil.config import Table, load_toml
 from hdd_hil.errors import UserError
+from hdd_hil.limits import RATE_RANGE_HZ
 from rt_plant.disturbance import Disturbance, ForceEvent
 from rt_plant.spec import PlantSpec, load_plant
 
@@ -61,15 +77,29 @@ class Scenario:
             return Hold(t.get("tracks", 0) * pitch, self.duration_s)
         if self.trajectory_kind == "seek":
             dist = t["tracks"] * pitch
-            t_f = t.get("seek_time_s", 0.0) or shortest_duration(dist, d.J, d.B, spec.current_limit,
-                                                                 t.get("margin", 0.8))
+            t_f = t.get("seek_time_s", 0.0) or _shortest(dist, d, spec, t.get("margin", 0.8), self.path)
             return SmartSeek(dist, t_f, start_s=t.get("start_s", 0.0))
+        # a pivot spring: keep the head within +/- max_tracks of its rest, K max_tracks pitch held
+        reach = t["max_tracks"] * pitch
+        _shortest(reach, d, spec, t.get("margin", 0.8), self.path)          # the budget check, one line
         return Workload(self.seed, t["n_seeks"], t["max_tracks"], t["dwell_s"], pitch, d.J, d.B,
-                        spec.current_limit, margin=t.get("margin", 0.8))
+                        spec.current_limit, margin=t.get("margin", 0.8), A_f=d.K * reach,
+                        track_range=(-t["max_tracks"], t["max_tracks"]) if d.K else None)
 
     def with_plant(self, plant: PlantSpec, nominal: bool = True) -> "Scenario":
         """This scenario on ``plant`` (``nominal``: the controllers are designed for it too)."""
         return replace(self, plant=plant, nominal_plant=plant if nominal else self.nominal_plant)
+
+
+def _shortest(dist: float, d, spec, margin: float, where: str) -> float:
+    """The shortest seek of ``dist`` within ``margin`` of the current limit; with a pivot
+    spring the current K |dist| that holds the head at the end is counted against it."""
+    hold = d.K * abs(dist)
+    if hold >= margin * spec.current_limit:
+        raise UserError(f"{where}: a seek of {abs(dist) / spec.track_pitch_m:g} tracks on {spec.name}: holding the head "
+                        f"against the pivot spring takes K x {abs(dist):g} m = {hold:g} A, beyond {margin:g} x the "
+                        f"current limit {spec.current_limit:g} A; seek fewer tracks")
+    return shortest_duration(dist, d.J, d.B, spec.current_limit, margin, A_f=hold)
 
 
 def resolve_scenario_path(name_or_path: str) -> Path:
@@ -88,25 +118,40 @@ def load_scenario(name_or_path: str, *, plant: str | None = None, rate_hz: float
     path = resolve_scenario_path(name_or_path)
     t = load_toml(path)
     return t.parsed(parse_scenario, plant=plant, rate_hz=rate_hz, duration_s=duration_s,
-                    known=("plant", "rate_hz", "duration_s"))   # unknown keys refused (overridden ones are known)
+                    known=("plant", "rate_hz", "duration_s", "duration_revs"))   # unknown keys refused (overridden ones are known)
 
 
 def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Scenario:
     spec = nominal = load_plant(plant or t.str("plant"))
+    i_max = spec.current_limit
     ch = t.table("plant_changes", {})
     gain_scale = ch.float("gain_scale", 1.0, positive=True)
     if gain_scale != 1.0:
         spec = spec.with_gain(gain_scale)
-    if ch.has("coulomb") and ch.has("coulomb_scale"):
-        raise ch.error("coulomb", "give either coulomb (A) or coulomb_scale (x the plant file's), not both")
+    given = [k for k in ("coulomb", "coulomb_scale", "coulomb_fraction") if ch.has(k)]
+    if len(given) > 1:
+        raise ch.error(given[1], f"give one of coulomb (A), coulomb_scale (x the plant file's) or "
+                                 f"coulomb_fraction (x the current limit), not {' and '.join(given)}")
+    coulomb = None
     if ch.has("coulomb"):
-        spec = replace(spec, friction=replace(spec.friction, coulomb=ch.float("coulomb", nonnegative=True)))
+        coulomb = ch.float("coulomb", nonnegative=True)
     if ch.has("coulomb_scale"):
-        spec = replace(spec, friction=replace(spec.friction, coulomb=spec.friction.coulomb
-                                              * ch.float("coulomb_scale", nonnegative=True)))
-    rate = rate_hz or t.float("rate_hz", 0.0, nonnegative=True) or spec.default_rate_hz
-    if not 5_000 <= rate <= 50_000:
-        raise UserError(f"{t.path}: rate {rate:g} Hz: the servo rate must be within 5 kHz .. 50 kHz")
+        coulomb = spec.friction.coulomb * ch.float("coulomb_scale", nonnegative=True)
+    if ch.has("coulomb_fraction"):
+        coulomb = i_max * ch.float("coulomb_fraction", nonnegative=True, max=1.0)
+    if coulomb is not None:
+        spec = replace(spec, friction=replace(spec.friction, coulomb=coulomb))
+    lo, hi = RATE_RANGE_HZ
+    if rate_hz:
+        rate, src = float(rate_hz), "--rate"
+    elif t.float("rate_hz", 0.0, nonnegative=True):
+        rate, src = t.float("rate_hz"), f"{t.path}: key 'rate_hz'"
+    else:
+        rate, src = spec.default_rate_hz, (f"{spec.path}: the plant's default rate (spindle_rpm x servo_sectors "
+                                           "/ 60); give --rate")
+    if not lo <= rate <= hi:
+        raise UserError(f"{src}: rate {rate:g} Hz: the servo rate must be within {lo / 1e3:g} kHz .. "
+                        f"{hi / 1e3:g} kHz")
     delay = t.float("delay_fraction", 0.0, min=0.0)
     if delay >= 1.0:
         raise t.error("delay_fraction", f"must be < 1 (a fraction of the period), got {delay:g}")
@@ -131,8 +176,12 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
     d = t.table("disturbance", {})
     events = []
     for ev in (d.tables("force") if d.has("force") and d.raw("force") else []):
-        events.append(ForceEvent(t_on=ev.float("t_on_s", nonnegative=True),
-                                 amplitude_a=ev.float("amplitude_a"),
+        if ev.has("amplitude_a") == ev.has("amplitude_fraction"):
+            raise ev.error("amplitude_fraction", "give one of amplitude_fraction (x the plant's current limit) "
+                                                 "or amplitude_a (A)")
+        amp = ev.float("amplitude_a") if ev.has("amplitude_a") else i_max * ev.float("amplitude_fraction", min=-1.0,
+                                                                                     max=1.0)
+        events.append(ForceEvent(t_on=ev.float("t_on_s", nonnegative=True), amplitude_a=amp,
                                  t_off=ev.float("t_off_s", math.inf) if ev.has("t_off_s") else math.inf))
     dist = Disturbance.from_runout(spec.runout, rro=d.bool("rro", False), nrro=d.bool("nrro", False),
                                    noise=d.bool("sensor_noise", True), force=tuple(events),
@@ -142,7 +191,14 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
         plant=spec, rate_hz=float(rate), duration_s=0.0, delay_fraction=delay,
         seed=t.int("seed", 0, min=0), trajectory_kind=kind, trajectory_table=tt,
         disturbance=dist, pes_skip_revs=t.int("pes_skip_revs", 0, min=0), nominal_plant=nominal)
-    dur = duration_s or t.float("duration_s", nonnegative=True)
+    if t.has("duration_s") and t.has("duration_revs"):
+        raise t.error("duration_revs", "give either duration_s or duration_revs, not both")
+    if duration_s:
+        dur = duration_s
+    elif t.has("duration_revs"):
+        dur = t.float("duration_revs", positive=True, max=1e6) / spec.spindle_hz
+    else:
+        dur = t.float("duration_s", nonnegative=True)
     if dur == 0.0:
         if kind != "workload":
             raise t.error("duration_s", "must be > 0 (0 means 'the workload's own length', workloads only)")

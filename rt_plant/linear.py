@@ -139,19 +139,3 @@ class SplitGamma:
             else:                     # double integrator
                 g2[i] = s
                 g1[i] = 0.5 * s * s
-
-
-def discrete_response(P, G, n0, n1, f_hz, T) -> np.ndarray:
-    """Frequency response of the discretised blocks at z = e^{j 2 pi f T}.
-
-    ``P`` = (P11, P12, P21, P22), ``G`` = (G1, G2), each an array over blocks.
-    G_d(z) = sum_b [n0 n1] (z I - Phi_b)^{-1} Gamma_b.
-    """
-    z = np.exp(2j * np.pi * np.asarray(f_hz, float) * T)[:, None]
-    P11, P12, P21, P22 = (np.asarray(x)[None, :] for x in P)
-    G1, G2 = (np.asarray(x)[None, :] for x in G)
-    a, b, c, d = z - P11, -P12, -P21, z - P22
-    det = a * d - b * c
-    x1 = (d * G1 - b * G2) / det
-    x2 = (-c * G1 + a * G2) / det
-    return (np.asarray(n0)[None, :] * x1 + np.asarray(n1)[None, :] * x2).sum(axis=1)

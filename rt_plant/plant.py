@@ -23,7 +23,15 @@ Mathematics (eq. (1) of the paper, the linear part replaced by the identified mo
 * pivot hysteresis: Dahl model of order 1, dF/dx = sigma (1 - F/f_c sgn(dx)), integrated
   exactly over each period's (monotone) rigid-body displacement dx:
   F <- s f_c + (F - s f_c) exp(-sigma |dx| / f_c), s = sgn(dx);
-* the amplifier saturates the command at +/- ``current_limit`` (counted by the caller).
+* the amplifier saturates the command at +/- ``current_limit`` (counted by the caller);
+* the plant's input delay d (``input_delay_s`` of the plant file): command k switches the
+  input n periods later at the fraction f, tau + d/T = n + f (:mod:`rt_plant.delay`: a
+  ring of the commands in flight at the top of :meth:`Plant.step`, before the linear
+  update, which then sees the switch of this period as (u_old, u_new, f));
+* the friction's section (``rigid``) is the rigid body or, on a plant without one, the
+  pivot spring (the lowest mode): there the stick test includes the spring's force
+  -alpha0 x1 (current-equivalent) and a stuck pivot gets the input alpha0 x1 that holds
+  it (x1'' = 0), which is 0 for a rigid body (docs/decisions.md D17).
 
 Generic over its numeric state. The same :meth:`Plant.step` runs on plain floats (one
 plant, for the real-time loop) and on numpy arrays of shape (n_runs,) (a batch of
@@ -44,9 +52,10 @@ import numpy as np
 
 from hdd_hil.ops import ARRAY_OPS, FLOAT_OPS
 
+from .delay import CommandDelay, split_delay
 from .disturbance import Disturbance, force_at, nrro_filters
 from .linear import SplitGamma, gamma, zoh
-from .spec import PlantSpec
+from .spec import PlantSpec, pivot_index
 
 
 FORCE_NOISE_STREAM = 1000   #: SeedSequence([seed, 1000]): the force-noise stream
@@ -57,7 +66,8 @@ class PlantParams:
     """Numeric parameters of one plant (floats) or of a batch (arrays of shape (n,)).
 
     Per block b: alpha0[b], alpha1[b], n0[b], n1[b]; friction, hysteresis and the
-    amplifier limit. ``rigid`` is the index of the rigid-body block (pole at 0).
+    amplifier limit. ``rigid`` is the index of the block the friction acts on: the rigid
+    body (pole at 0) or, without one, the pivot spring (the lowest mode).
     """
 
     alpha0: list
@@ -75,13 +85,9 @@ class PlantParams:
 
     @classmethod
     def nominal(cls, spec: PlantSpec) -> "PlantParams":
-        rigid = [i for i, b in enumerate(spec.blocks) if b.alpha0 == 0.0]
-        if len(rigid) != 1:
-            raise ValueError(f"{spec.path}: a VCM plant needs exactly one rigid-body section "
-                             f"(a pole at the origin), found {len(rigid)}")
         h = spec.hysteresis
         return cls(alpha0=[b.alpha0 for b in spec.blocks], alpha1=[b.alpha1 for b in spec.blocks],
-                   n0=[b.n0 for b in spec.blocks], n1=[b.n1 for b in spec.blocks], rigid=rigid[0],
+                   n0=[b.n0 for b in spec.blocks], n1=[b.n1 for b in spec.blocks], rigid=pivot_index(spec.blocks),
                    viscous=spec.friction.viscous, coulomb=spec.friction.coulomb,
                    stick_velocity=spec.friction.stick_velocity,
                    hyst_fc=h.f_c if h.model == "dahl" else 0.0,
@@ -129,7 +135,11 @@ class Plant:
         a0 = np.array([np.broadcast_to(v, self._shape()) for v in p.alpha0], float)
         a1 = np.array([np.broadcast_to(v, self._shape()) for v in p.alpha1], float)
         P11, P12, P21, P22, G1, G2 = zoh(a0, a1, self.dt)
-        H1, H2 = gamma(a0, a1, (1.0 - self.delay_fraction) * self.dt)
+        # the input delay: command k switches in period k + n at f (f = delay_fraction without it)
+        self.input_delay_s = float(spec.input_delay_s)
+        self._fifo = CommandDelay(self.delay_fraction, self.input_delay_s, self.dt) if self.input_delay_s else None
+        _, self._tau_fixed = split_delay(self.delay_fraction, self.input_delay_s, self.dt)
+        H1, H2 = gamma(a0, a1, (1.0 - self._tau_fixed) * self.dt)
         conv = self._convert
         self._coef = [tuple(conv(M[b]) for M in (P11, P12, P21, P22, G1, G2)) for b in range(nb)]
         self._P = (P11, P12, P21, P22)
@@ -152,14 +162,20 @@ class Plant:
         self._h_stale = False   # True while h1, h2 hold a per-step tau's H, not the fixed one
         # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_hil.ops)
         c = self._ops.const
-        self._tau = (c(self.delay_fraction), c(1.0 - self.delay_fraction))
+        self._tau = (c(self._tau_fixed), c(1.0 - self._tau_fixed))
         self._zero, self._one = c(0.0), c(1.0)
         self._ilim_neg = -p.current_limit
         self._neg_sigma = -p.hyst_sigma
         rb = p.rigid
         n0r, n1r = self._c[rb]
-        # rigid-body velocity y_r' = n0 x2 + n1 x2', x2' = -alpha1 x2 (+ w, not counted)
+        # rigid-body velocity y_r' = n0 x2 + n1 x2', x2' = -alpha1 x2 (+ w, not counted);
+        # a pivot spring: x2' = -alpha0 x1 - alpha1 x2 + w, its -n1 alpha0 x1 part in _rv1
         self._rv = n0r - n1r * conv(np.broadcast_to(p.alpha1[rb], self._shape()))
+        a0r = conv(np.broadcast_to(p.alpha0[rb], self._shape()))
+        self._spring = bool(np.any(np.asarray(p.alpha0[rb]) != 0.0))
+        self._k_spring = a0r                       # alpha0 of the pivot: its force is -alpha0 x1
+        self._rv1 = -n1r * a0r
+        self._rv1_on = self._spring and bool(np.any(np.asarray(n1r) != 0.0))
         # Karnopp stick band: at least the velocity change that A_f makes in one period
         # (|n0_r| A_f T), else a plain Sign(v) would reverse v every sample (chatter).
         self._v_band = np.maximum(p.stick_velocity, np.abs(n0r) * np.asarray(p.coulomb) * self.dt)
@@ -240,6 +256,8 @@ class Plant:
         self.z1 = [z() for _ in self._nrro]
         self.z2 = [z() for _ in self._nrro]
         self.u_old = z()
+        if self._fifo is not None:
+            self._fifo.reset()
         self.F_hys = z()
         self.y = z()
         self.y_r = z()
@@ -274,7 +292,13 @@ class Plant:
         ops = self._ops
         p = self.params
         dt = self.dt
-        if tau is None or tau == self.delay_fraction:
+        fifo = self._fifo
+        if fifo is not None:        # the input delay: the switch of this period, and when
+            fifo.push(self.k, ops.clip(u, self._ilim_neg, p.current_limit), tau)
+            u, tau = fifo.pop(self.k)
+            if u is None:           # nothing switches in this period: hold
+                u, tau = self.u_old, None
+        if tau is None or tau == self._tau_fixed:
             if self._h_stale:   # an earlier per-step tau overwrote H: back to H(delay_fraction)
                 self.h1[:], self.h2[:] = self._h1_fixed, self._h2_fixed
                 self._h_stale = False
@@ -295,15 +319,25 @@ class Plant:
         x1, x2 = self.x1, self.x2
         # forces at the tick, held over the period; v = rigid-body velocity
         v = self._rv * x2[rb]
+        if self._rv1_on:
+            v = v + self._rv1 * x1[rb]
         F_hys = self.F_hys
         F_v = p.viscous * v
         applied = u_old * tau + u_new * tau_c + f_d - F_hys - F_v
         A_f = p.coulomb
         slow = abs(v) < self._v_band
-        stuck = slow & (abs(applied) <= A_f)                        # Karnopp: pivot sticks
-        F_c = A_f * ops.copysign(self._one, ops.where(slow, applied, v))   # A_f Sign(y'), eq. (1)
-        on = self._one - stuck
-        w = (u_old + f_d - F_hys - F_v - F_c) * on                  # eq. (1) input, A
+        if self._spring:            # a pivot spring: its force -alpha0 x1 acts on the pivot too
+            hold = self._k_spring * x1[rb]
+            net = applied - hold
+            stuck = slow & (abs(net) <= A_f)                        # Karnopp: pivot sticks
+            F_c = A_f * ops.copysign(self._one, ops.where(slow, net, v))
+            on = self._one - stuck
+            w = (u_old + f_d - F_hys - F_v - F_c) * on + hold * stuck   # stuck: the input that holds it
+        else:
+            stuck = slow & (abs(applied) <= A_f)                    # Karnopp: pivot sticks
+            F_c = A_f * ops.copysign(self._one, ops.where(slow, applied, v))   # A_f Sign(y'), eq. (1)
+            on = self._one - stuck
+            w = (u_old + f_d - F_hys - F_v - F_c) * on              # eq. (1) input, A
         du = (u_new - u_old) * on
         x2[rb] *= on                                                # stuck: no rigid-body velocity
         self.stuck = stuck
@@ -346,7 +380,8 @@ class Plant:
 
     # ------------------------------------------------------------------ analysis
     def discrete_response(self, f_hz) -> np.ndarray:
-        """Frequency response of the ZOH-discretised linear part (one plant)."""
-        from .linear import discrete_response
-        return discrete_response(self._P, self._G, [c[0] for c in self._c], [c[1] for c in self._c],
-                                 f_hz, self.dt)
+        """Frequency response of the ZOH-discretised linear part (one plant), with the
+        plant's input delay and no command delay (:class:`rt_plant.discrete.DiscretePlant`)."""
+        from .discrete import DiscretePlant
+        dp = DiscretePlant.from_params(self.params, self.dt, 0.0, self.input_delay_s)
+        return dp.response_u(np.exp(2j * np.pi * np.asarray(f_hz, float) * self.dt))

@@ -124,10 +124,13 @@ def _mutations(text: str):
 
 
 def _only_user_errors(fn, path) -> None:
+    """Only UserErrors; one line per problem (a plant file reports all of them at once),
+    each naming the file."""
     try:
         fn(path)
     except UserError as exc:
-        assert "\n" not in str(exc)
+        lines = str(exc).splitlines()
+        assert len(lines) == 1 or all(ln.startswith(str(path) + ": ") for ln in lines), str(exc)
 
 
 @pytest.mark.parametrize("loader, src", [
