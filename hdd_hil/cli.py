@@ -181,15 +181,20 @@ def cmd_compare(args) -> int:
 def cmd_robust(args) -> int:
     from tqdm import tqdm
 
-    from rt_controller.robust import robust_run, robust_summary
+    from rt_controller.robust import DEFAULT_PERTURBATION, load_perturbation, robust_run, robust_summary
 
     from .cli_design import checked_setup, margins_line
 
+    if args.perturb and args.cases:
+        raise UserError("give --perturb FILE (random plants) or --cases FILE (explicit plants), not both")
+    model = (load_perturbation(args.cases, expect="cases") if args.cases
+             else load_perturbation(args.perturb or DEFAULT_PERTURBATION, expect="random"))
     scn = _scenario(args)
-    if args.runs < 1:
-        raise UserError(f"--runs {args.runs}: need at least 1 run")
+    runs = len(model.cases) if model.cases else (args.runs or 1000)
+    if args.cases and args.runs:
+        raise UserError(f"--runs {args.runs}: a cases file runs each of its {runs} cases once; drop --runs")
     st = checked_setup(args.controller, scn, args)
-    bar = tqdm(total=scn.n_steps, unit="step", desc=f"{args.controller} x {args.runs} plants",
+    bar = tqdm(total=scn.n_steps, unit="step", desc=f"{args.controller} x {runs} plants",
                disable=args.json, file=sys.stderr)
     last = [0]
 
@@ -197,24 +202,52 @@ def cmd_robust(args) -> int:
         bar.update(k - last[0])
         last[0] = k
 
-    rec, _ = robust_run(scn, args.controller, args.runs, seed=args.seed, progress=progress, setup=st)
+    rec, params = robust_run(scn, args.controller, runs, seed=args.seed, progress=progress, setup=st, model=model)
     bar.update(scn.n_steps - last[0])
     bar.close()
-    doc = robust_summary(scn, rec, args.runs)
+    doc = robust_summary(scn, rec, runs, model=model, setup=st, params=params, margins=True if args.margins else None)
     status = EXIT_OK if doc["passed_runs"] == doc["runs"] else EXIT_VERDICT
     if args.json:
         print_json(doc)
         return status
     print(f"{doc['controller']} on {scn.name} (plant {scn.plant.name}), nominal loop: {margins_line(st.design)}")
+    print(f"  perturbation {model.name} ({model.path}): {model.description}")
     print(f"  {doc['passed_runs']}/{doc['runs']} runs pass the verdict, {doc['stable_runs']} stable "
-          f"({100 * doc['fraction_stable']:.1f} %); plants within gain x{doc['bounds']['gain']}, "
-          f"resonance freq x{doc['bounds']['freq']}, damping x{doc['bounds']['damping']}, friction x{doc['bounds']['friction']}")
+          f"({100 * doc['fraction_stable']:.1f} %)")
     for reason, count in doc["fail_reasons"].items():
         print(f"  {count:6d} x {reason}")
+    rows = doc["per_run"]
+    if model.cases or len(rows) <= 50:
+        print(f"  {'run':>4s} {'case':28s} {'verdict':8s} {'GM dB':>6s} {'PM deg':>6s} {'|S|max':>6s} "
+              f"{'3s PES %':>8s} {'settle ms':>9s}  reason")
+        for r in rows:
+            m = r.get("margins") or {}
+            pes = (r.get("pes") or {}).get("three_sigma_pct_track")
+            stt = r["settle_time_s"]
+            print(f"  {r['run']:4d} {r.get('case', ''):28.28s} {r['verdict']:8s} {_f(m.get('gain_margin_db'), 6, 2)} "
+                  f"{_f(m.get('phase_margin_deg'), 6, 1)} {_f(m.get('sensitivity_peak_db'), 6, 2)} {_f(pes, 8, 2)} "
+                  f"{_f(stt * 1e3 if stt is not None else None, 9, 2)}  {'' if r['verdict'] == 'pass' else r['reason']}")
+    w = doc["worst"]
+    if w:
+        r = rows[w["overall"]]
+        m = r.get("margins") or {}
+        pes = (r.get("pes") or {}).get("three_sigma_pct_track")
+        print(f"  worst case: run {r['run']}{' (' + r['case'] + ')' if 'case' in r else ''}, {r['verdict']}"
+              + (f", GM {m['gain_margin_db']:.2f} dB, PM {m['phase_margin_deg']:.1f} deg, |S|max "
+                 f"{m['sensitivity_peak_db']:.2f} dB" if m else "")
+              + (f", 3 sigma PES {pes:.2f} % of the pitch" if pes is not None and math.isfinite(pes) else "")
+              + ("" if r["verdict"] == "pass" else f": {r['reason']}"))
+        print("  worst by figure: " + ", ".join(f"{k} run {v}" for k, v in w.items() if k != "overall"))
     print(f"  {'index':6s} {'p5':>11s} {'p50':>11s} {'p95':>11s} {'max':>11s}")
     for k, v in doc["indices"].items():
         print(f"  {k:6s} {v['p5']:11.4g} {v['p50']:11.4g} {v['p95']:11.4g} {v['max']:11.4g}")
     return status
+
+
+def _f(v, width: int, digits: int) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return f"{'-':>{width}s}"
+    return f"{v:{width}.{digits}f}"
 
 
 def cmd_demo(args) -> int:
@@ -314,9 +347,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="write compare.md and PNG plots into DIR")
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("robust", help="robust performance verification over N perturbed plants at once")
+    p = sub.add_parser("robust", help="robust performance verification over N perturbed plants at once",
+                       description="Robust verification over perturbed plants stepped together: random plants "
+                                   "from a perturbation file's ranges (--perturb, default: the shipped 'default') "
+                                   "or an explicit list of cases (--cases); per run the verdict, the margins of "
+                                   "its plant, the PES and the settle time, and the worst case.")
     p.add_argument("--controller", required=True, help=ctrl_help)
-    p.add_argument("--runs", type=bounded_runs, default=1000, help="number of plants (default 1000; at most 100000)")
+    p.add_argument("--runs", type=bounded_runs, help="number of random plants (default 1000; at most 100000)")
+    p.add_argument("--perturb", metavar="FILE", help="perturbation file of [[range]] entries, or a shipped name "
+                                                     "(default: default)")
+    p.add_argument("--cases", metavar="FILE", help="perturbation file of [[case]] entries (e.g. cases-example): "
+                                                   "one run per case")
+    p.add_argument("--margins", action="store_true",
+                   help="the margins of every run's plant also beyond 200 runs (slower)")
     p.add_argument("--scenario", default="set2", help="scenario (default set2)")
     p.add_argument("--plant", help="plant file or name (default: the scenario's)")
     p.add_argument("--seed", type=parse_seed, default=0, help="seed of the plant sampling (default 0)")

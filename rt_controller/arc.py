@@ -22,6 +22,12 @@ out of e' during a 5 m/s seek):
   theta_eff = theta_hat + k Proj(Gamma phi_d p) in u_a = -phi_d^T theta_eff (the text below
   (22): theta~ = (theta_hat + k theta_hat') - theta). With k = 0 it is DCARC.
 
+A plant with a pivot spring (no rigid body; its design model 1/(J s^2 + B s + K)): the
+spring force -K y is part of the lumped disturbance theta4 (the regressor is unchanged),
+and the design model's K is fed forward as u_a += K y_d (at the same lead as the model
+compensation): a term of the reference, so the track-following loop (its margins) is
+unchanged, and theta4 adapts only to the spring's error (docs/decisions.md D17).
+
 Command filter: u = F(z) (u_a + u_s) before the amplifier limit, F the chain of notches and
 roll-off chosen by the design layer (rt_controller/design.py, filters.py).
 
@@ -119,13 +125,16 @@ class ARC:
         for i in range(4):
             if not design.theta_min[i] <= th0[i] <= design.theta_max[i]:
                 raise UserError(f"gains: theta0[{i}] = {th0[i]:g} lies outside the plant's bounds "
-                                f"[{design.theta_min[i]:g}, {design.theta_max[i]:g}] (paper-notes item 2)")
+                                f"[{design.theta_min[i]:g}, {design.theta_max[i]:g}] ([design] theta_min, "
+                                "theta_max of the plant file; docs/decisions.md D2)")
         # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_hil.ops)
         c = self._ops.const
         # per parameter: (index, adapted, Gamma_i, theta_min_i, theta_max_i)
         self._channels = tuple((i, gains.gamma[i] != 0.0, c(gains.gamma[i]), c(design.theta_min[i]),
                                 c(design.theta_max[i])) for i in range(4))
         self._T, self._k1, self._k_pi = c(dt), c(gains.k1), c(gains.k_pi)
+        K = getattr(design, "K", 0.0)
+        self._K = c(K) if K else None                           # the pivot spring of the design model
         self._zero, self._one = c(0.0), c(1.0)
         self._minus_k_s = c(-gains.k_s)
         self._ilim, self._ilim_neg = c(i_max), c(-i_max)
@@ -148,7 +157,7 @@ class ARC:
         ops, g, dt = self._ops, self.g, self.dt
         t = k * dt
         y_d, yd_d, _ = self.traj.at(t)                          # y_d, y_d' at the sample (App. I)
-        _, ydl_d, ydd_d = self.traj.at(t + self.lead_s)         # y_d', y_d'' where u will act
+        yl_d, ydl_d, ydd_d = self.traj.at(t + self.lead_s)      # y_d, y_d', y_d'' where u will act
         T, k1, zero = self._T, self._k1, self._zero             # dt, k1, 0 as operands
         e = y - y_d                                             # e = y - y_d
         x2 = (y - self.y_prev) / T                              # x2^: backward difference
@@ -178,6 +187,8 @@ class ARC:
                 u_a = u_a - phi[i] * (th_i + k_pi * gt)         # u_a = -phi^T theta_eff, (21)
             # eq. (6) + P1 of (8); the clip also does Proj's part of the update (module doc)
             th[i] = clip(th_i + T * gt, lo, hi)
+        if self._K is not None:
+            u_a = u_a + self._K * yl_d                          # the pivot spring, fed forward (module doc)
         if g.robust == "ks":
             u_s = self._minus_k_s * p                           # u_s = -k_s p (Sec. IV.B)
         else:

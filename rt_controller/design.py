@@ -557,7 +557,19 @@ class _Search:
             return c if c is not None and _score(c[3], self.rules.req) >= 0 else None
         c_lo = passes(f_lo)
         if c_lo is None:
-            return None
+            # the lowest crossover fails (a pivot spring near it: the loop's crossover below or
+            # on the spring mode): scan down from the top for a passing crossover to bisect from
+            f, above = f_hi, None
+            while f > f_lo:
+                c_lo = passes(f)
+                if c_lo is not None:
+                    break
+                above, f = f, f * 0.7
+            if c_lo is None:
+                return None
+            if above is None:
+                return f, c_lo
+            f_lo, f_hi = f, above
         c_hi = passes(f_hi)
         if c_hi is not None:
             return f_hi, c_hi

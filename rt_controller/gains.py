@@ -140,6 +140,15 @@ def controller_setup(controller: str, scn, gains: str | Table | None = None,
     params = dsg.params if over is None else _merge(dsg.params, over)
     table = Table(params, over.path if over is not None else Path("<design>"), "")
     g = msc_gains(table) if name == "msc" else adaptive_gains(table, name)
+    if name != "msc":
+        d = spec.design
+        for i, v in enumerate(g.theta0):
+            if not d.theta_min[i] <= v <= d.theta_max[i]:
+                src = f"{over.path}: key 'adaptive.theta0'" if over is not None and "theta0" in \
+                    over.data.get("adaptive", {}) else "the design's theta0"
+                raise UserError(f"{src}: theta0[{i}] = {v:g} lies outside the bounds of plant {spec.name} "
+                                f"[{d.theta_min[i]:g}, {d.theta_max[i]:g}] ({spec.path}: [design] theta_min, "
+                                "theta_max; docs/decisions.md D2)")
     sections = _filters(over, dsg.sections, scn.rate_hz)
     if over is not None:
         src = f"designed, overridden by {over.path.name}"

@@ -12,7 +12,9 @@ e_r = target - y, the head velocity v and the acceleration limit a_max:
 
 with 0 < alpha < 1 the acceleration discount that makes the profile followable
 despite back-EMF and the un-modelled dynamics. The current is u = J a_cmd + B v (the
-simple model (3) with its nominal J, B).
+simple model (3) with its nominal J, B), plus K y on a plant with a pivot spring (its
+design model 1/(J s^2 + B s + K): without it PTOS comes to rest where the spring's pull
+balances the profile, K D / (J w_n^2) short of the target; docs/decisions.md D17).
 
 Switching rule (documented choice): from seek to track following once the head is
 within ``switch_tracks`` of the target and slower than ``switch_velocity``; latched
@@ -22,7 +24,8 @@ feedback at the same 500 Hz crossover,
     u = k_s (k1 e_r - v) + I,     I[k+1] = I[k] + T k_s k1 k_i e_r,
 
 with the integrator starting empty at the switch (a bumpless preset to the last PTOS
-command would leave the deceleration current in the integrator, a slow tail). The
+command would leave the deceleration current in the integrator, a slow tail), or, with a
+pivot spring, at K x the target: the current that holds the head there. The
 velocity is the same backward difference as the ARC family uses. Generic over floats
 and arrays (the batch); mode is per run.
 """
@@ -84,6 +87,7 @@ class MSC:
         # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_hil.ops)
         c = self._ops.const
         self._T, self._J, self._B, self._one, self._zero = c(dt), c(design.J), c(design.B), c(1.0), c(0.0)
+        self._K = c(getattr(design, "K", 0.0)) if getattr(design, "K", 0.0) else None   # pivot spring
         self._k1_k2, self._k2p, self._y_l = c(self.k1p / self.k2p), c(self.k2p), c(self.y_l)
         self._2alpha_a, self._a_k2 = c(2.0 * gains.alpha * self.a_max), c(self.a_max / self.k2p)
         self._a_max, self._a_min = c(self.a_max), c(-self.a_max)
@@ -125,10 +129,13 @@ class MSC:
         f = ops.where(mag <= y_l, lin, nonlin)
         a_cmd = ops.clip(self._k2p * (f - v), self._a_min, self._a_max)
         u_seek = self._J * a_cmd + self._B * v
+        if self._K is not None:
+            u_seek = u_seek + self._K * y                        # the pivot spring's pull
         # linear track following (PI + lead on e_r), bumpless at the switch
         switch = (mag < self._switch_dist) & (abs(v) < self._switch_v) & ops.logical_not(self.following)
         u_fb = self._k_s * (self._k1 * e_r - v)
-        self.I = ops.where(switch, self._zero, self.I)          # integrator starts empty at the switch
+        self.I = ops.where(switch, self._zero if self._K is None else self._K * target, self.I)   # empty at the switch
+        #                                                        (a pivot spring: K x target, its holding current)
         self.following = self.following | switch
         u = ops.where(self.following, u_fb + self.I, u_seek)
         self.I = ops.where(self.following, self.I + self._k_int * e_r, self.I)   # I += T k_s k1 k_i e_r

@@ -1,71 +1,351 @@
 """Robust performance verification at scale: many perturbed plants, one batch.
 
 The paper verifies a controller designed on the simple model in closed loop with the
-comprehensive model. Here that is done for N plants at once, sampled within their
-bounds (seeded):
+comprehensive model. Here that is done for N plants at once, each the scenario's plant
+changed as a *perturbation file* says (TOML under ``rt_controller/perturbations/`` or any
+path; format in docs/plant-files.md, "Perturbation files"):
 
-    plant gain        x U(0.8, 1.2)        (all sections' residues n0, n1)
-    resonance freq    x U(0.9, 1.1)        (each resonant section independently)
-    resonance damping x U(0.5, 1.5)
-    Coulomb friction  x U(0, 2)
+* ``[[range]]`` entries: random plants, each factor drawn uniformly within ``scale``
+  (seeded), for ``sections`` "all", "modes" (the sections with a natural frequency), a
+  list of section indices or ``{above_hz, below_hz}``, ``correlated`` (one draw for every
+  selected section) or independent (one each); ``what``: ``gain`` (the sections' residues
+  n0, n1), ``freq`` (the natural frequency, damping ratio kept), ``damping`` (the damping
+  ratio) or ``friction`` (the Coulomb level). The default file is the model this module
+  hard-coded until issue 12: gain x U(0.8, 1.2), each mode's frequency x U(0.9, 1.1),
+  damping x U(0.5, 1.5), friction x U(0, 2); drawn in the same order from the same seed.
+* ``[[case]]`` entries: an explicit list of plants, each a list of ``change`` s (the same
+  keys with one ``scale``), e.g. every mode 5 % lower, a modal gain's sign flipped.
 
 The N closed loops are stepped *together*: the plant's and the controller's state are
 numpy arrays of shape (N,), stepped by the very same ``Plant.step`` and
 ``controller.step`` that ``simulate`` uses on floats (no batched copy of the math).
 Run j of a batch equals ``simulate`` of ``params.select(j)`` with seed ``seeds[j]``.
+
+The report per run (case): the verdict, the margins of the loop on *that* plant
+(:func:`rt_controller.design.evaluate` on ``DiscretePlant.from_params(params.select(j))``),
+the settled PES and the settle time; and the worst case.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from hdd_hil.config import Table, load_toml
+from hdd_hil.errors import UserError
+from rt_plant.discrete import DiscretePlant
 from rt_plant.plant import PlantParams
 
 from .indices import performance_indices
 from .scenario import Scenario
-from .simulate import DIVERGE_M, Record, following_windows, run_closed_loop
+from .simulate import DIVERGE_M, Record, following_windows, pes_statistics_of, run_closed_loop
 from .verdict import judge
 
-BOUNDS = {"gain": (0.8, 1.2), "freq": (0.9, 1.1), "damping": (0.5, 1.5), "friction": (0.0, 2.0)}
+PERTURB_DIR = Path(__file__).parent / "perturbations"
+DEFAULT_PERTURBATION = "default"
+WHATS = ("gain", "freq", "damping", "friction")
+#: margins are computed per run up to this many runs unless asked (``margins=True``)
+MARGINS_MAX_RUNS = 200
+
+EXAMPLES = {
+    "name": 'name = "my-cases"',
+    "description": 'description = "modes -5 %, gain +10 %"',
+    "range": '[[range]] what = "freq"',
+    "range[].what": 'what = "freq"               # gain, freq, damping or friction',
+    "range[].sections": 'sections = "modes"          # "all", "modes", [1, 3] or { above_hz = 3000.0 }',
+    "range[].scale": "scale = [0.9, 1.1]           # the factor's uniform range",
+    "range[].correlated": "correlated = false          # one factor for every selected section (true) or one each",
+    "case": '[[case]] name = "modes -5 %"',
+    "case[].name": 'name = "modes -5 %"',
+    "case[].change": 'change = [ { what = "freq", sections = "modes", scale = 0.95 } ]',
+    "case[].change[].what": 'what = "freq"               # gain, freq, damping or friction',
+    "case[].change[].sections": 'sections = "modes"          # "all", "modes", [1, 3] or { above_hz = 3000.0 }',
+    "case[].change[].scale": "scale = 0.95                # the factor",
+}
 
 
-def sample_params(scn: Scenario, n: int, seed: int = 0) -> PlantParams:
-    """N plants sampled within :data:`BOUNDS` around the scenario's plant."""
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xB0B]))
-    nom = PlantParams.nominal(scn.plant)
-    gain = rng.uniform(*BOUNDS["gain"], n)
+# ----------------------------------------------------------------------------- the file
+@dataclass(frozen=True)
+class Change:
+    """One factor on some sections (or on the friction): a fixed ``scale`` (a case) or a
+    uniform range ``(lo, hi)`` (a random model)."""
+
+    what: str
+    sections: object            # "all", "modes", tuple of indices, or (above_hz, below_hz)
+    scale: object               # float, or (lo, hi)
+    correlated: bool = True
+    key: str = ""               # where it is in the file (for errors)
+
+    def selected(self, spec, path: str) -> list[int]:
+        """The section indices this change applies to on ``spec``."""
+        blocks = spec.blocks
+        freq = [math.sqrt(b.alpha0) / (2 * math.pi) for b in blocks]
+        has_f = [b.alpha0 > 0 for b in blocks]
+        sel = self.sections
+        if self.what == "friction":
+            return []
+        if sel == "all":
+            out = list(range(len(blocks)))
+        elif sel == "modes":
+            out = [i for i in range(len(blocks)) if has_f[i]]
+        elif isinstance(sel, tuple) and sel and sel[0] == "band":
+            lo, hi = sel[1], sel[2]
+            out = [i for i in range(len(blocks)) if has_f[i] and lo < freq[i] < hi]
+        else:
+            out = list(sel)
+            bad = [i for i in out if not 0 <= i < len(blocks)]
+            if bad:
+                raise UserError(f"{path}: key '{self.key}.sections': section {bad[0]} does not exist on plant "
+                                f"{spec.name} (sections 0 .. {len(blocks) - 1}; `hdd-hil frf --plant` lists them)")
+        if self.what in ("freq", "damping"):
+            rigid = [i for i in out if not has_f[i]]
+            if rigid and not (sel == "all"):
+                raise UserError(f"{path}: key '{self.key}.sections': section {rigid[0]} of {spec.name} is the rigid "
+                                f"body: it has no {'frequency' if self.what == 'freq' else 'damping'}")
+            out = [i for i in out if has_f[i]]
+        return out
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """A perturbation file: random ``ranges`` or explicit ``cases`` (name, changes)."""
+
+    name: str
+    path: str
+    description: str
+    ranges: tuple = ()
+    cases: tuple = ()           # ((name, (Change, ...)), ...)
+
+    @property
+    def kind(self) -> str:
+        return "cases" if self.cases else "random"
+
+    def as_dict(self) -> dict:
+        def ch(c):
+            d = {"what": c.what, "scale": list(c.scale) if isinstance(c.scale, tuple) else c.scale}
+            if c.what != "friction":
+                s = c.sections
+                d["sections"] = ({"above_hz": s[1], "below_hz": s[2]} if isinstance(s, tuple) and s and s[0] == "band"
+                                 else list(s) if isinstance(s, tuple) else s)
+            if isinstance(c.scale, tuple):
+                d["correlated"] = c.correlated
+            return d
+        out = {"name": self.name, "path": self.path, "kind": self.kind, "description": self.description}
+        if self.cases:
+            out["cases"] = [{"name": n, "change": [ch(c) for c in cs]} for n, cs in self.cases]
+        else:
+            out["ranges"] = [ch(c) for c in self.ranges]
+        return out
+
+
+def resolve_perturbation_path(name_or_path: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or "/" in name_or_path:
+        return p
+    cand = PERTURB_DIR / f"{name_or_path}.toml"
+    if not cand.exists():
+        shipped = ", ".join(sorted(q.stem for q in PERTURB_DIR.glob("*.toml")))
+        raise UserError(f"perturbation {name_or_path!r}: no such file or shipped perturbation file (shipped: {shipped})")
+    return cand
+
+
+def load_perturbation(name_or_path: str, expect: str | None = None) -> Perturbation:
+    """A perturbation file (module doc), every problem reported at once. ``expect``:
+    "random" (``--perturb``) or "cases" (``--cases``)."""
+    path = resolve_perturbation_path(name_or_path)
+    t = load_toml(path)
+    pm = t.parsed_all(_parse, examples=EXAMPLES)
+    if expect == "random" and not pm.ranges:
+        raise UserError(f"{path}: --perturb takes a file of [[range]] entries (random plants); this one lists "
+                        "[[case]] entries: give it with --cases")
+    if expect == "cases" and not pm.cases:
+        raise UserError(f"{path}: --cases takes a file of [[case]] entries; this one lists [[range]] entries "
+                        "(random plants): give it with --perturb")
+    return pm
+
+
+def _change(t: Table, ranged: bool) -> Change:
+    what = t.str("what", choices=WHATS)
+    sections: object = "all"
+    if what == "friction" and t.has("sections"):
+        t.raw("sections")
+        t.problem("sections", "the friction (the Coulomb level) takes no sections")
+    if what != "friction" and t.has("sections"):
+        raw = t.raw("sections")
+        if isinstance(raw, str):
+            if raw not in ("all", "modes"):
+                t.problem("sections", f"{raw!r}: expected \"all\", \"modes\", a list of section indices or "
+                                      "{ above_hz = F, below_hz = F }")
+            sections = raw
+        elif isinstance(raw, list):
+            if not raw or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in raw):
+                t.problem("sections", f"expected a non-empty list of section indices (integers >= 0), got {raw!r}")
+            sections = tuple(i for i in raw if isinstance(i, int))
+        elif isinstance(raw, dict):
+            band = t.table("sections")
+            lo = band.float("above_hz", 0.0, nonnegative=True)
+            hi = band.float("below_hz", math.inf, positive=True) if band.has("below_hz") else math.inf
+            if not lo < hi:
+                band.problem("above_hz", f"above_hz {lo:g} must lie below below_hz {hi:g}")
+            sections = ("band", lo, hi)
+        else:
+            t.problem("sections", f"expected \"all\", \"modes\", a list of indices or a table, got {raw!r}")
+    elif what != "friction":
+        t.raw("sections", "all")
+    if ranged:
+        sc = t.floats("scale", length=2)
+        lo, hi = sc
+        if not lo <= hi:
+            t.problem("scale", f"expected [lo, hi] with lo <= hi, got {sc}")
+        if what in ("freq", "damping") and not lo > 0:
+            t.problem("scale", f"a {what} factor must be > 0, got {lo:g}")
+        if what == "friction" and lo < 0:
+            t.problem("scale", f"a friction factor must be >= 0, got {lo:g}")
+        correlated = t.bool("correlated", what in ("gain", "friction"))
+        return Change(what, sections, (lo, hi), correlated, t.prefix)
+    sc = t.float("scale")
+    if what in ("freq", "damping") and not sc > 0:
+        t.problem("scale", f"a {what} factor must be > 0, got {sc:g}")
+    if what == "friction" and sc < 0:
+        t.problem("scale", f"a friction factor must be >= 0, got {sc:g}")
+    if what == "gain" and sc == 0:
+        t.problem("scale", "a gain factor of 0 removes the sections (a sign flip is -1)")
+    return Change(what, sections, float(sc), True, t.prefix)
+
+
+def _parse(t: Table) -> Perturbation:
+    name = t.str("name", t.path.stem)
+    desc = t.str("description", "")
+    has_r, has_c = t.has("range"), t.has("case")
+    if has_r == has_c:
+        t.problem("range" if not has_r else "case", "a perturbation file lists either [[range]] entries (random "
+                                                    "plants) or [[case]] entries (explicit plants), one of the two")
+        return Perturbation(name, str(t.path), desc)
+    if has_r:
+        ranges = tuple(_change(r, True) for r in t.tables("range"))
+        return Perturbation(name, str(t.path), desc, ranges=ranges)
+    cases = []
+    for i, c in enumerate(t.tables("case")):
+        changes = tuple(_change(x, False) for x in (c.tables("change") if c.has("change") else []))
+        cases.append((c.str("name", f"case {i}"), changes))
+    if not cases:
+        t.problem("case", "at least one case is needed")
+    return Perturbation(name, str(t.path), desc, cases=tuple(cases))
+
+
+# ----------------------------------------------------------------------------- the plants
+def _params(nom: PlantParams, n: int, fg, ff, fd, fc) -> PlantParams:
+    """The batch: nominal sections times the factors (per section arrays, or None: nominal).
+
+    w = sqrt(alpha0) ff, zeta = alpha1 / (2 sqrt(alpha0)) fd, alpha0 = w^2, alpha1 = 2 zeta w
+    (the natural frequency and the damping ratio scaled), n0, n1 x fg, Coulomb x fc."""
     a0, a1, n0, n1 = [], [], [], []
     for b in range(len(nom.alpha0)):
-        if b == nom.rigid:
+        if ff[b] is None and fd[b] is None:
             a0.append(np.full(n, nom.alpha0[b]))
             a1.append(np.full(n, nom.alpha1[b]))
+        elif ff[b] is None:                       # damping only: alpha0 exact, alpha1 x the factor
+            a0.append(np.full(n, nom.alpha0[b]))
+            a1.append(np.broadcast_to(nom.alpha1[b] * fd[b], (n,)).astype(float))
         else:
-            w = math.sqrt(nom.alpha0[b]) * rng.uniform(*BOUNDS["freq"], n)
-            zeta = nom.alpha1[b] / (2.0 * math.sqrt(nom.alpha0[b])) * rng.uniform(*BOUNDS["damping"], n)
-            a0.append(w * w)
-            a1.append(2.0 * zeta * w)
-        n0.append(nom.n0[b] * gain)
-        n1.append(nom.n1[b] * gain)
-    friction = nom.coulomb * rng.uniform(*BOUNDS["friction"], n)
+            w = math.sqrt(nom.alpha0[b]) * ff[b]
+            zeta = nom.alpha1[b] / (2.0 * math.sqrt(nom.alpha0[b])) * (fd[b] if fd[b] is not None else 1.0)
+            a0.append(np.broadcast_to(w * w, (n,)).astype(float))
+            a1.append(np.broadcast_to(2.0 * zeta * w, (n,)).astype(float))
+        g = fg[b] if fg[b] is not None else 1.0
+        n0.append(np.broadcast_to(nom.n0[b] * g, (n,)).astype(float))
+        n1.append(np.broadcast_to(nom.n1[b] * g, (n,)).astype(float))
+    friction = np.broadcast_to(nom.coulomb * (fc if fc is not None else 1.0), (n,)).astype(float)
     return PlantParams(alpha0=a0, alpha1=a1, n0=n0, n1=n1, rigid=nom.rigid, viscous=np.full(n, nom.viscous),
                        coulomb=friction, stick_velocity=np.full(n, nom.stick_velocity),
                        hyst_fc=np.full(n, nom.hyst_fc), hyst_sigma=np.full(n, nom.hyst_sigma),
                        current_limit=np.full(n, nom.current_limit), n_runs=n)
 
 
+def _mul(slot, b, v):
+    slot[b] = v if slot[b] is None else slot[b] * v
+
+
+def sample_params(scn: Scenario, n: int, seed: int = 0, model: Perturbation | None = None) -> PlantParams:
+    """N plants drawn from the random ``model`` (default: the default file) around the
+    scenario's plant. Draw order: the correlated ranges (and the friction) listed before
+    the first independent one, in file order; then the independent ones section by section
+    (in file order within a section); then the remaining correlated ones."""
+    model = model or load_perturbation(DEFAULT_PERTURBATION)
+    if not model.ranges:
+        raise UserError(f"{model.path}: no [[range]] entries to draw random plants from (a cases file: --cases)")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xB0B]))
+    nom = PlantParams.nominal(scn.plant)
+    nb = len(nom.alpha0)
+    slots = {w: [None] * nb for w in ("gain", "freq", "damping")}
+    fc = [None]
+    sel = [r.selected(scn.plant, model.path) for r in model.ranges]
+    per = [i for i, r in enumerate(model.ranges) if not r.correlated and r.what != "friction"]
+    first = per[0] if per else len(model.ranges)
+
+    def draw_global(i):
+        r = model.ranges[i]
+        v = rng.uniform(*r.scale, n)
+        if r.what == "friction":
+            fc[0] = v if fc[0] is None else fc[0] * v
+        else:
+            for b in sel[i]:
+                _mul(slots[r.what], b, v)
+    for i in range(first):
+        if i not in per:
+            draw_global(i)
+    for b in range(nb):
+        for i in per:
+            if b in sel[i]:
+                _mul(slots[model.ranges[i].what], b, rng.uniform(*model.ranges[i].scale, n))
+    for i in range(first, len(model.ranges)):
+        if i not in per:
+            draw_global(i)
+    return _params(nom, n, slots["gain"], slots["freq"], slots["damping"], fc[0])
+
+
+def case_params(scn: Scenario, model: Perturbation) -> PlantParams:
+    """One plant per case of ``model``, in order."""
+    nom = PlantParams.nominal(scn.plant)
+    nb, n = len(nom.alpha0), len(model.cases)
+    slots = {w: [np.ones(n) for _ in range(nb)] for w in ("gain", "freq", "damping")}
+    used = {w: [False] * nb for w in slots}
+    fc, fc_used = np.ones(n), False
+    for j, (_, changes) in enumerate(model.cases):
+        for c in changes:
+            if c.what == "friction":
+                fc[j] *= c.scale
+                fc_used = True
+                continue
+            for b in c.selected(scn.plant, model.path):
+                slots[c.what][b][j] *= c.scale
+                used[c.what][b] = True
+    pick = {w: [slots[w][b] if used[w][b] else None for b in range(nb)] for w in slots}
+    return _params(nom, n, pick["gain"], pick["freq"], pick["damping"], fc if fc_used else None)
+
+
 def run_seeds(scn: Scenario, n: int) -> list[int]:
     return [scn.seed * 100_003 + j for j in range(n)]
 
 
-def robust_run(scn: Scenario, controller: str, n: int, seed: int = 0, progress=None,
-               setup=None) -> tuple[Record, PlantParams]:
-    params = sample_params(scn, n, seed)
+def robust_run(scn: Scenario, controller: str, n: int | None = None, seed: int = 0, progress=None,
+               setup=None, model: Perturbation | None = None) -> tuple[Record, PlantParams]:
+    """The batch: ``n`` random plants of ``model`` (default file), or every case of a cases file."""
+    if model is not None and model.cases:
+        params = case_params(scn, model)
+        n = params.n_runs
+    else:
+        if n is None:
+            raise UserError("a random perturbation model needs --runs N")
+        params = sample_params(scn, n, seed, model)
     rec = run_closed_loop(scn, controller, params=params, seeds=run_seeds(scn, n), progress=progress,
                           full_record=False, setup=setup)
     return rec, params
 
 
+# ----------------------------------------------------------------------------- the report
 def run_verdicts(scn: Scenario, rec: Record) -> list[dict]:
     """The verdict (rt_controller.verdict) of every run of a batch."""
     wins, starts = following_windows(scn, rec.y_m.shape[0], rec.dt)
@@ -88,7 +368,67 @@ def batch_indices(rec: Record, unstable=None) -> dict:
     return {k: np.where(bad, np.nan, np.asarray(v, float)) for k, v in idx.items()}
 
 
-def robust_summary(scn: Scenario, rec: Record, n: int) -> dict:
+def case_margins(scn: Scenario, setup, params: PlantParams, j: int) -> dict:
+    """The margins of the loop that ran (law and command filter of ``setup``) on run j's plant."""
+    from .design import Loop
+
+    dp = DiscretePlant.from_params(params.select(j), scn.dt, scn.delay_fraction, scn.plant.input_delay_s)
+    m = Loop(dp, setup.design.law, setup.sections).margins()
+    req = setup.design.requirements
+    return {"crossover_hz": m.crossover_hz, "gain_margin_db": m.gain_margin_db,
+            "lower_gain_margin_db": m.lower_gain_margin_db, "phase_margin_deg": m.phase_margin_deg,
+            "sensitivity_peak_db": m.sensitivity_peak_db, "closed_loop_stable": m.closed_loop_stable,
+            "max_pole_radius": m.max_pole_radius, "meets_requirements": not m.failures(req),
+            "failures": m.failures(req), "slack": _slack(m, req)}
+
+
+def _slack(m, req) -> float:
+    """How far inside the requirements (the smallest normalised slack; < 0 outside)."""
+    if not m.closed_loop_stable:
+        return -math.inf
+    vals = [(m.gain_margin_db - req.gain_margin_db) / req.gain_margin_db,
+            (m.phase_margin_deg - req.phase_margin_deg) / req.phase_margin_deg,
+            (req.sensitivity_peak_db - m.sensitivity_peak_db) / req.sensitivity_peak_db]
+    if math.isfinite(m.lower_gain_margin_db):
+        vals.append((-m.lower_gain_margin_db - req.gain_margin_db) / req.gain_margin_db)
+    vals = [v for v in vals if not math.isnan(v)]
+    return float(min(vals)) if vals else -math.inf
+
+
+def worst_cases(per_run: list[dict]) -> dict:
+    """The worst run overall (a failed verdict first, then the least margin slack, then
+    the largest PES) and the worst by each figure."""
+    if not per_run:
+        return {}
+
+    def num(v, bad):
+        return bad if v is None or (isinstance(v, float) and math.isnan(v)) else v
+
+    def rank(r):
+        m = r.get("margins") or {}
+        return (r["verdict"] == "pass", num(m.get("slack"), math.inf),
+                -num((r.get("pes") or {}).get("three_sigma_pct_track"), math.inf))
+    out = {"overall": min(per_run, key=rank)["run"]}
+    by = {
+        "gain_margin_db": lambda r: num((r.get("margins") or {}).get("gain_margin_db"), math.inf),
+        "phase_margin_deg": lambda r: num((r.get("margins") or {}).get("phase_margin_deg"), math.inf),
+        "sensitivity_peak_db": lambda r: -num((r.get("margins") or {}).get("sensitivity_peak_db"), -math.inf),
+        "pes_three_sigma_pct": lambda r: -num((r.get("pes") or {}).get("three_sigma_pct_track"), -math.inf),
+        "settle_time_s": lambda r: -num(r.get("settle_time_s"), math.inf if r["verdict"] != "pass" else -math.inf),
+    }
+    for k, f in by.items():
+        if k in ("gain_margin_db", "phase_margin_deg", "sensitivity_peak_db") \
+                and not any(r.get("margins") for r in per_run):
+            continue
+        out[k] = min(per_run, key=f)["run"]
+    return out
+
+
+def robust_summary(scn: Scenario, rec: Record, n: int, *, model: Perturbation | None = None, setup=None,
+                   params: PlantParams | None = None, margins: bool | None = None) -> dict:
+    """The ``robust --json`` document (docs/cli.md): a verdict, PES and settle time per run,
+    the margins of each run's plant (``margins``: always / never; None: up to
+    :data:`MARGINS_MAX_RUNS` runs), the worst case, the indices' percentiles."""
     verdicts = run_verdicts(scn, rec)
     stable = np.array([v["stable"] for v in verdicts])
     passed = np.array([v["verdict"] == "pass" for v in verdicts])
@@ -103,12 +443,29 @@ def robust_summary(scn: Scenario, rec: Record, n: int) -> dict:
         good = v[np.isfinite(v)]
         pct[k] = ({f"p{q}": float(np.percentile(good, q)) for q in (5, 50, 95)} | {"max": float(good.max())}
                   if good.size else {f"p{q}": math.nan for q in (5, 50, 95)} | {"max": math.nan})
-    return {"controller": rec.meta["controller"], "scenario": scn.name, "plant": scn.plant.name, "runs": n,
-            "passed_runs": int(passed.sum()), "fail_reasons": reasons,
-            "per_run": [{"run": j, "verdict": v["verdict"], "stable": v["stable"], "reason": v["reason"],
-                         "diverged_at_s": v["diverged_at_s"], "settle_time_s": v["settle_time_s"]}
-                        for j, v in enumerate(verdicts)],
-            "design": rec.meta.get("design"),
-            "fraction_stable": float(stable.mean()), "stable_runs": int(stable.sum()),
-            "bounds": {k: list(v) for k, v in BOUNDS.items()}, "indices": pct,
-            "units": {"L2_e": "m", "e_M": "m", "e_F": "m", "L2_u": "A", "L2_du": "A", "c_u": "1"}}
+    do_margins = (setup is not None and params is not None
+                  and (margins if margins is not None else n <= MARGINS_MAX_RUNS))
+    names = [c[0] for c in model.cases] if model is not None and model.cases else None
+    per_run = []
+    for j, v in enumerate(verdicts):
+        row = {"run": j, "verdict": v["verdict"], "stable": v["stable"], "reason": v["reason"],
+               "diverged_at_s": v["diverged_at_s"], "settle_time_s": v["settle_time_s"]}
+        if names is not None:
+            row["case"] = names[j]
+        if v["stable"]:
+            pes = pes_statistics_of(scn, rec.target - rec.y_m[:, j], v["settled"])
+            row["pes"] = {k: pes[k] for k in ("three_sigma_um", "three_sigma_pct_track", "guideline_met", "samples")}
+        else:
+            row["pes"] = None
+        if do_margins:
+            row["margins"] = case_margins(scn, setup, params, j)
+        per_run.append(row)
+    doc = {"controller": rec.meta["controller"], "scenario": scn.name, "plant": scn.plant.name, "runs": n,
+           "passed_runs": int(passed.sum()), "fail_reasons": reasons, "per_run": per_run,
+           "worst": worst_cases(per_run), "design": rec.meta.get("design"),
+           "fraction_stable": float(stable.mean()), "stable_runs": int(stable.sum()),
+           "perturbation": (model or load_perturbation(DEFAULT_PERTURBATION)).as_dict(),
+           "margins_per_run": bool(do_margins), "indices": pct,
+           "units": {"L2_e": "m", "e_M": "m", "e_F": "m", "L2_u": "A", "L2_du": "A", "c_u": "1",
+                     "pes": "um and % of the track pitch over the settled samples", "settle_time_s": "s"}}
+    return doc

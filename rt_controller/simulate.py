@@ -266,9 +266,13 @@ def settled_pes(scn: Scenario, rec: Record, settled: list) -> dict:
     """PES statistics over the settled samples (Sec. IV.E): 3 sigma against 10 % of the
     track pitch; the RRO / NRRO split over the longest settled stretch when it holds at
     least ``MIN_RRO_REVS`` revolutions (else nan: fewer cannot separate them)."""
+    return pes_statistics_of(scn, rec.target - rec.y_m, settled)
+
+
+def pes_statistics_of(scn: Scenario, pes_all: np.ndarray, settled: list) -> dict:
+    """:func:`settled_pes` of one run's PES (target - y_m), e.g. a column of a batch."""
     if not settled:
         return dict(NAN_PES)
-    pes_all = rec.target - rec.y_m
     idx = np.concatenate([np.arange(a, b) for a, b in settled])
     pes = pes_all[idx]
     if len(pes) < 2:
