@@ -181,7 +181,8 @@ def cmd_compare(args) -> int:
 def cmd_robust(args) -> int:
     from tqdm import tqdm
 
-    from rt_controller.robust import DEFAULT_PERTURBATION, load_perturbation, robust_run, robust_summary
+    from rt_controller.robust import (DEFAULT_PERTURBATION, load_perturbation, perturbed_params, robust_run,
+                                      robust_summary)
 
     from .cli_design import checked_setup, margins_line
 
@@ -194,6 +195,7 @@ def cmd_robust(args) -> int:
     if args.cases and args.runs:
         raise UserError(f"--runs {args.runs}: a cases file runs each of its {runs} cases once; drop --runs")
     st = checked_setup(args.controller, scn, args)
+    params = perturbed_params(scn, model, runs, args.seed)       # a bad change: one line, before the bar
     bar = tqdm(total=scn.n_steps, unit="step", desc=f"{args.controller} x {runs} plants",
                disable=args.json, file=sys.stderr)
     last = [0]
@@ -202,7 +204,7 @@ def cmd_robust(args) -> int:
         bar.update(k - last[0])
         last[0] = k
 
-    rec, params = robust_run(scn, args.controller, runs, seed=args.seed, progress=progress, setup=st, model=model)
+    rec, params = robust_run(scn, args.controller, runs, progress=progress, setup=st, model=model, params=params)
     bar.update(scn.n_steps - last[0])
     bar.close()
     doc = robust_summary(scn, rec, runs, model=model, setup=st, params=params, margins=True if args.margins else None)

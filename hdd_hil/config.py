@@ -136,11 +136,12 @@ class Table:
 
     def _bad(self, name: str, reason: str, default: Any, stand_in: Any = ...) -> Any:
         """A missing or wrong value of ``name``: raise, or record it and return a stand-in
-        (the example's value, else ``stand_in``, else the default)."""
+        (the example's value, else ``stand_in``, else the default; a table's stand-in is
+        always ``stand_in``)."""
         if self._collector is None:
             raise self.error(name, reason)
         key = self.key(name)
-        ex = self._collector.example_value(key)
+        ex = self._collector.example_value(key) if not isinstance(stand_in, (dict, list)) else ...
         if ex is ...:
             ex = stand_in if stand_in is not ... else default
         if self._quiet:                           # inside a missing table: reported as the table

@@ -330,17 +330,24 @@ def run_seeds(scn: Scenario, n: int) -> list[int]:
     return [scn.seed * 100_003 + j for j in range(n)]
 
 
-def robust_run(scn: Scenario, controller: str, n: int | None = None, seed: int = 0, progress=None,
-               setup=None, model: Perturbation | None = None) -> tuple[Record, PlantParams]:
-    """The batch: ``n`` random plants of ``model`` (default file), or every case of a cases file."""
+def perturbed_params(scn: Scenario, model: Perturbation | None = None, n: int | None = None,
+                     seed: int = 0) -> PlantParams:
+    """The batch's plants: ``n`` random plants of ``model`` (default file), or every case of
+    a cases file (a UserError for a change the plant cannot take, before anything runs)."""
     if model is not None and model.cases:
-        params = case_params(scn, model)
-        n = params.n_runs
-    else:
-        if n is None:
-            raise UserError("a random perturbation model needs --runs N")
-        params = sample_params(scn, n, seed, model)
-    rec = run_closed_loop(scn, controller, params=params, seeds=run_seeds(scn, n), progress=progress,
+        return case_params(scn, model)
+    if n is None:
+        raise UserError("a random perturbation model needs --runs N")
+    return sample_params(scn, n, seed, model)
+
+
+def robust_run(scn: Scenario, controller: str, n: int | None = None, seed: int = 0, progress=None,
+               setup=None, model: Perturbation | None = None,
+               params: PlantParams | None = None) -> tuple[Record, PlantParams]:
+    """The batch: ``n`` random plants of ``model`` (default file), or every case of a cases
+    file (``params``: the plants, already made by :func:`perturbed_params`)."""
+    params = params if params is not None else perturbed_params(scn, model, n, seed)
+    rec = run_closed_loop(scn, controller, params=params, seeds=run_seeds(scn, params.n_runs), progress=progress,
                           full_record=False, setup=setup)
     return rec, params
 

@@ -532,11 +532,10 @@ def _zpk_blocks(lin: Table, unit_gain: float, design_jb, design: Table):
         lin.problem("poles", f"{len(poles)} poles: at most {2 * MAX_SECTIONS} ({MAX_SECTIONS} sections)")
     if gain is None:
         if design_jb is None or not design.has("B"):
-            for k in ("J", "B"):
-                if not design.has(k):
-                    design.problem(k, f"missing, expected a number {'> 0' if k == 'J' else '>= 0'}: [linear] "
-                                      "gain_rule = \"match_rigid_body\" scales the gain to 1/(J s^2 + B s) of [design] "
-                                      "(or give the gain)")
+            lack = [k for k in ("J", "B") if not design.has(k)]
+            design.problem(lack[0], f"missing, expected {' and '.join(f'{k} > 0' if k == 'J' else f'{k} >= 0' for k in lack)}"
+                                    ": [linear] gain_rule = \"match_rigid_body\" scales the gain to 1/(J s^2 + B s) "
+                                    "of [design] (or give the gain)")
             return None, poles, zeros, 1.0
     if lin.problem_count() > n_before:
         return None, poles, zeros, 1.0
@@ -644,8 +643,8 @@ def _design_model(d: Table, given: dict, blocks, friction: Friction, current_lim
     if not theta_min[0] > 0:
         d.problem("theta_min", "theta_min[0] (J) must be > 0: the projection must keep J^ positive")
     for i, (v, what) in enumerate(((J, "J"), (B, "B"), (0.0, "A_f^(0) = 0"), (0.0, "d_n^(0) = 0"))):
-        if what in ("J", "B") and what not in vals:
-            continue                                   # not known (a problem elsewhere)
+        if what in ("J", "B") and what not in vals or theta_min[i] > theta_max[i]:
+            continue                                   # not known, or the bounds wrong already
         if not theta_min[i] <= v <= theta_max[i]:
             src = "fitted" if what in fitted else "given"
             d.problem("theta_min" if v < theta_min[i] else "theta_max",
