@@ -94,8 +94,9 @@ def cmd_design(args) -> int:
     if args.json:
         print_json(doc)
     else:
+        delay = f" + the plant's input delay {spec.input_delay_s * 1e6:g} us" if spec.input_delay_s else ""
         print(f"{dsg.controller.upper()} on {spec.name} ({spec.path}) at {dsg.rate_hz:.1f} Hz, command delay "
-              f"{dsg.delay_fraction:g} T: {dsg.source}")
+              f"{dsg.delay_fraction:g} T{delay}: {dsg.source}")
         print("  " + margins_line(dsg))
         print("  requirements (GM >= {0:g} dB, PM >= {1:g} deg, |S|max <= {2:g} dB): ".format(
             dsg.requirements.gain_margin_db, dsg.requirements.phase_margin_deg, dsg.requirements.sensitivity_peak_db)

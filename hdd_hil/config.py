@@ -320,8 +320,9 @@ class _Collector:
         return self.examples.get(self._pattern(key))
 
     def example_text(self, key: str) -> str:
+        import re
         line = self.example_line(key)
-        return f"; e.g. {line}" if line else ""
+        return "; e.g. " + re.sub(r"\s{2,}#", "  #", line) if line else ""
 
     def example_value(self, key: str) -> Any:
         """The value of the example line of ``key`` (``...`` if none, or unparseable)."""

@@ -315,6 +315,7 @@ class Rules:
     ptos_alpha: float
     ptos_accel_fraction: float
     switch_tracks: float
+    spring_tolerance: float = 0.0
     doublet_compensate: bool = True
     doublet_separation: float = 0.05
     doublet_below: float = 0.5
@@ -366,6 +367,7 @@ def load_rules(path: Path | None = None) -> Rules:
         ptos_wn_ratio=m.float("ptos_wn_ratio", positive=True), ptos_alpha=m.float("alpha", positive=True, max=0.999),
         ptos_accel_fraction=m.float("accel_fraction", positive=True, max=1.0),
         switch_tracks=m.float("switch_tracks", positive=True),
+        spring_tolerance=m.float("spring_tolerance", nonnegative=True, max=1.0),
         doublet_compensate=t.table("doublet").bool("compensate"),
         doublet_separation=t.table("doublet").float("separation", positive=True, max=0.5),
         doublet_below=t.table("doublet").float("below_crossover", positive=True, max=1.0))
@@ -690,7 +692,8 @@ def design_params(controller: str, spec, law: Law, structure: dict, kp: float, r
         w_n = rules.ptos_wn_ratio * 2 * math.pi * structure["crossover_target_hz"]
         return {"msc": {"alpha": rules.ptos_alpha, "accel_fraction": rules.ptos_accel_fraction, "w_n": w_n,
                         "k_s": kp, "k1": k1, "k_i": w_i, "switch_tracks": rules.switch_tracks,
-                        "switch_velocity": rules.switch_tracks * spec.track_pitch_m * w_n}}
+                        "switch_velocity": rules.switch_tracks * spec.track_pitch_m * w_n,
+                        "spring_tolerance": rules.spring_tolerance if d.K else 0.0}}
     g4 = kp * w_i
     phi1 = 0.717 * rules.seek_margin * spec.current_limit / d.J        # rms of y_d'' of a quintic seek
     g1 = rules.gamma1_rate * g4 / (phi1 * phi1)

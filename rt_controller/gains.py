@@ -8,7 +8,7 @@ any of them key by key, in the sections of the design's own output:
     [adaptive] k1, k_s, gamma, theta0, velocity, robust, k2, eps, delta_d
     [dcarc]    k_s
     [idcarc]   k_s, k
-    [msc]      alpha, accel_fraction, w_n, k_s, k1, k_i, switch_tracks, switch_velocity
+    [msc]      alpha, accel_fraction, w_n, k_s, k1, k_i, switch_tracks, switch_velocity, spring_tolerance
     [filters]  designed = false (no command filter), or
                lowpass_hz = HZ and [[filters.notch]] f_hz, width_hz, depth_db (replace the chain)
 
@@ -41,7 +41,8 @@ def gains_names() -> list[str]:
 #: the keys a gains file may set, per section (module doc); anything else is a misspelling
 KEYS = {"adaptive": {"k1", "k_s", "gamma", "theta0", "velocity", "robust", "k2", "eps", "delta_d"},
         "dcarc": {"k_s"}, "idcarc": {"k_s", "k"},
-        "msc": {"alpha", "accel_fraction", "w_n", "k_s", "k1", "k_i", "switch_tracks", "switch_velocity"},
+        "msc": {"alpha", "accel_fraction", "w_n", "k_s", "k1", "k_i", "switch_tracks", "switch_velocity",
+                "spring_tolerance"},
         "filters": {"designed", "lowpass_hz", "notch"}}
 NOTCH_KEYS = {"f_hz", "width_hz", "depth_db"}
 

@@ -18,7 +18,9 @@ balances the profile, K D / (J w_n^2) short of the target; docs/decisions.md D17
 
 Switching rule (documented choice): from seek to track following once the head is
 within ``switch_tracks`` of the target and slower than ``switch_velocity``; latched
-until the target changes. Track following is the PI + lead of the ARC family's
+until the target changes. With a pivot spring the window is at least
+``spring_tolerance`` K |target| / (J w_n^2): where PTOS, which has no integral action,
+comes to rest when its fed-forward spring is off by that fraction (docs/decisions.md D17). Track following is the PI + lead of the ARC family's
 feedback at the same 500 Hz crossover,
 
     u = k_s (k1 e_r - v) + I,     I[k+1] = I[k] + T k_s k1 k_i e_r,
@@ -53,6 +55,7 @@ class MscGains:
     k_i: float
     switch_tracks: float
     switch_velocity: float
+    spring_tolerance: float = 0.0     # a pivot spring: the window covers PTOS's rest offset (module doc)
 
 
 def msc_gains(t: Table) -> MscGains:
@@ -64,7 +67,8 @@ def msc_gains(t: Table) -> MscGains:
                     w_n=m.float("w_n", positive=True), k_s=m.float("k_s", positive=True),
                     k1=m.float("k1", positive=True), k_i=m.float("k_i", nonnegative=True),
                     switch_tracks=m.float("switch_tracks", positive=True),
-                    switch_velocity=m.float("switch_velocity", positive=True))
+                    switch_velocity=m.float("switch_velocity", positive=True),
+                    spring_tolerance=m.float("spring_tolerance", 0.0, nonnegative=True, max=1.0))
 
 
 class MSC:
@@ -103,12 +107,20 @@ class MSC:
         self.I = z
         self.following = False if self.n_runs is None else np.zeros(self.n_runs, bool)
         self.target = self.traj.target_at(0.0)
+        self._window(self.target)
         self.p = z
         self.e = z
         self.u = z
         self.mode = MODE_SEEK
         self.clamps = 0 if self.n_runs is None else np.zeros(self.n_runs, int)
         self.filter.reset()
+
+    def _window(self, target: float) -> None:
+        """The switch window for ``target``: ``switch_tracks``, or with a pivot spring at least
+        PTOS's rest offset under ``spring_tolerance`` of K (module doc)."""
+        if self._K is not None and self.g.spring_tolerance:
+            rest = self.g.spring_tolerance * self.design.K * abs(target) / (self.design.J * self.k1p)
+            self._switch_dist = self._ops.const(max(self.switch_dist, rest))
 
     def step(self, y, k: int):
         ops, dt = self._ops, self.dt
@@ -117,6 +129,7 @@ class MSC:
         if target != self.target:                              # a new seek: back to PTOS
             self.target = target
             self.following = self.following & False             # every run back to PTOS (bool or array)
+            self._window(target)
         v = (y - self.y_prev) / self._T                        # backward-difference velocity
         self.y_prev = y
         e_r = target - y                                       # remaining distance

@@ -323,10 +323,26 @@ def test_robust_over_an_explicit_case_list_reports_every_case():
     j = names.index("modes -5 %")
     dp = DiscretePlant.from_params(params.select(j), scn.dt, scn.delay_fraction, scn.plant.input_delay_s)
     assert np.allclose(dp.alpha0[1:], 0.95 ** 2 * np.array([b.alpha0 for b in scn.plant.blocks[1:]]))
+    assert doc["passed_runs"] == doc["runs"]        # as measured: every case passes (8 of 8)
     w = doc["worst"]
     assert 0 <= w["overall"] < doc["runs"]
     worst_gm = min(doc["per_run"], key=lambda r: r["margins"]["gain_margin_db"])
     assert w["gain_margin_db"] == worst_gm["run"]
+
+
+def test_ptos_on_a_pivot_spring_switches_under_the_spring_s_error():
+    """PTOS has no integral action: with the spring 10 % off it rests 8 tracks short; the switch
+    window covers that (spring_tolerance), so every case switches and settles (D17)."""
+    scn = load_scenario("demo", plant=str(path("pivot7_26k")))
+    model = load_perturbation(str(CASES), expect="cases")
+    st = controller_setup("msc", scn)
+    assert st.gains.spring_tolerance == 0.25
+    rec, params = robust_run(scn, "msc", setup=st, model=model)
+    doc = robust_summary(scn, rec, params.n_runs, model=model, setup=st, params=params, margins=False)
+    assert doc["passed_runs"] == doc["runs"], [r["reason"] for r in doc["per_run"]]
+    assert "margins" not in doc["per_run"][0] and doc["margins_per_run"] is False
+    # on a rigid body the window is the old one
+    assert controller_setup("msc", load_scenario("demo")).gains.spring_tolerance == 0.0
 
 
 def test_robust_cli_cases_json():
@@ -567,3 +583,19 @@ def test_a_case_naming_a_section_the_plant_lacks(tmp_path):
     r = cli("robust", "--controller", "dcarc", "--cases", tmp_path / "c.toml", "--scenario", "set1")
     assert r.returncode == 2 and "section 40 does not exist on plant idcarc_drive" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_the_documented_examples_load(tmp_path):
+    """docs/plant-files.md: the minimal plant and the complete example are plant files."""
+    import re
+    blocks = re.findall(r"```toml\n(.*?)```", (ROOT / "docs" / "plant-files.md").read_text(), re.S)
+    minimal, full = blocks[0], blocks[1]
+    (tmp_path / "min.toml").write_text(minimal)
+    (tmp_path / "full.toml").write_text(full)
+    m = load_plant(tmp_path / "min.toml")
+    assert m.design.fitted == ("J", "B") and m.default_rate_hz == 24_000.0
+    f = load_plant(tmp_path / "full.toml")
+    assert f.name == "my_drive" and f.input_delay_s == 1e-5 and not f.has_rigid_body and f.design.fitted == ()
+    for text in blocks[2:4]:
+        (tmp_path / "p.toml").write_text(text)
+        load_perturbation(str(tmp_path / "p.toml"))

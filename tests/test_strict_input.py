@@ -138,6 +138,8 @@ def _only_user_errors(fn, path) -> None:
     (lambda p: load_scenario(str(p)), SCENARIO_DIR / "workload.toml"),
     (load_plant, PLANT_DIR / "idcarc_paper.toml"),
     (load_plant, PLANT_DIR / "modal_example.toml"),
+    (load_plant, Path(__file__).parent / "plants" / "pivot7_26k.toml"),
+    (load_plant, Path(__file__).parent / "plants" / "tracks_zpk.toml"),
     (lambda p: load_gains(str(p)), GAINS_DIR / "paper-500hz.toml"),
 ])
 @FUZZ
