@@ -293,7 +293,9 @@ def load_plant(name_or_path: str | Path) -> PlantSpec:
         return t.parsed_all(parse_plant, examples=EXAMPLES)
     except UserError:
         raise
-    except (ArithmeticError, ValueError, TypeError, np.linalg.LinAlgError) as exc:  # a net: never a traceback
+    except Exception as exc:       # a net under the checks above: a plant file never gives a traceback
+        if isinstance(exc, MemoryError):
+            raise
         raise UserError(f"{path}: cannot use this plant ({type(exc).__name__}: {exc}); "
                         "see docs/plant-files.md") from None
 
