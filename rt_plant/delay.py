@@ -19,7 +19,9 @@ in the same period (tau_k near 1, tau_{k+1} near 0 with d shifting both past a t
 a period can have none: the later command supersedes the earlier one (it is applied at its
 own arrival, the earlier is dropped: an error of at most |u_k - u_{k-1}| over the part of a
 period between them, the rule the emulator applies to late commands), and a period without
-a switch holds the input (docs/decisions.md D18).
+a switch holds the input (docs/decisions.md D18). A command equal to the one pending for
+the same period (the real-time plant re-sends the held command in a period without a new
+one) leaves the pending switch as it was.
 """
 from __future__ import annotations
 
@@ -74,6 +76,9 @@ class CommandDelay:
                 f = 0.0
             j = k + n
         i = j % self.size
+        old = self.slot_u[i]
+        if old is not None and old.__class__ is float and old == u:
+            return                  # the same value again (a held period re-sends it): no new switch
         self.slot_u[i] = u          # a later command landing in the same period supersedes
         self.slot_f[i] = f
 

@@ -207,7 +207,8 @@ def test_two_commands_in_one_period_the_later_supersedes():
     assert u == 2.0 and f == pytest.approx(0.6)
     q.push(2, 3.0, 0.7)                             # 3.2
     assert q.pop(2) == (None, None)
-    assert q.pop(3)[0] == 3.0
+    q.push(3, 3.0)                                  # held: the same value again, at the fixed 0.7
+    assert q.pop(3) == (3.0, pytest.approx(0.2))    # the pending switch keeps its own time
 
 
 def test_lockstep_run_with_an_input_delay_reproduces_simulate():
