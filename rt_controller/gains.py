@@ -8,7 +8,7 @@ any of them key by key, in the sections of the design's own output:
     [adaptive] k1, k_s, gamma, theta0, velocity, robust, k2, eps, delta_d
     [dcarc]    k_s
     [idcarc]   k_s, k
-    [msc]      alpha, accel_fraction, w_n, k_s, k1, k_i, switch_tracks, switch_velocity
+    [msc]      alpha, accel_fraction, w_n, k_s, k1, k_i, switch_tracks, switch_velocity, spring_tolerance
     [filters]  designed = false (no command filter), or
                lowpass_hz = HZ and [[filters.notch]] f_hz, width_hz, depth_db (replace the chain)
 
@@ -41,7 +41,8 @@ def gains_names() -> list[str]:
 #: the keys a gains file may set, per section (module doc); anything else is a misspelling
 KEYS = {"adaptive": {"k1", "k_s", "gamma", "theta0", "velocity", "robust", "k2", "eps", "delta_d"},
         "dcarc": {"k_s"}, "idcarc": {"k_s", "k"},
-        "msc": {"alpha", "accel_fraction", "w_n", "k_s", "k1", "k_i", "switch_tracks", "switch_velocity"},
+        "msc": {"alpha", "accel_fraction", "w_n", "k_s", "k1", "k_i", "switch_tracks", "switch_velocity",
+                "spring_tolerance"},
         "filters": {"designed", "lowpass_hz", "notch"}}
 NOTCH_KEYS = {"f_hz", "width_hz", "depth_db"}
 
@@ -140,6 +141,15 @@ def controller_setup(controller: str, scn, gains: str | Table | None = None,
     params = dsg.params if over is None else _merge(dsg.params, over)
     table = Table(params, over.path if over is not None else Path("<design>"), "")
     g = msc_gains(table) if name == "msc" else adaptive_gains(table, name)
+    if name != "msc":
+        d = spec.design
+        for i, v in enumerate(g.theta0):
+            if not d.theta_min[i] <= v <= d.theta_max[i]:
+                src = f"{over.path}: key 'adaptive.theta0'" if over is not None and "theta0" in \
+                    over.data.get("adaptive", {}) else "the design's theta0"
+                raise UserError(f"{src}: theta0[{i}] = {v:g} lies outside the bounds of plant {spec.name} "
+                                f"[{d.theta_min[i]:g}, {d.theta_max[i]:g}] ({spec.path}: [design] theta_min, "
+                                "theta_max; docs/decisions.md D2)")
     sections = _filters(over, dsg.sections, scn.rate_hz)
     if over is not None:
         src = f"designed, overridden by {over.path.name}"
