@@ -30,8 +30,6 @@ poles lambda_1, lambda_2 (a few exp/cos/sin, no allocation):
 """
 from __future__ import annotations
 
-import cmath
-import math
 
 import numpy as np
 from scipy.linalg import expm
@@ -96,8 +94,8 @@ def gamma(alpha0, alpha1, s):
 class SplitGamma:
     """Closed-form Gamma(s) of a set of blocks, for plain floats (one plant).
 
-    ``eval(s, g1, g2)`` writes Gamma_b(s) of every block b into the preallocated lists
-    ``g1`` and ``g2``, without allocating beyond floats.
+    ``eval(s, g1, g2)`` writes Gamma_b(s) of every block b into ``g1`` and ``g2`` (lists or
+    arrays of one float per block).
 
     * resonant block, poles l = sigma +/- j omega: with q = e^{l s},
       Gamma(s) = (Re q - 1) A^{-1} b + Im q A^{-1}(A - sigma I) b / omega, i.e.
@@ -106,39 +104,29 @@ class SplitGamma:
     * rigid body 1/(s (s + a)): g2 = (1 - e^{-a s})/a, g1 = (s - g2)/a
       (s and s^2/2 for the double integrator a = 0).
 
-    Blocks with two distinct real poles away from the origin are not supported (the plant
-    loader rejects them).
+    The arithmetic is the plant kernel's (:func:`rt_plant.kernel.gamma_split`, the same code
+    the plant steps with a per-step arrival fraction). Blocks with two distinct real poles
+    away from the origin are not supported (the plant loader rejects them).
     """
 
     def __init__(self, alpha0: list[float], alpha1: list[float]):
-        self.resonant = []        # (index, pole sigma + j omega, 1/alpha0, sigma/omega, 1/omega)
-        self.rigid = []           # (index, a) for 1/(s (s + a)), a >= 0
-        for i, (a0, a1) in enumerate(zip(alpha0, alpha1)):
-            disc = a1 * a1 - 4.0 * a0
-            if a0 == 0.0:
-                self.rigid.append((i, float(a1)))
-            elif disc < 0:
-                sigma, omega = -a1 / 2.0, math.sqrt(-disc) / 2.0
-                self.resonant.append((i, complex(sigma, omega), 1.0 / a0, sigma / omega, 1.0 / omega))
-            else:
+        from . import kernel
+        a0 = np.asarray(alpha0, float)[:, None]
+        a1 = np.asarray(alpha1, float)[:, None]
+        for x0, x1 in zip(a0[:, 0], a1[:, 0]):
+            if x0 != 0.0 and x1 * x1 - 4.0 * x0 >= 0:
                 raise ValueError("SplitGamma: a block with real poles away from the origin "
-                                 f"(alpha0={a0}, alpha1={a1}) is not supported")
+                                 f"(alpha0={x0}, alpha1={x1}) is not supported")
+        z = np.zeros_like(a0)
+        self._C = kernel.coefficients(a0, a1, z, z, (z,) * 4, (z,) * 2, (z,) * 2)
+        self._g = np.zeros((2, len(a0)))
+        self._kernel = kernel.gamma_split
 
-    def eval(self, s: float, g1: list, g2: list) -> None:
-        cexp = cmath.exp
-        for i, lam, c1, c2, c3 in self.resonant:
-            q = cexp(lam * s)
-            qi = q.imag
-            g1[i] = (1.0 - q.real + qi * c2) * c1
-            g2[i] = qi * c3
-        for i, a in self.rigid:
-            if a > 0.0:               # rigid body with viscous pole at -a
-                h = -math.expm1(-a * s) / a
-                g2[i] = h
-                g1[i] = (s - h) / a
-            else:                     # double integrator
-                g2[i] = s
-                g1[i] = 0.5 * s * s
+    def eval(self, s: float, g1, g2) -> None:
+        g = self._g
+        self._kernel(self._C, float(s), 0, g[0], g[1])
+        g1[:] = g[0]
+        g2[:] = g[1]
 
 
 def discrete_response(P, G, n0, n1, f_hz, T) -> np.ndarray:

@@ -9,6 +9,10 @@ Mathematics (eq. (1) of the paper, the linear part replaced by the identified mo
 * the linear part is stepped with the exact ZOH update of :mod:`rt_plant.linear`, with
   the split-period term H(tau) (u_new - u_old) for a command arriving tau*T after the
   tick (exact for an input that switches at tau);
+* runout: RRO (spindle harmonics, tabulated over a revolution), NRRO (second-order
+  shaping filters of held white noise, :func:`rt_plant.kernel.nrro_block`: they do not
+  depend on the plant, so a horizon of ticks is filtered at reset) and sensor noise enter
+  the measurement only;
 * F_d = the scenario's force events + the plant's white force noise (one sample per
   period, held over it; stream ``FORCE_NOISE_STREAM``);
 * the forces F_d, F_hys, B_v y', F_c are evaluated at the tick and held over the period
@@ -27,12 +31,18 @@ Mathematics (eq. (1) of the paper, the linear part replaced by the identified mo
 
 Generic over its numeric state. The same :meth:`Plant.step` runs on plain floats (one
 plant, for the real-time loop) and on numpy arrays of shape (n_runs,) (a batch of
-perturbed plants stepped together, for the robust verification): the numeric
-operations come from ``self._ops`` (:mod:`hdd_hil.ops`); there is no
-second, batched copy of the math. Data layout: a single plant keeps one float per
-section (lists ``x1``, ``x2``) and loops over its sections; a batch stacks the sections
-into (sections, runs) arrays, so the same loop body runs once on all of them and
-``ops.sum_rows`` adds the sections' outputs (in the order the float loop adds them).
+perturbed plants stepped together, for the robust verification and the tolerance
+curves): the numeric operations come from ``self._ops`` (:mod:`hdd_hil.ops`); there is no
+second, batched copy of the math. The linear update (every section, the split-period
+term, the outputs) is one compiled kernel, :mod:`rt_plant.kernel`, whose per-run body
+serves the single plant (run 0 of a batch of one) and every run of a batch. State layout:
+``x1``, ``x2`` are (sections,) arrays for one plant, (sections, runs) for a batch (views
+of the kernel's state ``X``).
+
+The arrival fraction ``tau`` of :meth:`Plant.step`: ``None`` (the fixed
+``delay_fraction``: H from the table), a float (one plant: H evaluated for it), or for a
+batch an array (n_runs,): every run its own arrival fraction, exactly as a single plant
+stepped with that run's value.
 """
 from __future__ import annotations
 
@@ -44,8 +54,9 @@ import numpy as np
 
 from hdd_hil.ops import ARRAY_OPS, FLOAT_OPS
 
+from . import kernel
 from .disturbance import Disturbance, force_at, nrro_filters
-from .linear import SplitGamma, gamma, zoh
+from .linear import gamma, zoh
 from .spec import PlantSpec
 
 
@@ -131,25 +142,19 @@ class Plant:
         P11, P12, P21, P22, G1, G2 = zoh(a0, a1, self.dt)
         H1, H2 = gamma(a0, a1, (1.0 - self.delay_fraction) * self.dt)
         conv = self._convert
-        self._coef = [tuple(conv(M[b]) for M in (P11, P12, P21, P22, G1, G2)) for b in range(nb)]
         self._P = (P11, P12, P21, P22)
         self._G = (G1, G2)
         self._c = [(conv(np.broadcast_to(p.n0[b], self._shape())),
                     conv(np.broadcast_to(p.n1[b], self._shape()))) for b in range(nb)]
-        if self.n_runs is None:
-            # per section, for the loop in step(): Phi, Gamma, the output row (n0, n1) and
-            # the section's index into the state x1, x2 and the split-period terms h1, h2
-            self._sections = [self._coef[b] + self._c[b] + (b,) for b in range(nb)]
-            self.h1 = [float(H1[b]) for b in range(nb)]
-            self.h2 = [float(H2[b]) for b in range(nb)]
-            self._h1_fixed, self._h2_fixed = list(self.h1), list(self.h2)
-        else:
-            # a batch: every section at once, (sections, runs) arrays; index: all rows
-            n0s = np.array([c[0] for c in self._c])
-            n1s = np.array([c[1] for c in self._c])
-            self._sections = [(P11, P12, P21, P22, G1, G2, n0s, n1s, slice(None))]
-            self.h1, self.h2 = H1, H2          # fixed: a batch steps at delay_fraction only
-        self._h_stale = False   # True while h1, h2 hold a per-step tau's H, not the fixed one
+        # the kernel's coefficients C[row, section, run] and state X[0|1, section, run]
+        # (a single plant: the batch of one)
+        runs = 1 if self.n_runs is None else self.n_runs
+        col = lambda v: np.asarray(v, float).reshape(nb, runs)  # noqa: E731
+        n0s = np.array([np.broadcast_to(v, self._shape()) for v in p.n0], float)
+        n1s = np.array([np.broadcast_to(v, self._shape()) for v in p.n1], float)
+        self._C = kernel.coefficients(col(a0), col(a1), col(n0s), col(n1s), [col(v) for v in self._P],
+                                      [col(v) for v in self._G], [col(H1), col(H2)])
+        self._X = np.zeros((2, nb, runs))
         # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_hil.ops)
         c = self._ops.const
         self._tau = (c(self.delay_fraction), c(1.0 - self.delay_fraction))
@@ -164,11 +169,11 @@ class Plant:
         # (|n0_r| A_f T), else a plain Sign(v) would reverse v every sample (chatter).
         self._v_band = np.maximum(p.stick_velocity, np.abs(n0r) * np.asarray(p.coulomb) * self.dt)
         self._v_band = float(self._v_band) if self.n_runs is None else np.broadcast_to(self._v_band, self._shape()).copy()
-        self._split = SplitGamma([float(v) for v in p.alpha0], [float(v) for v in p.alpha1]) \
-            if self.n_runs is None else None
-        self._nrro = [tuple(c(v) for v in f) for f in nrro_filters(self.dist.nrro, self.dt)]
+        # NRRO shaping filters (kernel.nrro_block): their output does not depend on the
+        # plant, so it is computed for a horizon of ticks at reset (and on for the next one)
+        self._nrro = nrro_filters(self.dist.nrro, self.dt)
+        self._CN = np.array(self._nrro, float).reshape(len(self._nrro), 8)
         self._force = self.dist.force
-        self._nrro_c = [(f[6], f[7]) for f in self._nrro]
         self._hyst = bool(np.any(np.asarray(p.hyst_fc) > 0))
         if self._hyst and not np.all(np.asarray(p.hyst_fc) > 0):
             raise ValueError("hysteresis f_c must be > 0 for every plant of a batch, or 0 for all")
@@ -229,16 +234,25 @@ class Plant:
         # the number of NRRO filters)
         sigma_f = self.dist.force_noise_a
         self.noise_force = None if sigma_f <= 0 else self._normals(seeds_of(FORCE_NOISE_STREAM), scale=sigma_f)
-        self.noise_nrro = [self._normals(seeds_of(1 + i)) for i in range(len(self._nrro))]
+        runs = 1 if self.n_runs is None else self.n_runs
+        nf = len(self._nrro)
+        self.noise_nrro = np.empty((nf, self.horizon, runs))
+        for i in range(nf):
+            self.noise_nrro[i] = np.asarray(self._normals(seeds_of(1 + i))).reshape(self.horizon, runs)
+        self._nrro_Z = np.zeros((2, nf, runs))
+        self._nrro_base = 0
+        self._nrro_out = np.zeros((self.horizon if nf else 0, runs))
+        if nf:
+            kernel.nrro_block(self._CN, self._nrro_Z, self.noise_nrro, 0, self._nrro_out)
+        # one plant: a memoryview reads plain floats out of the table
+        self._nrro_tab = memoryview(self._nrro_out.reshape(-1)) if self.n_runs is None else self._nrro_out
         z = self._zeros
-        if self.n_runs is None:
-            self.x1 = [0.0] * self.nb
-            self.x2 = [0.0] * self.nb
-        else:                    # sections stacked: row b is section b (x1[b] as for floats)
-            self.x1 = np.zeros((self.nb, self.n_runs))
-            self.x2 = np.zeros((self.nb, self.n_runs))
-        self.z1 = [z() for _ in self._nrro]
-        self.z2 = [z() for _ in self._nrro]
+        self._X[...] = 0.0
+        if self.n_runs is None:      # views of the kernel's state: section b is x1[b]
+            self.x1, self.x2 = self._X[0, :, 0], self._X[1, :, 0]
+        else:                        # sections stacked: row b is section b, a column per run
+            self.x1, self.x2 = self._X[0], self._X[1]
+        self._x2r = z()              # the rigid-body section's velocity state (the kernel's x2_r)
         self.u_old = z()
         self.F_hys = z()
         self.y = z()
@@ -258,11 +272,15 @@ class Plant:
             for h, a, ph in self._rro:
                 rro += a * math.sin(h * self._w_s * t + ph)
         nrro = 0.0
-        z1, z2 = self.z1, self.z2
-        i = 0
-        for c1, c2 in self._nrro_c:
-            nrro = nrro + c1 * z1[i] + c2 * z2[i]
-            i += 1
+        if self._nrro:
+            i = self.k - self._nrro_base
+            if i >= self.horizon:           # past the table: the next horizon of ticks
+                self._nrro_base += self.horizon
+                kernel.nrro_block(self._CN, self._nrro_Z, self.noise_nrro, self._nrro_base, self._nrro_out)
+                i -= self.horizon
+            nrro = self._nrro_tab[i]
+            if self.n_runs is not None:
+                nrro = nrro.copy()          # the table is reused for the next horizon
         noise = self.noise_sensor[k] if self.noise_sensor is not None else 0.0
         y = self.y
         if self._runout:
@@ -274,27 +292,23 @@ class Plant:
         ops = self._ops
         p = self.params
         dt = self.dt
-        if tau is None or tau == self.delay_fraction:
-            if self._h_stale:   # an earlier per-step tau overwrote H: back to H(delay_fraction)
-                self.h1[:], self.h2[:] = self._h1_fixed, self._h2_fixed
-                self._h_stale = False
+        if tau is None or (tau == self.delay_fraction if self.n_runs is None
+                           else bool(np.all(tau == self.delay_fraction))):
             tau, tau_c = self._tau                                  # tau, 1 - tau
-        else:
-            if self._split is None:
-                raise ValueError("a per-step arrival fraction needs a single plant; "
-                                 "a batch uses its fixed delay_fraction")
-            self._split.eval((1.0 - tau) * dt, self.h1, self.h2)
-            self._h_stale = True
+            split, s_h = False, self._zero                          # H(delay_fraction): the table's
+        else:                   # H((1 - tau) T) for this step's arrival (per run in a batch)
+            if self.n_runs is not None:
+                tau = np.broadcast_to(np.asarray(tau, float), (self.n_runs,))
             tau_c = 1.0 - tau
+            split, s_h = True, tau_c * dt
         u_new = ops.clip(u, self._ilim_neg, p.current_limit)
         u_old = self.u_old
         f_d = force_at(self._force, self.t) if self._force else 0.0
         if self.noise_force is not None:
             f_d = f_d + self.noise_force[self.k % self.horizon]
         rb = p.rigid
-        x1, x2 = self.x1, self.x2
         # forces at the tick, held over the period; v = rigid-body velocity
-        v = self._rv * x2[rb]
+        v = self._rv * self._x2r
         F_hys = self.F_hys
         F_v = p.viscous * v
         applied = u_old * tau + u_new * tau_c + f_d - F_hys - F_v
@@ -305,22 +319,20 @@ class Plant:
         on = self._one - stuck
         w = (u_old + f_d - F_hys - F_v - F_c) * on                  # eq. (1) input, A
         du = (u_new - u_old) * on
-        x2[rb] *= on                                                # stuck: no rigid-body velocity
         self.stuck = stuck
-        # exact ZOH update of every section with the split-period term (linear.py);
-        # y = sum of the sections' outputs n0 x1 + n1 x2 (a batch: all sections at once)
-        y = self._zero
-        h1, h2 = self.h1, self.h2
-        for P11, P12, P21, P22, G1, G2, n0, n1, b in self._sections:
-            a, c = x1[b], x2[b]
-            a, c = P11 * a + P12 * c + G1 * w + h1[b] * du, P21 * a + P22 * c + G2 * w + h2[b] * du
-            x1[b] = a
-            x2[b] = c
-            y = y + (n0 * a + n1 * c)
-        y = ops.sum_rows(y)
+        # exact ZOH update of every section with the split-period term (kernel.py, after
+        # the stuck reset x2_r *= on); y = the sum of the sections' outputs n0 x1 + n1 x2,
+        # y_r the rigid-body section's
+        if self.n_runs is None:
+            y, y_r, self._x2r = kernel.step_one(self._C, self._X, w, du, on, rb, s_h, split)
+        else:
+            n = self.n_runs
+            y, y_r = np.empty(n), np.empty(n)
+            arr = lambda x: np.ascontiguousarray(np.broadcast_to(x, (n,)), dtype=float)  # noqa: E731
+            kernel.step_batch(self._C, self._X, arr(w), arr(du), arr(on), rb,
+                              arr(s_h) if split else y, split, y, y_r)
+            self._x2r = self._X[1, rb]
         if self._hyst:   # Dahl model, exact over this period's rigid-body displacement dx
-            n0, n1 = self._c[rb]
-            y_r = n0 * x1[rb] + n1 * x2[rb]
             fc = p.hyst_fc
             dx = y_r - self.y_r
             # F <- s f_c + (F - s f_c) exp(-sigma |dx| / f_c), s = sgn(dx)
@@ -328,17 +340,6 @@ class Plant:
             self.F_hys = s_fc + (F_hys - s_fc) * ops.exp(self._neg_sigma * abs(dx) / fc)
             self.y_r = y_r
         self.y = y
-        # NRRO shaping filters, driven by this period's held noise sample
-        if self._nrro:
-            k = self.k % self.horizon
-            z1, z2 = self.z1, self.z2
-            i = 0
-            for P11, P12, P21, P22, G1, G2, _, _ in self._nrro:
-                n = self.noise_nrro[i][k]
-                a, c = z1[i], z2[i]
-                z1[i] = P11 * a + P12 * c + G1 * n
-                z2[i] = P21 * a + P22 * c + G2 * n
-                i += 1
         self.u_old = u_new
         self.k += 1
         self.t = self.k * dt

@@ -474,8 +474,44 @@ def test_batch_of_perturbed_plants_equals_selected_single_runs(paper):
     assert spread > 1e-3                                              # the plants differ
 
 
-def test_batch_rejects_per_step_tau(paper):
-    p = mk(paper, 1.0 / paper.default_rate_hz, params=batch_params(paper, 2))
-    p.reset([1, 2])
-    with pytest.raises(ValueError):
-        p.step(np.zeros(2), 0.5)
+def test_batch_per_run_tau_equals_single_runs_with_that_tau(paper):
+    """Plant.step(u, tau) with tau an array (n_runs,): every run its own arrival fraction
+    each step (incl. 0, the fixed delay_fraction, and None steps in between), equal to a single
+    plant of params.select(j) stepped with run j's fractions (the kernel's one body), and the
+    linear part equal to two exact sub-updates."""
+    T = 1.0 / paper.default_rate_hz
+    n, steps = 4, 500
+    params = batch_params(paper, n, np.random.default_rng(7))
+    dist = Disturbance.from_runout(paper.runout, force=(ForceEvent(0.01, 5e-4, 0.02),))
+    rng = np.random.default_rng(9)
+    u = rng.uniform(-4e-3, 4e-3, (steps, n))
+    taus = rng.uniform(0.0, 0.99, (steps, n))
+    taus[::5, 0] = 0.0
+    taus[::7, 1] = 0.3                       # the plant's delay_fraction
+    batch_p = mk(paper, T, dist, params=params, delay_fraction=0.3)
+    out = [batch_p.reset([3, 4, 5, 6])]
+    for k in range(steps):
+        out.append(batch_p.step(u[k], None if k % 11 == 10 else taus[k]))
+    batch = np.array([[np.asarray(v, float) * np.ones(n) for v in o] for o in out])
+    worst = 0.0
+    for j in range(n):
+        single_p = mk(paper, T, dist, params=params.select(j), delay_fraction=0.3)
+        tj = [None if k % 11 == 10 else float(taus[k, j]) for k in range(steps)]
+        single = run(single_p, u[:, j], tj, seed=3 + j)
+        err = np.max(np.abs(batch[:, :, j] - single) / (np.max(np.abs(single), axis=0) + 1e-30))
+        worst = max(worst, err)
+        assert err <= 1e-9, (j, err)
+    # the runs really had different arrivals: the same plant, two runs' taus swapped, differs
+    assert np.max(np.abs(batch[:, 0, 0] - run(mk(paper, T, dist, params=params.select(0), delay_fraction=0.3),
+                                               u[:, 0], [float(t) for t in taus[:, 1]], seed=3)[:, 0])) > 0
+    # the linear part alone: each run equals the two-sub-update reference at its own taus
+    lin = linear_only(paper)
+    bl = mk(lin, T, params=dataclasses.replace(batch_params(lin, n), viscous=np.zeros(n)), delay_fraction=0.0)
+    ys = [bl.reset(list(range(n)))[0]]
+    for k in range(steps):
+        ys.append(bl.step(u[k], taus[k])[0])
+    ys = np.array(ys)
+    for j in range(n):
+        ref = two_sub_updates(lin, T, u[:, j], [float(t) for t in taus[:, j]])
+        assert np.max(np.abs(ys[:, j] - ref)) / np.max(np.abs(ref)) < 1e-10
+    print(f"\nbatch with per-run tau vs single runs: max rel diff {worst:.2g}")
