@@ -334,6 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     __import__("hdd_hil.cli_design", fromlist=["register"]).register(sub)  # design
     __import__("hdd_hil.cli_telemetry", fromlist=["register"]).register(sub)  # record, review (telemetry)
     __import__("hdd_hil.cli_busload", fromlist=["register"]).register(sub)  # busload (bridge.wire)
+    __import__("hdd_hil.cli_tolerance", fromlist=["register"]).register(sub)  # tolerance
     return ap
 
 

@@ -76,14 +76,23 @@ class DiscretePlant:
     Built from the section parameters (alpha0, alpha1, n0, n1 per section, as in
     :class:`rt_plant.plant.PlantParams`), so a perturbed plant of a batch designs the
     same way as the nominal one.
+
+    A delay beyond the period (``input_delay_s``: a further pure delay on the command, e.g.
+    whole periods of a late bus) is a whole number n of periods and a fraction f:
+    tau + d/T = n + f, and G_d(z) = z^-n times the split-period model at f (n extra states
+    of the commands in flight in :meth:`statespace`).
     """
 
-    def __init__(self, alpha0, alpha1, n0, n1, dt: float, delay_fraction: float):
+    def __init__(self, alpha0, alpha1, n0, n1, dt: float, delay_fraction: float, input_delay_s: float = 0.0):
         self.dt, self.tau = float(dt), float(delay_fraction)
+        self.input_delay_s = float(input_delay_s)
+        total = self.tau + self.input_delay_s / self.dt
+        self.n_delay = int(math.floor(total + 1e-9))
+        self.f = max(0.0, total - self.n_delay)
         self.alpha0, self.alpha1 = np.asarray(alpha0, float), np.asarray(alpha1, float)
         self.n0, self.n1 = np.asarray(n0, float), np.asarray(n1, float)
         P11, P12, P21, P22, G1, G2 = zoh(self.alpha0, self.alpha1, self.dt)
-        H1, H2 = gamma(self.alpha0, self.alpha1, (1.0 - self.tau) * self.dt)
+        H1, H2 = gamma(self.alpha0, self.alpha1, (1.0 - self.f) * self.dt)
         self.P = tuple(np.atleast_1d(np.asarray(v, float)) for v in (P11, P12, P21, P22))
         self.G = (np.atleast_1d(np.asarray(G1, float)), np.atleast_1d(np.asarray(G2, float)))
         self.H = (np.atleast_1d(np.asarray(H1, float)), np.atleast_1d(np.asarray(H2, float)))
@@ -107,26 +116,36 @@ class DiscretePlant:
         """G_d(z) from the command (module doc)."""
         zi = 1.0 / np.asarray(z)
         (H1, H2), (G1, G2) = self.H, self.G
-        return self._resp(z, H1, H2) + zi * self._resp(z, G1 - H1, G2 - H2)
+        g = self._resp(z, H1, H2) + zi * self._resp(z, G1 - H1, G2 - H2)
+        return g * zi ** self.n_delay if self.n_delay else g
 
     def response_f(self, z) -> np.ndarray:
         """From a force held over the period from the tick (F_d, force noise): Gamma(T)."""
         return self._resp(z, *self.G)
 
     def statespace(self):
-        """(A, B, C) of x[k+1] = A x + B u[k], y = C x; states: 2 per section, then u[k-1]."""
+        """(A, B, C) of x[k+1] = A x + B u[k], y = C x; states: 2 per section, then the
+        commands in flight u[k-1], ..., u[k-n-1]."""
         nb = len(self.n0)
-        n = 2 * nb + 1
+        nd = self.n_delay + 1
+        n = 2 * nb + nd
         A, B, C = np.zeros((n, n)), np.zeros((n, 1)), np.zeros((1, n))
         P11, P12, P21, P22 = self.P
+        new = None if self.n_delay == 0 else 2 * nb + self.n_delay - 1     # the state holding u[k-n]
+        old = 2 * nb + self.n_delay                                        # the state holding u[k-n-1]
         for b in range(nb):
             i = 2 * b
             A[i:i + 2, i:i + 2] = [[P11[b], P12[b]], [P21[b], P22[b]]]
-            A[i, n - 1] = self.G[0][b] - self.H[0][b]
-            A[i + 1, n - 1] = self.G[1][b] - self.H[1][b]
-            B[i, 0], B[i + 1, 0] = self.H[0][b], self.H[1][b]
+            A[i, old] = self.G[0][b] - self.H[0][b]
+            A[i + 1, old] = self.G[1][b] - self.H[1][b]
+            if new is None:
+                B[i, 0], B[i + 1, 0] = self.H[0][b], self.H[1][b]
+            else:
+                A[i, new], A[i + 1, new] = self.H[0][b], self.H[1][b]
             C[0, i], C[0, i + 1] = self.n0[b], self.n1[b]
-        B[n - 1, 0] = 1.0
+        B[2 * nb, 0] = 1.0                          # u[k-1] <- u[k]
+        for j in range(1, nd):
+            A[2 * nb + j, 2 * nb + j - 1] = 1.0     # u[k-j-1] <- u[k-j]
         return A, B, C
 
     def modes(self) -> list[tuple[float, float]]:

@@ -7,6 +7,12 @@ lockstep two-process run:
     y_m[k] -> quantize_position -> controller.step(y_m, k) -> u[k]
            -> quantize_current -> plant.step(u[k], delay_fraction) -> y_m[k+1]
 
+With a command timing (``timing``: a :class:`rt_controller.timing.Schedule`) the plant
+applies in period k the command the schedule names (its own, a late one, none: held, or
+the safe state's 0 A) at the schedule's arrival fraction, per run of a batch
+(``hdd-hil tolerance``, ``simulate --timing-from``); ``u`` in the record is then the
+current in force after the period's switch, as the real-time plant records it.
+
 Errors for the indices are e = y_m - y_d (the position the servo sees minus the
 reference; for track following this is -PES). A run diverges when |e| exceeds
 ``DIVERGE_M`` or anything becomes non-finite; it is then reported as unstable.
@@ -116,12 +122,13 @@ class Record:
 
 def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, gains=None,
                     robust: str | None = None, params: PlantParams | None = None,
-                    seeds=None, progress=None, full_record: bool = True, setup=None) -> Record:
+                    seeds=None, progress=None, full_record: bool = True, setup=None, timing=None) -> Record:
     """Simulate ``controller`` on ``scn``; a batch when ``params.n_runs`` is set.
 
     ``full_record=False`` keeps only what the indices need (y_m, u; the other columns
     are read-only zeros, allocating nothing): the robust run's choice, a third faster
-    for 1000 runs.
+    for 1000 runs. ``timing``: a :class:`rt_controller.timing.Schedule` of the commands
+    (module doc), of the batch's shape, at least as long as the run.
     """
     n_runs = params.n_runs if params is not None else None
     traj = scn.trajectory()
@@ -151,6 +158,15 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
     dt = scn.dt
     diverge_m = np.array(DIVERGE_M) if batch else DIVERGE_M     # 0-d: see hdd_hil.ops.const
     rec_y_m, rec_u = rec["y_m"], rec["u"]
+    if timing is not None:
+        if timing.n < n or timing.runs != n_runs:
+            raise UserError(f"command timing ({timing.source}): {timing.n} periods x {timing.runs or 1} runs, "
+                            f"the run needs {n} x {n_runs or 1}")
+        t_src, t_tau = timing.src, timing.tau
+        u_cmd = np.zeros((n, n_runs) if batch else n)           # every command computed so far
+        cols = np.arange(n_runs) if batch else None
+        zero_u = np.zeros(n_runs) if batch else 0.0
+        delay0 = scn.delay_fraction     # a held or safe period switches (to 0 A) at the fixed fraction
     # a batch keeps stepping runs that diverged (frozen below): silence their overflows
     with np.errstate(all="ignore") if batch else contextlib.nullcontext():
         for k in range(n):
@@ -182,7 +198,22 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
                 diverged = True
                 n_valid = k + 1
                 break
-            s = step_p(u)
+            if timing is None:
+                s = step_p(u)
+            else:                   # the schedule's command of this period, at its arrival
+                u_cmd[k] = u
+                j = t_src[k]
+                if batch:
+                    src = np.maximum(j, 0)
+                    u_in = np.where(j >= 0, u_cmd[src, cols], np.where(j == -2, zero_u, plant.u_old))
+                    if any_diverged:
+                        u_in = np.where(diverged, 0.0, u_in)
+                    s = step_p(u_in, np.where(j >= 0, t_tau[k], delay0))
+                else:
+                    u_in = u_cmd[j] if j >= 0 else (0.0 if j == -2 else plant.u_old)
+                    u_in = float(u_in)
+                    s = step_p(u_in, float(t_tau[k]) if j >= 0 else None)
+                rec_u[k] = plant.u_old      # the current in force after the switch, as applied
             y, y_m = s[0], qp(s[1])
             if batch and any_diverged:
                 y_m = np.where(diverged, yd, y_m)
