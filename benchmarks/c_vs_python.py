@@ -2,7 +2,7 @@
 """The Python loop held to a C reference: both side by side in one run, with the floor.
 
     .venv/bin/python benchmarks/c_vs_python.py [--rates 10000,19900,26400,50400] [--duration 5]
-                                               [--repeat 1] [--json]
+                                               [--repeat 1] [--baseline DIR] [--json]
 
 For each rate (and each repeat), one after another, on the same two cores:
   1. the floor: hdd_hil.floor.measure_busy_loop on both cores at once (the load pattern of
@@ -15,6 +15,9 @@ For each rate (and each repeat), one after another, on the same two cores:
      emulator's timing rules;
   3. the Python loop: ``hdd-hil run --mode realtime --controller idcarc --scenario timing``
      on ``udp_multicast`` (its own port);
+  3b. with ``--baseline DIR``: the same Python loop from another source tree (``DIR`` first on
+     ``PYTHONPATH``, e.g. ``git archive main | tar -x -C DIR``), so that a change is measured
+     side by side with what it changes, in the same pass and against the same floor;
   4. the floor again for the other half.
 The order of 2 and 3 alternates between repeats.  Both loops' figures come from their own
 per-sample records through the same statistics (hdd_hil.rt.summarize_us; miss = no command
@@ -100,11 +103,15 @@ def run_c(binary: Path, rate: float, duration: float, workdir: Path) -> dict:
             "counts": doc}
 
 
-def run_python(rate: float, duration: float, args) -> dict:
+def run_python(rate: float, duration: float, args, tree: str | None = None) -> dict:
     cmd = [sys.executable, "-m", "hdd_hil", "run", "--mode", "realtime", "--controller", args.controller,
            "--scenario", args.scenario, "--rate", repr(rate), "--duration", repr(duration),
            "--bus", f"udp_multicast:{GROUP}:{rtbench._port()}", "--timeout", "5", "--json"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=duration + 120)
+    env = None
+    if tree:
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([tree] + [p for p in os.environ.get("PYTHONPATH", "").split(
+            os.pathsep) if p])}
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=duration + 120, env=env, cwd=tree or None)
     try:
         s = json.loads(r.stdout)
     except ValueError:
@@ -128,9 +135,14 @@ def one(rate: float, args, binary: Path | None, workdir: Path, c_first: bool) ->
     load = rtbench.ForeignLoad().start()
     before = rtbench.floor_windows(args.duration / 2, period_us)
     runs: dict = {}
-    for side in (("c", "python") if c_first else ("python", "c")):
+    sides = ("c", "python") if c_first else ("python", "c")
+    if args.baseline:
+        sides = ("c", "baseline", "python") if c_first else ("python", "baseline", "c")
+    for side in sides:
         if side == "c":
             runs["c"] = run_c(binary, rate, args.duration, workdir) if binary else None
+        elif side == "baseline":
+            runs["baseline"] = run_python(rate, args.duration, args, args.baseline)
         else:
             runs["python"] = run_python(rate, args.duration, args)
     after = rtbench.floor_windows(args.duration / 2, period_us)
@@ -147,6 +159,10 @@ def one(rate: float, args, binary: Path | None, workdir: Path, c_first: bool) ->
         row["miss_ratio"] = p["miss_rate"] / c["miss_rate"] if c["miss_rate"] else math.inf
         row["p50_ratio"] = p["round_trip_us"]["p50"] / c["round_trip_us"]["p50"]
         row["p99_ratio"] = p["round_trip_us"]["p99"] / c["round_trip_us"]["p99"]
+    b = runs.get("baseline")
+    if c and b and "samples" in c and "samples" in b:
+        row["baseline_miss_ratio"] = b["miss_rate"] / c["miss_rate"] if c["miss_rate"] else math.inf
+        row["baseline_p50_ratio"] = b["round_trip_us"]["p50"] / c["round_trip_us"]["p50"]
     return row
 
 
@@ -176,6 +192,9 @@ def table(rows: list[dict], built: str) -> str:
                      f"{_f(r.get('p99_ratio'), '{:.2f}'):>8} | {r['other_cores']:.2f} cores"
                      + "".join(f"   {k}: {r[k]['failure']}" for k in ("c", "python")
                                if r.get(k) and "failure" in r[k]))
+        if "baseline" in r:
+            lines.append(f"{'':6} {'baseline':>12} | {'':>5} {'':>6} | {'':>30} | {_side(r['baseline'])} | "
+                         f"{_f(r.get('baseline_miss_ratio'), '{:.2f}'):>9} {_f(r.get('baseline_p50_ratio'), '{:.2f}'):>8}")
     lines += [
         "",
         "miss%: periods without their command by the next tick; p50/p99/p99.9: round trip (command arrival - tick), us;",
@@ -202,6 +221,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=1, help="runs per rate, alternating which loop goes first")
     ap.add_argument("--controller", default="idcarc")
     ap.add_argument("--scenario", default="timing")
+    ap.add_argument("--baseline", metavar="DIR", help="also run the Python loop of the source tree DIR (side by side)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     try:

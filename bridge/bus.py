@@ -13,12 +13,22 @@ Spec grammar (``--bus``)::
 typically written for a desk adapter, never silently puts the loop on a
 physical bus.
 
-The udp_multicast transport is :class:`HostLocalMulticastBus`, wire-compatible
-with python-can's ``udp_multicast`` (same msgpack datagrams, same default
-group and port) but stricter: IPv4 only, TTL 0, group joined on the loopback
-device and sent through it, so neither a frame nor an IGMP membership report
-reaches any wire; it receives only datagrams that arrived on loopback, and it
-drops its own frames by their source address.
+The udp_multicast transport is :class:`HostLocalMulticastBus`, python-can's
+``udp_multicast`` idea (same default group and port) but stricter: IPv4 only, TTL 0,
+group joined on the loopback device and sent through it, so neither a frame nor an IGMP
+membership report reaches any wire; it receives only datagrams that arrived on loopback.
+Its datagram is the CAN frame itself (an 11-byte header: a marker, the sender's port, the
+identifier with SocketCAN-style flags; then the data bytes) instead of python-can's
+msgpack dictionary (``wire="msgpack"`` sends those, for a stock python-can listener; both
+are received).
+
+The servo loops use the **fast path** every bus offers through :func:`raw_io`:
+``recv_raw() -> (flagged_id, data) | None`` (no ``can.Message``, no exception on an empty
+poll) and ``send_raw(can_id, data)``; :class:`HostLocalMulticastBus` implements them
+natively, any other python-can bus (socketcan, ...) through its ``recv``/``send``.
+``flagged_id`` is the 11- or 29-bit identifier with :data:`FLAG_EFF`, :data:`FLAG_RTR`,
+:data:`FLAG_ERR` and :data:`FLAG_FD` or-ed in, so a classic data frame's flagged id is
+its identifier and compares equal to the servo ids; anything else never does.
 """
 from __future__ import annotations
 
@@ -28,7 +38,9 @@ import json
 import os
 import random
 import re
+import select
 import socket
+import struct
 import subprocess
 import sys
 from collections.abc import Iterable, Mapping
@@ -60,6 +72,62 @@ DEFAULT_RECEIVE_IDS: dict[str, frozenset[int] | None] = {
     "controller": frozenset({codec.ID_RUN_CONTROL, codec.ID_POSITION_SAMPLE}),
 }
 _NODE_DEFAULT: Any = object()
+
+
+#: flags or-ed into the identifier by the fast path (SocketCAN's can_id bits 31..29; FD is
+#: this project's bit 32: SocketCAN tells an FD frame by its size)
+FLAG_EFF = 0x80000000
+FLAG_RTR = 0x40000000
+FLAG_ERR = 0x20000000
+FLAG_FD = 1 << 32
+ID_MASK = 0x1FFFFFFF
+
+#: the host-local bus's datagram: marker 0xC1 (a byte msgpack never uses), the sender's
+#: UDP port (u16, own-frame suppression), the flagged id (u64), little-endian; then the data
+RAW_MARKER = 0xC1
+_RAW_HDR = struct.Struct("<BHQ")
+
+
+def flagged_id(msg: can.Message) -> int:
+    """The fast path's identifier of a python-can message (module doc)."""
+    return (msg.arbitration_id | (FLAG_EFF if msg.is_extended_id else 0) | (FLAG_RTR if msg.is_remote_frame else 0)
+            | (FLAG_ERR if msg.is_error_frame else 0) | (FLAG_FD if msg.is_fd else 0))
+
+
+def message_of(fid: int, data, timestamp: float = 0.0, channel=None) -> can.Message:
+    """A python-can message from the fast path's ``(flagged_id, data)``."""
+    return can.Message(timestamp=timestamp, arbitration_id=fid & ID_MASK, is_extended_id=bool(fid & FLAG_EFF),
+                       is_remote_frame=bool(fid & FLAG_RTR), is_error_frame=bool(fid & FLAG_ERR),
+                       is_fd=bool(fid & FLAG_FD), data=bytes(data), dlc=len(data), channel=channel, check=False)
+
+
+def raw_io(bus: can.BusABC):
+    """``(recv_raw, send_raw)`` of ``bus``: its own fast methods when it has them
+    (:class:`HostLocalMulticastBus`), else built on ``recv(0)`` / ``send`` (any python-can bus:
+    socketcan; one reused ``can.Message`` for the sends)."""
+    if hasattr(bus, "recv_raw") and hasattr(bus, "send_raw"):
+        return bus.recv_raw, bus.send_raw
+    recv, send = bus.recv, bus.send
+    out: dict[int, can.Message] = {}
+
+    def recv_raw():
+        m = recv(0)
+        if m is None:
+            return None
+        fid = m.arbitration_id
+        if m.is_extended_id or m.is_remote_frame or m.is_error_frame or m.is_fd:
+            fid = flagged_id(m)
+        return fid, m.data
+
+    def send_raw(can_id: int, data) -> None:
+        m = out.get(can_id)
+        if m is None:
+            m = out[can_id] = can.Message(arbitration_id=can_id, is_extended_id=False, data=bytes(data), dlc=len(data))
+        m.data = bytearray(data)
+        m.dlc = len(data)
+        send(m)
+
+    return recv_raw, send_raw
 
 
 # --- spec -----------------------------------------------------------------
@@ -354,17 +422,25 @@ def _open(choice: BusChoice, node: str, filters: list[Any] | None, options: dict
 
 # --- the host-local multicast bus --------------------------------------------------
 class HostLocalMulticastBus(can.BusABC):
-    """python-can ``udp_multicast`` datagrams, confined to this host.
+    """CAN frames as UDP multicast datagrams, confined to this host.
 
     Receive socket: bound to ``(group, port)``, group joined on loopback,
     ``IP_MULTICAST_ALL`` off, so it takes only datagrams for this group that
     arrived on loopback (no unicast, nothing from the network).  Send socket:
     its own ephemeral port on 127.0.0.1, TTL 0, multicast interface loopback;
     every member on the host, this bus included, gets each frame, and this
-    bus drops the ones whose source is its own send socket.
+    bus drops its own (the sender port in the datagram; a msgpack datagram by its
+    source address).
 
-    Exact 11-bit id filters are applied as one set lookup per frame; other
-    filters fall back to python-can's software filtering.
+    Datagrams: the raw frame (module doc) or, with ``wire="msgpack"``, python-can's
+    ``udp_multicast`` msgpack dictionary (for a stock listener such as ``can.logger -i
+    udp_multicast``); both are received. The fast path :meth:`recv_raw` / :meth:`send_raw`
+    (module doc) skips ``can.Message`` and never raises on an empty poll (``poll(0)``
+    first); ``recv`` and ``send`` are python-can's.
+
+    Exact 11-bit id filters are applied as one set lookup per frame (``recv`` only: the
+    fast path delivers every frame, its caller sorts them); other filters fall back to
+    python-can's software filtering.
     """
 
     def __init__(
@@ -376,10 +452,14 @@ class HostLocalMulticastBus(can.BusABC):
         fd: bool = False,
         can_filters: can.typechecking.CanFilters | None = None,
         node: str = "",
+        wire: str = "raw",
         **kwargs: Any,
     ) -> None:
         if hop_limit != 0:
             _refuse_hop_limit(hop_limit)
+        if wire not in ("raw", "msgpack"):
+            raise ValueError(f"wire {wire!r}: raw or msgpack")
+        self._msgpack = wire == "msgpack"
         group, port = parse_group(f"udp_multicast:{channel}", f"{channel}:{port}")
         self._dest = (group, port)
         self._keep_own = bool(receive_own_messages)
@@ -403,11 +483,16 @@ class HostLocalMulticastBus(can.BusABC):
             tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, _LOOPBACK)
             tx.bind(("127.0.0.1", 0))
             self._own = tx.getsockname()
+            self._poll = select.poll()
+            self._poll.register(rx.fileno(), select.POLLIN)
         except OSError as exc:
             self._close()
             raise can.CanInitializationError(f"udp_multicast {group}:{port} on loopback: {exc}") from exc
         self.channel_info = f"udp_multicast {group}:{port} (loopback, TTL 0){' ' + node if node else ''}"
+        self._port = self._own[1]
+        self._hdr: dict[int, bytes] = {}
         super().__init__(channel=f"{group}:{port}", can_filters=can_filters, **kwargs)
+        self._build_fast()
 
     @property
     def hop_limit(self) -> int:
@@ -437,7 +522,17 @@ class HostLocalMulticastBus(can.BusABC):
                 return None, False
             except OSError as exc:
                 raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
-            if addr != self._own or self._keep_own:
+            if data[:1] == b"\xc1":                       # a raw frame (module doc)
+                if len(data) >= _RAW_HDR.size and len(data) <= _RAW_HDR.size + 64:
+                    _, sender, fid = _RAW_HDR.unpack_from(data)
+                    if addr != self._own or self._keep_own:
+                        if (ids is None or (fid & ID_MASK in ids and not fid & FLAG_EFF)) and (
+                            self._fd or not fid & FLAG_FD
+                        ):
+                            return message_of(fid, data[_RAW_HDR.size:], time(), self.channel_info), already_filtered
+                else:
+                    self.malformed += 1
+            elif addr != self._own or self._keep_own:
                 try:
                     d = msgpack.unpackb(data, raw=False)
                     if (ids is None or (d["arbitration_id"] in ids and not d["is_extended_id"])) and (
@@ -460,9 +555,99 @@ class HostLocalMulticastBus(can.BusABC):
             raise can.CanOperationError("CAN FD frame on a classic (fd=False) bus")
         assert self._tx is not None
         try:
-            self._tx.sendto(pack_message(msg), self._dest)
+            if self._msgpack:
+                self._tx.sendto(pack_message(msg), self._dest)
+            else:
+                self._tx.sendto(self._header(flagged_id(msg)) + bytes(msg.data), self._dest)
         except OSError as exc:
             raise can.CanOperationError(f"udp_multicast send failed: {exc}") from exc
+
+    def _header(self, fid: int) -> bytes:
+        h = self._hdr.get(fid)
+        if h is None:
+            h = self._hdr[fid] = _RAW_HDR.pack(RAW_MARKER, self._port, fid)
+        return h
+
+    def _build_fast(self) -> None:
+        """The fast path (class doc) as two closures over the sockets."""
+        poll = self._poll.poll
+        recv = self._rx.recv
+        sendto = self._tx.sendto
+        dest = self._dest
+        port = self._port
+        unpack = _RAW_HDR.unpack_from
+        hsize = _RAW_HDR.size
+        header = self._header
+        hdr = self._hdr
+        keep_own = self._keep_own
+        own = self._own
+        recvfrom = self._rx.recvfrom
+        from_msgpack = self._from_msgpack
+
+        def recv_raw():
+            """``(flagged_id, data)`` of the next frame, or None when none is queued (never blocks)."""
+            while poll(0):
+                try:
+                    data = recv(4096)
+                except (BlockingIOError, InterruptedError):
+                    return None
+                except OSError as exc:
+                    raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
+                if data[:1] == b"\xc1" and hsize <= len(data) <= hsize + 64:
+                    _, sender, fid = unpack(data)
+                    if sender != port or keep_own:
+                        return fid, data[hsize:]
+                    continue                                   # our own frame
+                m = from_msgpack(data)         # a stock sender's (this bus sends raw frames)
+                if m is not None:
+                    return m
+            return None
+
+        def recv_raw_msgpack():
+            """As recv_raw, for a bus that sends msgpack: its own frames are told by their source."""
+            while poll(0):
+                try:
+                    data, addr = recvfrom(4096)
+                except (BlockingIOError, InterruptedError):
+                    return None
+                except OSError as exc:
+                    raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
+                if addr == own and not keep_own:
+                    continue
+                if data[:1] == b"\xc1" and hsize <= len(data) <= hsize + 64:
+                    _, _sender, fid = unpack(data)
+                    return fid, data[hsize:]
+                m = from_msgpack(data)
+                if m is not None:
+                    return m
+            return None
+
+
+        def send_raw(can_id: int, data) -> None:
+            """Send a classic frame ``can_id`` with ``data`` (bytes) to every member on this host."""
+            h = hdr.get(can_id)
+            if h is None:
+                h = header(can_id)
+            try:
+                sendto(h + data, dest)
+            except OSError as exc:
+                raise can.CanOperationError(f"udp_multicast send failed: {exc}") from exc
+
+        self.recv_raw = recv_raw if not self._msgpack else recv_raw_msgpack
+        self.send_raw = send_raw if not self._msgpack else self._send_raw_msgpack
+
+    def _send_raw_msgpack(self, can_id: int, data) -> None:
+        self.send(can.Message(arbitration_id=can_id, is_extended_id=False, data=bytes(data), dlc=len(data)))
+
+    def _from_msgpack(self, data: bytes):
+        """A msgpack datagram on the fast path: ``(flagged_id, data)``, or None (malformed: counted)."""
+        try:
+            d = msgpack.unpackb(data, raw=False)
+            m = can.Message(check=False, **d)
+        except (ValueError, TypeError, KeyError, msgpack.UnpackException):
+            self.malformed += 1
+            return None
+        return flagged_id(m), m.data
 
     def fileno(self) -> int:
         return self._rx.fileno() if self._rx is not None else -1

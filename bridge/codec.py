@@ -239,7 +239,10 @@ class ServoCodec:
     * ``read_current_command(msg, k_now) -> (cause, j, u_a, mode, status)``: ``j`` the
       sample the command answers, nearest ``k_now``;
     * ``read_run_control(msg) -> (cause, command, target, seed, counter)``;
-    * ``read_heartbeat(msg) -> (cause, state, flags, misses, uptime_ms, counter)``.
+    * ``read_heartbeat(msg) -> (cause, state, flags, misses, uptime_ms, counter)``;
+    * ``read_*_data(payload, ...)``: the same for the payload of a frame already known to be a
+      classic 11-bit data frame of that id (the fast path of :func:`bridge.bus.raw_io`,
+      whose flagged id says so): the length, CRC and counter checks, nothing less.
 
     ``decode_*(payload, ...)`` return the same without the cause and raise
     :class:`FrameError` when it is not 0.
@@ -376,6 +379,10 @@ class ServoCodec:
         self.read_position_sample = read_position_sample
         self.read_current_command = read_current_command
         self._position, self._command = _position, _command
+        #: the readers of a classic data frame's payload (the fast path: a frame whose flagged
+        #: id equals the servo id is a classic 11-bit data frame; bridge.bus.raw_io)
+        self.read_position_sample_data = _position
+        self.read_current_command_data = _command
 
     # -------------------------------------------------------------- control frames
     def encode_run_control(self, command: int, seed: int = 0, target: int = TARGET_ALL) -> bytes:
@@ -403,19 +410,33 @@ class ServoCodec:
 
     def read_run_control(self, msg):
         """``(cause, command, target, seed, counter)`` of a received RunControl."""
-        cause = frame_kind_fault(msg) or self._control(ID_RUN_CONTROL, msg.data)
+        cause = frame_kind_fault(msg)
         if cause:
             return cause, RUN_NONE, 0, 0, 0
-        _, b1, target, _, seed = _RUN.unpack(msg.data)
+        return self.read_run_control_data(msg.data)
+
+    def read_run_control_data(self, d):
+        """:meth:`read_run_control` of the payload of a classic data frame with id 0x010."""
+        cause = self._control(ID_RUN_CONTROL, d)
+        if cause:
+            return cause, RUN_NONE, 0, 0, 0
+        _, b1, target, _, seed = _RUN.unpack(d)
         return OK, b1 >> 4, target, seed, b1 & 0xF
 
     def read_heartbeat(self, msg):
         """``(cause, state, flags, misses, uptime_ms, counter)`` of a received heartbeat
         (its node from ``msg.arbitration_id``)."""
-        cause = frame_kind_fault(msg) or self._control(msg.arbitration_id, msg.data)
+        cause = frame_kind_fault(msg)
         if cause:
             return cause, STATE_BOOTING, 0, 0, 0, 0
-        _, b1, flags, misses, lo, hi = _HEARTBEAT.unpack(msg.data)
+        return self.read_heartbeat_data(msg.arbitration_id, msg.data)
+
+    def read_heartbeat_data(self, can_id: int, d):
+        """:meth:`read_heartbeat` of the payload of a classic data frame with id ``can_id``."""
+        cause = self._control(can_id, d)
+        if cause:
+            return cause, STATE_BOOTING, 0, 0, 0, 0
+        _, b1, flags, misses, lo, hi = _HEARTBEAT.unpack(d)
         return OK, b1 >> 4, flags, misses, lo | hi << 16, b1 & 0xF
 
     # -------------------------------------------------------------- payload decoders

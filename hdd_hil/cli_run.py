@@ -47,6 +47,11 @@ def register(sub) -> None:
                         "until commands come back; 'none': never (default 100: 5 ms at 20 kHz)")
     p.add_argument("--data-id", type=_data_id, default=None, metavar="N",
                    help="the run's E2E data ID, 1..65535 (default: a random one per run)")
+    p.add_argument("--wire", metavar="SPEC",
+                   help="model a physical CAN wire: can:BITRATE or canfd:NOMINAL:DATA; every frame reaches its "
+                        "node after its time on the wire plus queueing (docs/realtime.md, 'A physical wire')")
+    p.add_argument("--inject-delay", metavar="DIST",
+                   help="hold each command back on the controller: fixed:D, uniform:A:B or hist:FILE (us)")
     p.add_argument("--json", action="store_true", help="print the JSON summary")
     from .cli_design import add_design_arguments
     add_design_arguments(p)
@@ -141,7 +146,7 @@ def _request(args):
                       duration_s=args.duration, bus=args.bus, bus_log=args.bus_log, seed=args.seed,
                       plant=args.plant, rt=args.rt, timeout_s=args.timeout,
                       wall_clock=args.wall_clock, telemetry=telemetry, data_id=args.data_id,
-                      watchdog_periods=args.watchdog_periods,
+                      watchdog_periods=args.watchdog_periods, wire=args.wire, inject_delay=args.inject_delay,
                       controller_args=["--gains", args.gains] if args.gains else [])
 
 

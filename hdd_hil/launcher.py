@@ -126,6 +126,10 @@ class RunRequest:
     data_id: int | None = None
     #: the plant's watchdog: periods without a command before the safe state (None: never)
     watchdog_periods: int | None = 100
+    #: a modelled CAN wire for both nodes (bridge/wirebus.py): "can:1000000", "canfd:1000000:8000000"
+    wire: str | None = None
+    #: injected latency on the controller (rt_controller/inject.py): "fixed:20", "uniform:0:40", "hist:FILE"
+    inject_delay: str | None = None
     #: extra command-line arguments for each node (e.g. telemetry options)
     plant_args: list[str] = field(default_factory=list)
     controller_args: list[str] = field(default_factory=list)
@@ -199,6 +203,12 @@ def _validate(req: RunRequest) -> Scenario:
         raise UserError(f"--watchdog-periods {req.watchdog_periods}: expected 1 .. 10000000 or none")
     if req.telemetry is not None:
         _validate_telemetry(req.telemetry)
+    if req.wire:
+        from bridge.wire import parse_wire
+        parse_wire(req.wire)                 # UserError, one line, before anything starts
+    if req.inject_delay:
+        from rt_controller.inject import parse_delay
+        parse_delay(req.inject_delay)
     scn = load_scenario(req.scenario, plant=req.plant, rate_hz=req.rate_hz, duration_s=req.duration_s)
     if not scn.duration_s <= rtnode.MAX_DURATION_S:
         raise UserError(f"{scn.path}: duration {scn.duration_s:g} s: a run lasts at most {rtnode.MAX_DURATION_S:g} s")
@@ -322,6 +332,8 @@ def _node_args(req: RunRequest, spec: str, records: Path, core: int | None) -> l
         args += ["--duration", repr(req.duration_s)]
     if req.rt:
         args.append("--rt")
+    if req.wire:
+        args += ["--wire", req.wire]
     if req.telemetry is not None:
         args += _telemetry_node_args(req.telemetry)
     return args
@@ -465,7 +477,8 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
             rtnode.enlarge_receive_buffer(bus, int(min(512 << 20, max(8 << 20, 1536 * (2 * scn.n_steps + 1000)))))
         for name, module, core, extra in (
                 ("controller", "rt_controller", req.controller_core,
-                 ["--controller", req.controller] + list(req.controller_args)),
+                 ["--controller", req.controller] + list(req.controller_args)
+                 + (["--inject-delay", req.inject_delay] if req.inject_delay else [])),
                 ("plant", "rt_plant", req.plant_core,
                  (["--seed", str(req.seed)] if req.seed is not None else [])
                  + (["--wall-clock"] if req.wall_clock else [])
@@ -699,6 +712,15 @@ def build_record(scn: Scenario, pc: dict, pm: dict, cc: dict, cm: dict) -> Recor
                         "trajectory_end_s": scn.trajectory().end_s})
 
 
+def _inject_summary(cm: dict, cc: dict, rx_ok) -> dict | None:
+    """``details.inject_delay``: the distribution asked for and the delays injected (us)."""
+    inj = cm.get("inject_delay")
+    if not inj:
+        return None
+    d = cc.get("inject_ns", np.zeros(0))[rx_ok] if "inject_ns" in cc else np.zeros(0)
+    return {**inj, "injected_us": _us(d.astype(float))}
+
+
 def _bursts(miss: np.ndarray) -> int:
     """Number of maximal runs of consecutive deadline misses."""
     if miss.size == 0:
@@ -781,6 +803,8 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
                        "controller": _us(cc["pub_ns"][cc["pub_ns"] > 0].astype(float))},
         "settle_time_s": sim.get("settle_time_s", math.nan),
         "diverged": bool(pm.get("diverged", False)),
+        "wire": ({"plant": pm.get("wire"), "controller": cm.get("wire")} if pm.get("wire") or cm.get("wire") else None),
+        "inject_delay": _inject_summary(cm, cc, rx_ok),
         "plant": {k: pm.get(k) for k in ("status", "reason", "fault", "stopped_by", "core", "rt", "rcvbuf")},
         "controller": {k: cm.get(k) for k in ("status", "reason", "fault", "core", "rt", "rcvbuf", "end")},
     }
@@ -963,6 +987,14 @@ def format_table(doc: dict) -> str:
         lines.append(f"outcome   {oc['status'].upper()} (exit {oc['exit_status']}): {oc['reason']}")
     if doc.get("telemetry"):
         lines += _telemetry_lines(doc["telemetry"])
+    if d.get("wire"):
+        w = d["wire"].get("plant") or d["wire"].get("controller") or {}
+        lines.append(f"wire      {w.get('description', w.get('spec'))}: {w.get('frames', 0)} frames on the plant's "
+                     f"model of it, longest queue wait {_f(w.get('max_queue_wait_us'))} us")
+    if d.get("inject_delay"):
+        ij = d["inject_delay"]
+        lines.append(f"injected  {ij['description']} before each command (p50 {_f(ij['injected_us']['p50'])} us, "
+                     f"max {_f(ij['injected_us']['max'])} us)")
     if d.get("bus_log"):
         bl = d["bus_log"]
         lines.append(f"bus log   {bl['frames']} frames written to {bl['path']}"

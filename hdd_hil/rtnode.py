@@ -163,6 +163,9 @@ def add_common_args(ap: argparse.ArgumentParser, node: str) -> None:
     ap.add_argument("--ready-timeout", type=bounded_seconds, default=60.0, metavar="S",
                     help="give up when no START comes within this (default 60 s)")
     ap.add_argument("--records", metavar="NPZ", help="write the per-sample records here")
+    ap.add_argument("--wire", metavar="SPEC", help="model a physical CAN wire: can:BITRATE or canfd:NOMINAL:DATA "
+                                                   "(frames reach the loop after their wire time and queueing; "
+                                                   "bridge/wirebus.py)")
     ap.add_argument("--publisher", metavar="MODULE:FACTORY",
                     help="telemetry publisher factory, called as FACTORY(records, meta) -> "
                          "callable(k) (with an optional close()); see docs/realtime.md")
@@ -185,6 +188,8 @@ class NodeOptions:
     records: str | None = None
     publisher_factory: object = None
     data_id: int = codec.DEFAULT_DATA_ID
+    #: a modelled CAN wire (bridge.wirebus), e.g. "can:1000000"; None: the bus as it is
+    wire: str | None = None
 
 
 def common_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -193,7 +198,7 @@ def common_options(args: argparse.Namespace) -> dict[str, Any]:
                 bus=args.bus, core=args.core, rt=args.rt, spin_us=args.spin_us, timeout_s=args.timeout,
                 ready_timeout_s=args.ready_timeout, records=args.records,
                 publisher_factory=load_publisher(args.publisher),
-                data_id=args.data_id if args.data_id is not None else env_data_id())
+                data_id=args.data_id if args.data_id is not None else env_data_id(), wire=args.wire)
 
 
 def run_main(node: str, body: Callable[[], int]) -> int:
@@ -288,6 +293,21 @@ def open_node(node: str, opts: NodeOptions, meta: dict[str, Any], spin_ns: int):
     return bus, choice, waiter
 
 
+def fast_io(bus: can.BusABC, opts: NodeOptions, clock, meta: dict[str, Any]):
+    """The loop's ``(recv_raw, send_raw, wired)``: the bus's fast path (:func:`bridge.bus.raw_io`),
+    through a modelled CAN wire when ``opts.wire`` names one (``wired``: the
+    :class:`bridge.wirebus.WiredIO`, else None)."""
+    from bridge.bus import raw_io
+    recv, send = raw_io(bus)
+    if not opts.wire:
+        return recv, send, None
+    from bridge.wire import parse_wire
+    from bridge.wirebus import WiredIO
+    wired = WiredIO(recv, send, parse_wire(opts.wire), clock)
+    meta["wire"] = {"spec": wired.wire.spec, "description": wired.wire.describe()}
+    return wired.recv_raw, wired.send_raw, wired
+
+
 def frame(arbitration_id: int, data: bytes) -> can.Message:
     return can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, dlc=len(data))
 
@@ -359,6 +379,20 @@ def is_foreign(msg: can.Message) -> int:
     if not cause and msg.arbitration_id not in KNOWN_IDS:
         return codec.REJ_UNKNOWN_ID
     return cause
+
+
+def is_foreign_raw(fid: int) -> int:
+    """:func:`is_foreign` of the fast path's flagged id (:func:`bridge.bus.raw_io`)."""
+    from bridge.bus import FLAG_EFF, FLAG_ERR, FLAG_FD, FLAG_RTR
+    if fid & FLAG_EFF:
+        return codec.REJ_EXTENDED
+    if fid & FLAG_RTR:
+        return codec.REJ_REMOTE
+    if fid & FLAG_ERR:
+        return codec.REJ_ERROR_FRAME
+    if fid & FLAG_FD:
+        return codec.REJ_FD
+    return 0 if fid in KNOWN_IDS else codec.REJ_UNKNOWN_ID
 
 
 def wait_for_start(bus: can.BusABC, node: str, node_id: int, *, cdc: codec.ServoCodec, rt: bool, t_boot_ns: int,

@@ -14,6 +14,9 @@ def main(argv: list[str] | None = None) -> int:
     rtnode.add_common_args(ap, "controller")
     ap.add_argument("--controller", default="idcarc", help="arc, dcarc, idcarc or msc (default idcarc)")
     ap.add_argument("--gains", help="gains file or shipped set overriding the design (rt_controller/gains.py)")
+    ap.add_argument("--inject-delay", metavar="DIST",
+                    help="hold each command back before sending it: fixed:D, uniform:A:B or hist:FILE (us; "
+                         "rt_controller/inject.py)")
     ap.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
                     help="accepted for symmetry with the plant; the controller behaves the same in both")
     from telemetry.hooks import add_node_options
@@ -26,7 +29,8 @@ def main(argv: list[str] | None = None) -> int:
         from rt_controller.node import ControllerNode, ControllerOptions
         from telemetry.hooks import factory_from_args, telemetry_requested
 
-        opts = ControllerOptions(**rtnode.common_options(args), controller=args.controller, gains=args.gains)
+        opts = ControllerOptions(**rtnode.common_options(args), controller=args.controller, gains=args.gains,
+                                 inject_delay=args.inject_delay)
         node = ControllerNode(opts)
         if telemetry_requested(args):
             # the controller's name as the node reports it (meta "controller", e.g. IDCARC)

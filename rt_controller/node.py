@@ -41,6 +41,7 @@ from bridge import codec
 from bridge.codec import (CC_CLAMPED, ID_HEARTBEAT_PLANT, ID_POSITION_SAMPLE, ID_RUN_CONTROL, NODE_CONTROLLER,
                           REJ_SEQUENCE, RUN_START, RUN_STOP, STATE_RUNNING, STATE_STOPPED,
                           TARGET_ALL)
+from bridge.bus import flagged_id, raw_io
 from hdd_hil import rtnode
 from hdd_hil.rt import clock_ns, gc_frozen
 from hdd_hil.rtnode import NodeFailure, filled, say
@@ -56,6 +57,8 @@ CONSUMES = frozenset({ID_RUN_CONTROL, ID_POSITION_SAMPLE})
 class ControllerOptions(rtnode.NodeOptions):
     controller: str = "idcarc"
     gains: str | None = None      # a gains file overriding the design (rt_controller/gains.py)
+    #: injected latency (rt_controller/inject.py), e.g. "uniform:0:20" (us); None: none
+    inject_delay: str | None = None
 
 
 class ControllerRecords:
@@ -72,10 +75,10 @@ class ControllerRecords:
     position it received; ``flags`` the sample's flags.  -1 / NaN: sample never seen.
     """
 
-    INT_COLUMNS = ("rx_ns", "enc_ns", "tx_ns", "pub_ns", "stall_ns", "mode", "flags", "rejected")
+    INT_COLUMNS = ("rx_ns", "enc_ns", "tx_ns", "pub_ns", "stall_ns", "mode", "flags", "rejected", "inject_ns")
     FLOAT_COLUMNS = ("u", "p", "y_m", "theta0", "theta1", "theta2", "theta3")
 
-    ZERO_COLUMNS = ("pub_ns", "stall_ns", "rejected")
+    ZERO_COLUMNS = ("pub_ns", "stall_ns", "rejected", "inject_ns")
 
     @classmethod
     def fill_values(cls) -> dict:
@@ -112,6 +115,12 @@ class ControllerNode:
         self.meta: dict = {"node": NODE, "controller": self.ctrl.name, "scenario": scn.name,
                            "rate_hz": scn.rate_hz, "n_steps": self.n, "status": "booting", "reason": "",
                            "last_k": -1, "clamps": 0, "end": "", "fault": ""}
+        self.inject_ns = None
+        if opts.inject_delay:
+            from rt_controller.inject import parse_delay
+            dist = parse_delay(opts.inject_delay)
+            self.inject_ns = [int(v) for v in dist.draw_ns(self.n, scn.seed)]     # plain ints for the loop
+            self.meta["inject_delay"] = {"spec": dist.spec, "description": dist.describe(), "seed": scn.seed}
         self.bus = None
         self.publisher = None
 
@@ -181,8 +190,10 @@ class ControllerNode:
             cdc.encode_current_command(k, u, scratch.mode, 0)
             m.data = bytearray(cdc.encode_position_sample(k, y, 0))
             cdc.read_position_sample(m, k - 1)
+            cdc.read_position_sample_data(bytes(m.data), k - 1)
+        recv_raw = raw_io(self.bus)[0]
         for _ in range(200):
-            self.bus.recv(0)
+            recv_raw()
             clock_ns()
 
     def _loop(self, first: can.Message | None) -> str | None:
@@ -195,11 +206,14 @@ class ControllerNode:
         ctrl = self.ctrl
         step = ctrl.step
         bus = self.bus
-        recv, send = bus.recv, bus.send
+        # the fast path: (flagged id, data), no can.Message; through the modelled wire with --wire
+        recv, send_raw, wired = rtnode.fast_io(bus, self.opts, clock_ns, self.meta)
+        inj = self.inject_ns                # --inject-delay: each command held back d[k] after its sample
+        A_inj = rec.inject_ns
         cdc = self.codec
-        out = rtnode.frame(codec.ID_CURRENT_COMMAND, bytes(8))
-        enc, readp = cdc.encode_current_command, cdc.read_position_sample
-        readrc, readhb = cdc.read_run_control, cdc.read_heartbeat
+        CMD = codec.ID_CURRENT_COMMAND
+        enc, readp = cdc.encode_current_command, cdc.read_position_sample_data
+        readrc, readhb = cdc.read_run_control_data, cdc.read_heartbeat_data
         clock = clock_ns
         pub = self.publisher
         POS, RUN, HBP, CLAMPED = ID_POSITION_SAMPLE, ID_RUN_CONTROL, ID_HEARTBEAT_PLANT, CC_CLAMPED
@@ -211,7 +225,7 @@ class ControllerNode:
         may_sleep = T_ns > spin_ns
         hb_every = max(1, int(self.scn.rate_hz * rtnode.HEARTBEAT_PERIOD_S))
         hb_next = hb_every
-        foreign = rtnode.is_foreign
+        foreign = rtnode.is_foreign_raw
         rej = self.rej
         nrej = sum(rej)
         R_SEQ = REJ_SEQUENCE
@@ -225,7 +239,7 @@ class ControllerNode:
         last_k = -1
         ahead = -2                 # a sample beyond last_k + 1 seen just before (resync candidate)
         rx = stale = lost = skipped = resyncs = safe_samples = 0
-        carry = first
+        carry = None if first is None else (flagged_id(first), bytes(first.data))
         t_last = t_p = t_sent = clock()
         wake = 0
         reason = None
@@ -236,7 +250,7 @@ class ControllerNode:
                     if may_sleep and wake > clock():
                         sleep_until(wake)
                         t_p = clock()
-                    msg = recv(0)
+                    msg = recv()
                     t = clock()
                     g = t - t_p
                     t_p = t
@@ -255,10 +269,10 @@ class ControllerNode:
                 else:
                     msg, carry = carry, None
                     t = clock()
-                aid = msg.arbitration_id
+                aid, data = msg
                 if aid == POS:
                     t_rx = t
-                    cause, k, ym, flags = readp(msg, last_k)
+                    cause, k, ym, flags = readp(data, last_k)
                     d = k - last_k
                     if cause:
                         rej[cause] += 1
@@ -281,18 +295,22 @@ class ControllerNode:
                             # late (more than a period since the last command went out): if a newer
                             # sample is already queued, this command is superseded before it is sent
                             # (the plant would only discard it): catch up without sending it
-                            carry = recv(0)
-                            if carry is not None and carry.arbitration_id == POS:
-                                ck = readp(carry, k)
+                            carry = recv()
+                            if carry is not None and carry[0] == POS:
+                                ck = readp(carry[1], k)
                                 superseded = ck[0] == 0 and ck[1] == k + 1
                         if superseded:
                             t_c = clock()
                             skipped += 1
                             t_tx = -1
                         else:
-                            out.data = enc(k, u, ctrl.mode, CLAMPED if cl != clamps else 0)
+                            payload = enc(k, u, ctrl.mode, CLAMPED if cl != clamps else 0)
                             t_c = clock()
-                            send(out)
+                            if inj is not None:    # injected latency: spin until t_rx + d[k]
+                                t_hold = t_rx + inj[k]
+                                while clock() < t_hold:
+                                    pass
+                            send_raw(CMD, payload)
                             t_tx = t_sent = clock()
                         # ---- after the send: records ----
                         clamps = cl
@@ -320,10 +338,13 @@ class ControllerNode:
                         A_t3[k] = th[3]
                         A_stall[k] = stall
                         stall = 0
+                        if inj is not None:
+                            A_inj[k] = inj[k]
                         if rx >= hb_next:
                             hb_next += hb_every
-                            send(rtnode.heartbeat_frame(cdc, NODE_CONTROLLER, STATE_RUNNING, self.sleeper.rt, 0,
-                                                        self.t_boot))
+                            hb = rtnode.heartbeat_frame(cdc, NODE_CONTROLLER, STATE_RUNNING, self.sleeper.rt, 0,
+                                                        self.t_boot)
+                            send_raw(hb.arbitration_id, bytes(hb.data))
                         # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
                         if pub is not None:
                             tp = clock()
@@ -332,7 +353,7 @@ class ControllerNode:
                         t_p = clock()
                         continue                   # accepted: t_last is fresh
                 elif aid == RUN:
-                    cause, cmd, target, _seed, _ctr = readrc(msg)
+                    cause, cmd, target, _seed, _ctr = readrc(data)
                     if cause:
                         rej[cause] += 1
                         nrej += 1
@@ -344,7 +365,7 @@ class ControllerNode:
                     elif cmd != RUN_START:
                         c["other"] += 1
                 elif aid == HBP:
-                    cause, state, _fl, _mi, _up, ctr = readhb(msg)
+                    cause, state, _fl, _mi, _up, ctr = readhb(aid, data)
                     if cause:
                         rej[cause] += 1
                         nrej += 1
@@ -355,7 +376,7 @@ class ControllerNode:
                     else:
                         c["other"] += 1
                 else:
-                    cause = foreign(msg)
+                    cause = foreign(aid)
                     if cause:
                         rej[cause] += 1
                         nrej += 1
@@ -377,6 +398,8 @@ class ControllerNode:
                  stale=c["stale"] + stale, lost=lost, resyncs=resyncs, safe_samples=safe_samples,
                  stalls=stalls, stalled_us=float(A_stall.sum()) / 1000)
         self.meta["stall_threshold_us"] = stall_thr / 1000
+        if wired is not None:
+            self.meta["wire"].update(wired.stats())
         self.meta["last_k"] = last_k
         self.meta["answered"] = rx
         return reason

@@ -39,6 +39,7 @@ from bridge.codec import (CURRENT_LSB_A, ID_CURRENT_COMMAND, ID_HEARTBEAT_CONTRO
                           NODE_CONTROLLER, NODE_PLANT, PS_LATE_COMMAND, PS_REALTIME, PS_SAFE_STATE, REJ_IMPLAUSIBLE,
                           REJ_SEQUENCE, RUN_STOP, STATE_FAULT, STATE_RUNNING, STATE_STOPPED, TARGET_ALL,
                           quantize_position)
+from bridge.bus import message_of, raw_io
 from hdd_hil import rtnode
 from hdd_hil.rt import clock_ns, gc_frozen
 from hdd_hil.rtnode import NodeFailure, filled, say
@@ -218,6 +219,9 @@ class PlantEmulator:
             pass
 
     def _save(self) -> None:
+        wired = getattr(self, "_wired", None)
+        if wired is not None:
+            self.meta["wire"].update(wired.stats(self.meta.get("t_end_ns", 0) - self.meta.get("t0_ns", 0)))
         self.counts["bad"] = rtnode.bad_count(self.rej)
         self.counts["rejected"] = rtnode.rejected_dict(self.rej)
         if not self.opts.records:
@@ -236,6 +240,8 @@ class PlantEmulator:
         arr, n = self.rec.arrival_ns, self.n
         last = self.meta["n_run"] - 1
         carry, self._carry = self._carry, None
+        if carry is not None:           # a raw frame of the fast path, kept from the loop
+            carry = message_of(*carry)
         rej = self.rej
         while time.monotonic() < deadline:
             msg, carry = (carry, None) if carry is not None else (bus.recv(0.02), None)
@@ -286,9 +292,11 @@ class PlantEmulator:
             cdc.encode_position_sample(i, s[1], PS_REALTIME)
             m.data = bytearray(cdc.encode_current_command(i, 1e-4 * (i % 3), 3, 0))
             cdc.read_current_command(m, i)
+            cdc.read_current_command_data(bytes(m.data), i)
             quantize_position(s[1])
+        recv_raw = raw_io(self.bus)[0]
         for _ in range(200):
-            self.bus.recv(0)
+            recv_raw()
             clock_ns()
 
     # ------------------------------------------------------------------ loops
@@ -308,11 +316,13 @@ class PlantEmulator:
         A_y, A_ym, A_rro, A_nrro, A_fd, A_yd = rec.y, rec.y_m_raw, rec.rro, rec.nrro, rec.f_d, rec.y_d
         A_safe, A_rej = rec.safe, rec.rejected
         bus = self.bus
-        recv, send = bus.recv, bus.send
+        # the fast path: (flagged id, data), no can.Message; through the modelled wire with --wire
+        recv, send_raw, wired = rtnode.fast_io(bus, self.opts, self.clock, self.meta)
+        self._wired = wired
         cdc = self.codec
-        out = rtnode.frame(codec.ID_POSITION_SAMPLE, bytes(8))
-        enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command, quantize_position
-        readrc, readhb = cdc.read_run_control, cdc.read_heartbeat
+        POS = codec.ID_POSITION_SAMPLE
+        enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command_data, quantize_position
+        readrc, readhb = cdc.read_run_control_data, cdc.read_heartbeat_data
         step = self.plant.step
         wait = self.waiter.wait_until
         clock = self.clock
@@ -328,7 +338,7 @@ class PlantEmulator:
         wd = n + max_held + 1 if wd is None else max(1, int(wd))
         hb_every = max(1, int(rate * rtnode.HEARTBEAT_PERIOD_S))
         hb_next = hb_every
-        foreign = rtnode.is_foreign
+        foreign = rtnode.is_foreign_raw
         rej = self.rej
         nrej = sum(rej)
         c = self.counts
@@ -362,8 +372,7 @@ class PlantEmulator:
                 grid = t0 + int(k * Tf)
                 nxt = t0 + int((k + 1) * Tf)
                 now = wait(grid)
-                out.data = payload
-                send(out)
+                send_raw(POS, payload)
                 t_sent = clock()
                 A_grid[k] = grid
                 g = now - grid
@@ -379,7 +388,7 @@ class PlantEmulator:
                 stepped = pend = False
                 while True:
                     if carry is None:
-                        msg = recv(0)
+                        msg = recv()
                         t_a = clock()
                         g = t_a - t_p
                         t_p = t_a
@@ -398,9 +407,9 @@ class PlantEmulator:
                     if t_a >= nxt:              # arrived after this period: the next one's
                         carry, t_c = msg, t_a
                         break
-                    aid = msg.arbitration_id
+                    aid, data = msg
                     if aid == CMD:
-                        cause, j, u, _mode, _status = readc(msg, k)
+                        cause, j, u, _mode, _status = readc(data, k)
                         if cause or not -ILIM <= u <= ILIM:
                             rej[cause or R_IMP] += 1
                             nrej += 1
@@ -428,7 +437,7 @@ class PlantEmulator:
                         else:
                             stale += 1
                     elif aid == RUN:
-                        cause, cmd, target, _seed, _ctr = readrc(msg)
+                        cause, cmd, target, _seed, _ctr = readrc(data)
                         if cause:
                             rej[cause] += 1
                             nrej += 1
@@ -437,7 +446,7 @@ class PlantEmulator:
                         else:
                             c["other"] += 1
                     elif aid == HBC:
-                        cause, state, _fl, _mi, _up, ctr = readhb(msg)
+                        cause, state, _fl, _mi, _up, ctr = readhb(aid, data)
                         if cause:
                             rej[cause] += 1
                             nrej += 1
@@ -446,7 +455,7 @@ class PlantEmulator:
                         else:
                             c["other"] += 1
                     else:
-                        cause = foreign(msg)
+                        cause = foreign(aid)
                         if cause:
                             rej[cause] += 1
                             nrej += 1
@@ -510,8 +519,8 @@ class PlantEmulator:
                                   | (PS_SAFE_STATE if safe else 0))
                 if k1 >= hb_next:
                     hb_next += hb_every
-                    send(rtnode.heartbeat_frame(cdc, NODE_PLANT, STATE_RUNNING, self.waiter.rt, misses, self.t_boot,
-                                                safe))
+                    hb = rtnode.heartbeat_frame(cdc, NODE_PLANT, STATE_RUNNING, self.waiter.rt, misses, self.t_boot, safe)
+                    send_raw(hb.arbitration_id, bytes(hb.data))
                 # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
                 if pub is not None:
                     tp = clock()
@@ -555,11 +564,13 @@ class PlantEmulator:
         A_app, A_done, A_pub, A_u, A_rej = rec.applied_seq, rec.done_ns, rec.pub_ns, rec.u, rec.rejected
         A_y, A_ym, A_rro, A_nrro, A_fd, A_yd = rec.y, rec.y_m_raw, rec.rro, rec.nrro, rec.f_d, rec.y_d
         bus = self.bus
-        recv, send = bus.recv, bus.send
+        # the fast path: (flagged id, data), no can.Message; through the modelled wire with --wire
+        recv, send_raw, wired = rtnode.fast_io(bus, self.opts, self.clock, self.meta)
+        self._wired = wired
         cdc = self.codec
-        out = rtnode.frame(codec.ID_POSITION_SAMPLE, bytes(8))
-        enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command, quantize_position
-        readrc, readhb = cdc.read_run_control, cdc.read_heartbeat
+        POS = codec.ID_POSITION_SAMPLE
+        enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command_data, quantize_position
+        readrc, readhb = cdc.read_run_control_data, cdc.read_heartbeat_data
         step = self.plant.step
         clock = self.clock
         pub = self.publisher
@@ -568,7 +579,7 @@ class PlantEmulator:
         ILIM = self.i_lim
         timeout_ns = int(self.opts.timeout_s * 1e9)
         hb_every_ns = int(rtnode.HEARTBEAT_PERIOD_S * 1e9)
-        foreign = rtnode.is_foreign
+        foreign = rtnode.is_foreign_raw
         rej = self.rej
         nrej = sum(rej)
         c = self.counts
@@ -587,8 +598,7 @@ class PlantEmulator:
         try:
             while k < n:
                 now = clock()
-                out.data = payload
-                send(out)
+                send_raw(POS, payload)
                 t_sent = clock()
                 A_grid[k] = now
                 A_tick[k] = now
@@ -596,15 +606,15 @@ class PlantEmulator:
                 give_up = t_sent + timeout_ns
                 got = False
                 while True:
-                    msg = recv(0)
+                    msg = recv()
                     t_a = clock()
                     if t_a > give_up:           # checked for every frame: a flood cannot starve it
                         break
                     if msg is None:
                         continue
-                    aid = msg.arbitration_id
+                    aid, data = msg
                     if aid == CMD:
-                        cause, j, u, _mode, _status = readc(msg, k)
+                        cause, j, u, _mode, _status = readc(data, k)
                         if cause or not -ILIM <= u <= ILIM:
                             rej[cause or R_IMP] += 1
                             nrej += 1
@@ -620,7 +630,7 @@ class PlantEmulator:
                             break
                         stale += 1
                     elif aid == RUN:
-                        cause, cmd, target, _seed, _ctr = readrc(msg)
+                        cause, cmd, target, _seed, _ctr = readrc(data)
                         if cause:
                             rej[cause] += 1
                             nrej += 1
@@ -630,7 +640,7 @@ class PlantEmulator:
                         else:
                             c["other"] += 1
                     elif aid == HBC:
-                        cause, state, _fl, _mi, _up, ctr = readhb(msg)
+                        cause, state, _fl, _mi, _up, ctr = readhb(aid, data)
                         if cause:
                             rej[cause] += 1
                             nrej += 1
@@ -640,7 +650,7 @@ class PlantEmulator:
                         else:
                             c["other"] += 1
                     else:
-                        cause = foreign(msg)
+                        cause = foreign(aid)
                         if cause:
                             rej[cause] += 1
                             nrej += 1
@@ -669,7 +679,8 @@ class PlantEmulator:
                     payload = enc(k1, ym, 0)
                 if t_d >= hb_next:
                     hb_next += hb_every_ns
-                    send(rtnode.heartbeat_frame(cdc, NODE_PLANT, STATE_RUNNING, self.waiter.rt, 0, self.t_boot))
+                    hb = rtnode.heartbeat_frame(cdc, NODE_PLANT, STATE_RUNNING, self.waiter.rt, 0, self.t_boot)
+                    send_raw(hb.arbitration_id, bytes(hb.data))
                 # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
                 if pub is not None:
                     tp = clock()

@@ -466,6 +466,10 @@ def _guest_script(argv: Sequence[str], cwd: Path, env: Mapping[str, str], tmpdir
         "PYTHONUNBUFFERED": "1",
         "MPLBACKEND": "Agg",
         "HDD_HIL_VCAN_VM": "1",
+        # the plant's numba kernel runs as the plain Python it is written in: compiling it under
+        # TCG emulation takes minutes, and the guest cannot use the host's cache (read-only tree,
+        # another CPU model); the guest tests the SocketCAN path, the host tests the compiled one
+        "NUMBA_DISABLE_JIT": "1",
         **env,
     }
     exports = " ".join(f"{k}={shlex.quote(v)}" for k, v in full.items())
