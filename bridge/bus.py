@@ -62,6 +62,8 @@ DEFAULT_PORT = 43113  # python-can's udp_multicast default
 DEFAULT_VCAN = "vcan0"
 _ARPHRD_CAN = 280
 _IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # Linux; Python does not export it
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)       # Linux: kernel receive time, struct timespec
+_TIMESPEC = struct.Struct("@qq")
 _LOOPBACK = socket.inet_aton("127.0.0.1")
 _NETDEV = re.compile(r"[A-Za-z0-9_.-]{1,15}")
 _FORMS = "expected auto, socketcan:vcan0, udp_multicast[:GROUP[:PORT]] or INTERFACE:CHANNEL"
@@ -476,6 +478,11 @@ class HostLocalMulticastBus(can.BusABC):
             if sys.platform == "linux":
                 rx.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
             rx.bind((group, port))
+            try:            # receive timestamps from the kernel (recv's messages; the fast path ignores them)
+                rx.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._kernel_ts = True
+            except OSError:
+                self._kernel_ts = False
             rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + _LOOPBACK)
             tx = self._tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
@@ -517,11 +524,16 @@ class HostLocalMulticastBus(can.BusABC):
         already_filtered = ids is not None or not self._filters
         while True:
             try:
-                data, addr = sock.recvfrom(4096)
+                data, anc, _flags, addr = sock.recvmsg(4096, 64)
             except (BlockingIOError, TimeoutError):
                 return None, False
             except OSError as exc:
                 raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
+            ts = None
+            for level, kind, value in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(value) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(value)
+                    ts = sec + nsec * 1e-9
             if data[:1] == b"\xc1":                       # a raw frame (module doc)
                 if len(data) >= _RAW_HDR.size and len(data) <= _RAW_HDR.size + 64:
                     _, sender, fid = _RAW_HDR.unpack_from(data)
@@ -529,7 +541,8 @@ class HostLocalMulticastBus(can.BusABC):
                         if (ids is None or (fid & ID_MASK in ids and not fid & FLAG_EFF)) and (
                             self._fd or not fid & FLAG_FD
                         ):
-                            return message_of(fid, data[_RAW_HDR.size:], time(), self.channel_info), already_filtered
+                            return (message_of(fid, data[_RAW_HDR.size:], ts or time(), self.channel_info),
+                                    already_filtered)
                 else:
                     self.malformed += 1
             elif addr != self._own or self._keep_own:
@@ -538,7 +551,7 @@ class HostLocalMulticastBus(can.BusABC):
                     if (ids is None or (d["arbitration_id"] in ids and not d["is_extended_id"])) and (
                         self._fd or not d["is_fd"]
                     ):
-                        d["timestamp"] = time()
+                        d["timestamp"] = ts or time()
                         return can.Message(check=False, **d), already_filtered
                 except (ValueError, TypeError, KeyError, msgpack.UnpackException):
                     self.malformed += 1

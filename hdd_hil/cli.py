@@ -99,8 +99,14 @@ def cmd_simulate(args) -> int:
 
     scn = _scenario(args)
     st = checked_setup(args.controller, scn, args)
-    rec = run_closed_loop(scn, args.controller, seed=args.seed, robust=args.robust, setup=st)
+    timing = timing_doc = None
+    if getattr(args, "timing_from", None):
+        from .timing_source import load_timing
+        timing, timing_doc = load_timing(args.timing_from, scn)
+    rec = run_closed_loop(scn, args.controller, seed=args.seed, robust=args.robust, setup=st, timing=timing)
     doc = summarize(scn, rec)
+    if timing_doc is not None:
+        doc["timing"] = timing_doc
     if args.plot:
         plot_record(scn, rec, args.plot)
     status = EXIT_OK if doc["verdict"] == "pass" else EXIT_VERDICT
@@ -113,6 +119,11 @@ def cmd_simulate(args) -> int:
     print(f"{doc['controller']} on {scn.name} ({scn.description}); plant {scn.plant.name}, "
           f"{scn.rate_hz:.1f} Hz, {doc['samples']} samples, seed {doc['seed']}")
     print(f"  loop      {margins_line(st.design)} ({st.design.source})")
+    if timing_doc is not None:
+        print(f"  timing    from {timing_doc['path']} ({timing_doc['kind']}): {timing_doc['periods_from_file']} periods"
+              + (f" (+{timing_doc['padded']} at the fixed {scn.delay_fraction:g} T)" if timing_doc["padded"] else "")
+              + f"; {timing_doc['on_time']} on time, {timing_doc['late_applied']} late applied, "
+              f"{timing_doc['held']} held, {timing_doc['safe']} in the safe state")
     print(f"  verdict   {verdict_text(doc)}")
     if doc["stable"]:
         print(f"  indices   e_M {i['e_M']:.4g} m   e_F {i['e_F']:.4g} m   L2[e] {i['L2_e']:.4g} m   "
@@ -301,6 +312,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=bounded_duration, metavar="S", help="run length (default: the scenario's)")
     p.add_argument("--seed", type=parse_seed, help="noise seed (default: the scenario's)")
     p.add_argument("--robust", choices=("ks", "smooth"), help="robust term: -k_s p or the Remark's h^2/(4 eps) p")
+    p.add_argument("--timing-from", metavar="FILE",
+                   help="the command timing of a real-time run: its .rrd recording, the plant's .npz records or a "
+                        "bus log (docs/realtime.md, 'Replaying a run's timing offline')")
     add_design_arguments(p)
     p.add_argument("--json", action="store_true", help="print the JSON document")
     p.add_argument("--plot", metavar="PNG", help="write a four-panel plot of the run")

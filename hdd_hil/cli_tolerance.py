@@ -70,6 +70,9 @@ def register(sub) -> None:
                    help="arrival jitter J in us (arrivals at the design delay + U(0, J)), e.g. 0,10,20,50")
     g.add_argument("--drop", type=_list(0.0, 1.0, "a drop rate"), metavar="LIST",
                    help="rates of lost commands, e.g. 0,0.01,0.05,0.2")
+    p.add_argument("--timing-from", metavar="FILE",
+                   help="start every point from a real run's arrival times (.rrd, plant .npz records or a bus log) "
+                        "instead of the fixed design delay")
     add_design_arguments(p)
     p.add_argument("--json", action="store_true", help="print the JSON document")
     p.add_argument("--plot", metavar="PNG", help="write the tolerance curve (3 sigma PES and e_M, predicted limits)")
@@ -92,7 +95,12 @@ def cmd_tolerance(args) -> int:
     if kind == "jitter" and max(values) * 1e-6 * scn.rate_hz > 50:
         raise UserError(f"--jitter-us {max(values):g}: more than 50 periods at {scn.rate_hz:g} Hz")
     st = checked_setup(args.controller, scn, args)
-    doc = tolerance(scn, args.controller, kind, values, setup=st, seed=args.seed)
+    arrivals = source = None
+    if args.timing_from:
+        from .timing_source import load_arrivals
+        arrivals, source = load_arrivals(args.timing_from, scn)
+    doc = tolerance(scn, args.controller, kind, values, setup=st, seed=args.seed, arrivals=arrivals,
+                    timing_source=source)
     if args.plot:
         plot(doc, args.plot)
     if args.json:
@@ -102,6 +110,8 @@ def cmd_tolerance(args) -> int:
     print(f"{doc['controller']} on {scn.name}, plant {scn.plant.name}, {scn.rate_hz:.1f} Hz (T = {doc['period_us']:.2f} us), "
           f"{kind} tolerance, {len(values)} runs in one batch, seed {doc['seed']}")
     print(f"  loop      {margins_line(st.design)} (designed for a delay of {doc['design_delay_fraction']:g} T)")
+    if source:
+        print(f"  timing    every point starts from {source}")
     lim = doc["prediction"]["delay_periods"]
     print(f"  design    margins run out at a delay of {_f(lim['requirements_fail_at'], '.3f')} T, closed loop "
           f"unstable from {_f(lim['unstable_at'], '.3f')} T" + (

@@ -22,7 +22,6 @@ the worst-case delay (base + J) reaches them.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 
@@ -47,16 +46,33 @@ def replicate(params: PlantParams, n: int) -> PlantParams:
                        hyst_sigma=full(params.hyst_sigma), current_limit=full(params.current_limit), n_runs=n)
 
 
-def schedules(scn: Scenario, kind: str, values, seed: int) -> list[tm.Schedule]:
+def schedules(scn: Scenario, kind: str, values, seed: int, arrivals=None) -> list[tm.Schedule]:
+    """One schedule per point. ``arrivals`` (periods after each tick, a recorded run's: ``--timing-from``):
+    the points start from them instead of the scenario's fixed delay: a delay point d shifts every
+    arrival by d - delay_fraction, a jitter point adds U(0, J), a drop point loses a further share."""
     n = scn.n_steps
     base = scn.delay_fraction
-    if kind == "delay":
-        return [tm.fixed_delay(n, v) for v in values]
-    if kind == "jitter":
-        return [tm.jitter(n, base, v * 1e-6 * scn.rate_hz, seed) for v in values]
-    if kind == "drop":
+    if kind not in KINDS:
+        raise ValueError(f"kind {kind!r}: choose one of {', '.join(KINDS)}")
+    if arrivals is None:
+        if kind == "delay":
+            return [tm.fixed_delay(n, v) for v in values]
+        if kind == "jitter":
+            return [tm.jitter(n, base, v * 1e-6 * scn.rate_hz, seed) for v in values]
         return [tm.drops(n, base, v, seed) for v in values]
-    raise ValueError(f"kind {kind!r}: choose one of {', '.join(KINDS)}")
+    a0 = np.asarray(arrivals, float)
+    out = []
+    for v in values:
+        if kind == "delay":
+            a = np.maximum(0.0, a0 + (v - base))
+        elif kind == "jitter":
+            rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x717]))
+            a = a0 + v * 1e-6 * scn.rate_hz * rng.random(n)
+        else:
+            rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xD20]))
+            a = np.where(rng.random(n) < v, np.inf, a0)
+        out.append(tm.from_arrivals(a, f"recorded timing, {kind} {v:g}"))
+    return out
 
 
 def run_column(rec: Record, j: int) -> Record:
@@ -119,13 +135,14 @@ def predicted_delay_limits(loop: Loop, req, start: float, d_max: float = 8.0, st
 
 
 def tolerance(scn: Scenario, controller: str, kind: str, values, *, setup, seed: int | None = None,
-              progress=None) -> dict:
-    """The tolerance curve (module doc) as a JSON-ready document."""
+              progress=None, arrivals=None, timing_source: str | None = None) -> dict:
+    """The tolerance curve (module doc) as a JSON-ready document (``arrivals``: start from a
+    recorded run's timing, :func:`schedules`)."""
     values = [float(v) for v in values]
     if not values:
         raise ValueError("no points")
     seed = scn.seed if seed is None else int(seed)
-    sch = schedules(scn, kind, values, seed)
+    sch = schedules(scn, kind, values, seed, arrivals)
     n = len(values)
     batch = tm.stack(sch)
     params = replicate(PlantParams.nominal(scn.plant), n)
@@ -162,7 +179,7 @@ def tolerance(scn: Scenario, controller: str, kind: str, values, *, setup, seed:
             "design": {"crossover_hz": dsg.margins.crossover_hz, "gain_margin_db": dsg.margins.gain_margin_db,
                        "phase_margin_deg": dsg.margins.phase_margin_deg,
                        "sensitivity_peak_db": dsg.margins.sensitivity_peak_db, "source": dsg.source},
-            "prediction": pred, "points": points, "first_fail": first_fail,
+            "prediction": pred, "points": points, "first_fail": first_fail, "timing_from": timing_source,
             "last_pass_below_first_fail": max([v for v in passes if first_fail is None or v < first_fail],
                                               default=None)}
 

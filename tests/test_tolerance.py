@@ -142,3 +142,60 @@ def test_cli_tolerance_json_plot_and_bad_input(capsys, tmp_path):
     for bad in (["--delay", "3:1:0.1"], ["--delay", "x"], ["--drop", "1.5"], ["--jitter-us", ""]):
         rc, out, err = _cli(capsys, "tolerance", "--controller", "msc", "--scenario", "runout", *bad)
         assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, (bad, err)
+
+
+# ------------------------------------------------------------------ --timing-from: a real run's timing offline
+def _bus() -> str:
+    import socket
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return f"udp_multicast:239.74.163.2:{s.getsockname()[1]}"
+
+
+def test_a_realtime_run_replayed_offline_from_its_records_is_exact(tmp_path, capsys):
+    """The plant's records of a real-time run (what each period applied, at which arrival
+    fraction) fed to simulate reproduce that run: the same positions, the same currents."""
+    from hdd_hil.launcher import RunRequest, run
+    from hdd_hil.timing_source import load_arrivals, load_timing
+
+    log = tmp_path / "run.log"
+    res = run(RunRequest(controller="idcarc", scenario="runout", duration_s=0.06, bus=_bus(), timeout_s=5.0,
+                         bus_log=str(log)), keep_dir=tmp_path / "rec")
+    scn = load_scenario("runout", duration_s=0.06)
+    d = res.summary["details"]
+    if d["samples_lost"] or d["controller_resyncs"] or res.record is None:
+        pytest.skip(f"the real-time run lost samples on this machine ({d['samples_lost']} lost, "
+                    f"{d['controller_resyncs']} resyncs): the controller did not step every sample")
+    sch, doc = load_timing(tmp_path / "rec" / "plant.npz", scn)
+    n = res.record.n_valid          # a run that diverged (this machine's stalls) stops there, offline too
+    assert doc["periods_from_file"] == n and doc["on_time"] + doc["late_applied"] + doc["held"] + doc["safe"] \
+        == scn.n_steps
+    off = run_closed_loop(scn, "idcarc", timing=sch)
+    assert off.n_valid == n
+    assert np.array_equal(off.y_m, res.record.y_m)
+    last = n if n == scn.n_steps else n - 1     # a diverged run's last sample had no period applied
+    assert np.array_equal(off.u[:last], res.record.u[:last])
+    # the bus log gives the arrivals on the listener's clock: every command it logged, in order
+    a, what = load_arrivals(log, scn)
+    fin = np.isfinite(a[:n])
+    assert "recorded arrivals" in what and fin.sum() > 20 and np.all(a[:n][fin] >= 0)   # skipped commands: inf
+    # kernel receive times: the logged command of an on-time period came within its period
+    on = (res.plant["applied_seq"][:n] == np.arange(n)) & fin
+    assert np.median(a[:n][on]) < 1.0
+    sch_log, _ = load_timing(log, scn)
+    assert sch_log.stats()["periods"] == scn.n_steps
+    # the CLI: simulate --timing-from, tolerance --timing-from
+    from hdd_hil.cli import main
+    rc = main(["simulate", "--controller", "idcarc", "--scenario", "runout", "--duration", "0.06",
+               "--timing-from", str(tmp_path / "rec" / "plant.npz"), "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc in (0, 4) and doc["timing"]["kind"] == "plant records"
+    assert doc["verdict"] == summarize(scn, off)["verdict"]
+    rc = main(["tolerance", "--controller", "idcarc", "--scenario", "runout", "--duration", "0.06",
+               "--timing-from", str(tmp_path / "rec" / "plant.npz"), "--delay", "0.2:1.2:1", "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0 and "recorded arrivals" in doc["timing_from"] and len(doc["points"]) == 2
+    with pytest.raises(SystemExit):
+        main(["simulate", "--controller", "idcarc", "--scenario", "runout", "--timing-from"])
+    assert main(["simulate", "--controller", "idcarc", "--scenario", "runout",
+                 "--timing-from", str(tmp_path / "nothing.rrd")]) == 2

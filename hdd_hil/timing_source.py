@@ -1,0 +1,175 @@
+"""``--timing-from FILE``: the command timing of a real-time run, fed to an offline run.
+
+The machine's own timing, recorded by ``hdd-hil run``, becomes a
+:class:`rt_controller.timing.Schedule` for ``simulate`` (and ``tolerance``), so a controller
+is judged exactly and reproducibly under the latency, jitter and misses a real run had:
+
+* ``.rrd`` (``run --record``): the plant's ``timing`` stream, per sample k the tick lateness
+  and the round trip (tick -> arrival of command k), so command k arrived ``(lateness +
+  round trip) / T`` periods after its tick (never: lost); the plant stream's ``safe_state``
+  marks the safe-state periods (0 A). The plant's rules (:func:`rt_controller.timing.
+  from_arrivals`) turn the arrivals into what each period applied;
+* ``.npz`` (a plant node's ``--records`` file): what each period applied and at which
+  arrival fraction, as the plant recorded it (exact: :func:`rt_controller.timing.
+  from_plant_records`);
+* a bus log (``.log`` ``.blf`` ``.asc``, ``run --bus-log``): the time from PositionSample k
+  to CurrentCommand k on the log's clock (the frames checked end to end with the run's
+  data ID found from its control frames). The log's times are those of the listener that
+  wrote it: kernel receive times on SocketCAN, the launcher's receive times on the
+  host-local bus (coarser: a listener at idle priority).
+
+A recording shorter than the offline run leaves the remaining periods at the scenario's
+fixed delay (reported as ``padded``); a longer one is cut.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from rt_controller import timing as tm
+
+from .errors import UserError
+
+BUS_LOG_SUFFIXES = (".log", ".blf", ".asc")
+
+
+def _fit(sch: tm.Schedule, n: int, delay: float) -> tuple[tm.Schedule, int, int]:
+    """Cut or pad (with ``delay``) ``sch`` to ``n`` periods; also how many came from the file."""
+    m = sch.n
+    if m >= n:
+        return tm.Schedule(sch.src[:n].copy(), sch.tau[:n].copy(), sch.source), n, 0
+    pad = tm.fixed_delay(n, delay)
+    src, tau = pad.src.copy(), pad.tau.copy()
+    src[:m], tau[:m] = sch.src, sch.tau
+    # the first padded periods: the file's last commands may land in them
+    return tm.Schedule(src, tau, sch.source), m, n - m
+
+
+def arrivals_from_rrd(path: str | Path, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """(arrival in periods per sample, safe-state flag per sample) from a recording."""
+    from telemetry.review import load_recording
+
+    rigs = load_recording(path)
+    rd = next(iter(rigs.values()))
+    st = rd.streams.get(("plant", "timing"))
+    if st is None or "round_trip" not in st.x:
+        raise UserError(f"{path}: no plant timing stream in this recording (recorded with an older hdd-hil?)")
+    k = np.asarray(st.k, np.int64)
+    n = int(k.max()) + 1 if k.size else 0
+    T = st.period or 1.0 / rate_hz
+    a = np.full(n, math.inf)
+    lat = np.nan_to_num(np.asarray(st.x["tick_lateness"], float), nan=0.0)
+    rt = np.asarray(st.x["round_trip"], float)
+    ok = np.isfinite(rt)
+    a[k[ok]] = np.maximum(0.0, (lat[ok] + rt[ok]) / T)
+    safe = np.zeros(n, bool)
+    ps = rd.streams.get(("plant", "plant"))
+    if ps is not None and "safe_state" in ps.x:
+        kk = np.asarray(ps.k, np.int64)
+        v = np.nan_to_num(np.asarray(ps.x["safe_state"], float)) > 0.5
+        safe[kk[(kk < n) & v]] = True
+    return a, safe
+
+
+def arrivals_from_bus_log(path: str | Path, rate_hz: float) -> np.ndarray:
+    """Arrival (periods after the sample) of every command of a bus log, by sample index."""
+    from bridge import codec
+    from bridge.buslog import read_bus_log
+
+    from .replay import log_data_id
+
+    frames = list(read_bus_log(path))
+    try:
+        cdc = codec.ServoCodec(log_data_id(frames))
+    except UserError as exc:
+        raise UserError(f"{path}: {exc}") from None
+    t_pos: dict[int, float] = {}
+    t_cmd: dict[int, float] = {}
+    last_k = -1
+    for m in frames:
+        if codec.frame_kind_fault(m):
+            continue
+        if m.arbitration_id == codec.ID_POSITION_SAMPLE:
+            cause, k, _y, _f = cdc.read_position_sample(m, last_k if last_k >= 0 else 0x7FFF)
+            if not cause and k > last_k:
+                last_k = k
+                t_pos[k] = float(m.timestamp)
+        elif m.arbitration_id == codec.ID_CURRENT_COMMAND:
+            cause, j, *_ = cdc.read_current_command(m, last_k if last_k >= 0 else 0)
+            if not cause and j in t_pos and j not in t_cmd:
+                t_cmd[j] = float(m.timestamp)
+    if not t_pos:
+        raise UserError(f"{path}: no PositionSample frames that check in this log")
+    n = max(t_pos) + 1
+    a = np.full(n, math.inf)
+    for j, t in t_cmd.items():
+        a[j] = max(0.0, (t - t_pos[j]) * rate_hz)
+    return a
+
+
+def load_timing(path: str | Path, scn) -> tuple[tm.Schedule, dict]:
+    """The schedule for ``scn`` from ``path`` (module doc) and a JSON-ready description."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"--timing-from {path}: no such file")
+    suffix = p.suffix.lower()
+    if suffix == ".rrd":
+        a, safe = arrivals_from_rrd(p, scn.rate_hz)
+        sch = tm.from_arrivals(a, f"{p.name} (telemetry: tick lateness + round trip)")
+        sch.src[safe & (sch.src < 0)] = tm.SAFE
+        kind = "rrd"
+    elif suffix == ".npz":
+        from . import rtnode
+        try:
+            cols, meta = rtnode.load_records(p)
+        except (OSError, ValueError, KeyError) as exc:
+            raise UserError(f"--timing-from {path}: not a node records file ({exc})") from None
+        if "applied_seq" not in cols:
+            raise UserError(f"--timing-from {path}: not the plant's records (no applied_seq column)")
+        rows = int(meta.get("n_run", len(cols["applied_seq"])))
+        sch = tm.from_plant_records(cols, rows, f"{p.name} (plant records)")
+        kind = "plant records"
+    elif suffix in BUS_LOG_SUFFIXES:
+        sch = tm.from_arrivals(arrivals_from_bus_log(p, scn.rate_hz), f"{p.name} (bus log times)")
+        kind = "bus log"
+    else:
+        raise UserError(f"--timing-from {path}: expected a .rrd recording, a plant .npz records file or a bus "
+                        f"log ({', '.join(BUS_LOG_SUFFIXES)})")
+    fitted, from_file, padded = _fit(sch, scn.n_steps, scn.delay_fraction)
+    st = fitted.stats()
+    return fitted, {"path": str(p), "kind": kind, "periods_from_file": from_file, "padded": padded, **st}
+
+
+def load_arrivals(path: str | Path, scn) -> tuple[np.ndarray, str]:
+    """Per-command arrival times (periods after the tick, ``inf``: never), ``scn.n_steps`` of
+    them (a shorter file padded with the scenario's delay), for ``tolerance --timing-from``."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"--timing-from {path}: no such file")
+    suffix = p.suffix.lower()
+    if suffix == ".rrd":
+        a, _safe = arrivals_from_rrd(p, scn.rate_hz)
+    elif suffix in BUS_LOG_SUFFIXES:
+        a = arrivals_from_bus_log(p, scn.rate_hz)
+    elif suffix == ".npz":
+        from . import rtnode
+        try:
+            cols, meta = rtnode.load_records(p)
+        except (OSError, ValueError, KeyError) as exc:
+            raise UserError(f"--timing-from {path}: not a node records file ({exc})") from None
+        if "arrival_ns" not in cols:
+            raise UserError(f"--timing-from {path}: not the plant's records (no arrival_ns column)")
+        rows = int(meta.get("n_run", len(cols["arrival_ns"])))
+        arr, grid = np.asarray(cols["arrival_ns"][:rows], float), np.asarray(cols["grid_ns"][:rows], float)
+        slip = np.cumsum(np.asarray(cols.get("slip_ns", np.zeros(rows))[:rows], float))
+        a = np.where(arr >= 0, np.maximum(0.0, (arr - grid - slip) * scn.rate_hz / 1e9), math.inf)
+    else:
+        raise UserError(f"--timing-from {path}: expected a .rrd recording, a plant .npz records file or a bus "
+                        f"log ({', '.join(BUS_LOG_SUFFIXES)})")
+    n = scn.n_steps
+    out = np.full(n, float(scn.delay_fraction))
+    m = min(n, len(a))
+    out[:m] = a[:m]
+    return out, f"{p.name}: {m} recorded arrivals" + (f", {n - m} padded at {scn.delay_fraction:g} T" if m < n else "")
