@@ -116,7 +116,9 @@ def cmd_tolerance(args) -> int:
     print(f"  design    margins run out at a delay of {_f(lim['requirements_fail_at'], '.3f')} T, closed loop "
           f"unstable from {_f(lim['unstable_at'], '.3f')} T" + (
               f" (jitter: {_f(doc['prediction']['jitter_us']['requirements_fail_at'], '.1f')} us / "
-              f"{_f(doc['prediction']['jitter_us']['unstable_at'], '.1f')} us on the worst case)" if kind == "jitter" else ""))
+              f"{_f(doc['prediction']['jitter_us']['unstable_at'], '.1f')} us on the worst-case delay, unstable at "
+              f"{_f(doc['prediction']['jitter_us_mean_delay']['unstable_at'], '.1f')} us on the mean delay)"
+              if kind == "jitter" else ""))
     head = f"  {kind + (' [' + unit + ']' if unit else ''):>12} {'verdict':>7} {'3σ PES %':>9} {'e_M um':>9} {'settle ms':>9}"
     if kind == "delay":
         head += f" {'GM dB':>7} {'PM deg':>7} {'|S| dB':>7}"

@@ -156,7 +156,9 @@ def tolerance(scn: Scenario, controller: str, kind: str, values, *, setup, seed:
     pred = {"delay_periods": limits}
     if kind == "jitter":
         pred["jitter_us"] = {k: (None if v is None else (v - base) * T_us) for k, v in limits.items()}
-        pred["reading"] = "the jitter at which the worst-case delay (base + J) reaches the predicted delay limit"
+        pred["jitter_us_mean_delay"] = {k: (None if v is None else 2.0 * (v - base) * T_us) for k, v in limits.items()}
+        pred["reading"] = ("jitter_us: the J at which the worst-case delay (base + J) reaches the predicted delay limit; "
+                           "jitter_us_mean_delay: the J at which the mean delay (base + J/2) does")
     elif kind == "drop":
         pred["reading"] = "the design predicts no limit for lost commands (a held command is not a delay)"
     else:
@@ -235,7 +237,14 @@ def plot(doc: dict, path: str) -> None:
         v = (lim or {}).get(key)
         if v is not None:
             for ax in axes:
-                ax.axvline(v, color=c, ls="--", lw=1.5, label=lab if ax is axes[0] else None)
+                ax.axvline(v, color=c, ls="--", lw=1.5,
+                           label=(lab + (" (worst-case delay)" if kind == "jitter" else "")) if ax is axes[0] else None)
+    if kind == "jitter":
+        v = pred["jitter_us_mean_delay"].get("unstable_at")
+        if v is not None:
+            for ax in axes:
+                ax.axvline(v, color="tab:purple", ls=":", lw=1.5,
+                           label="design: closed loop unstable (mean delay)" if ax is axes[0] else None)
     if kind == "delay":
         for ax in axes:
             ax.axvline(doc["design_delay_fraction"], color="0.3", ls="-.", lw=1,
