@@ -106,7 +106,10 @@ def run_c(binary: Path, rate: float, duration: float, workdir: Path) -> dict:
 def run_python(rate: float, duration: float, args, tree: str | None = None) -> dict:
     cmd = [sys.executable, "-m", "hdd_hil", "run", "--mode", "realtime", "--controller", args.controller,
            "--scenario", args.scenario, "--rate", repr(rate), "--duration", repr(duration),
-           "--bus", f"udp_multicast:{GROUP}:{rtbench._port()}", "--timeout", "5", "--json"]
+           "--bus", f"udp_multicast:{GROUP}:{rtbench._port()}", "--timeout", "5", "--json",
+           # the timing is measured, not the loop: the designed loop at 50.4 kHz misses |S|max 6 dB by
+           # 0.004 dB, and the timing scenario's hold keeps the command at 0 A
+           "--allow-low-margin"]
     env = None
     if tree:
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([tree] + [p for p in os.environ.get("PYTHONPATH", "").split(

@@ -18,6 +18,10 @@ per call), next to what the same step costs without python-can (a raw socket wit
   controller step      IDCARC on the ``timing`` scenario (the real object, as the node steps it)
   plant step           the plant emulator's Plant.step with an arrival fraction
   clock                hdd_hil.rt.clock_ns (two per poll iteration in the loops)
+  fast path            what the loops use since issue 14 (bridge.bus.raw_io): recv_raw() on an
+                       empty bus (poll(0), no exception), recv_raw() of one raw datagram (no
+                       msgpack, no can.Message), send_raw(id, data); with the payload readers
+                       ServoCodec.read_*_data
 
 The sum of one side's pieces is a lower bound of its share of the round trip: the loops
 add their own bookkeeping, and on a loaded 2-core machine both processes spin, so any
@@ -101,7 +105,8 @@ def measure(n: int) -> dict:
     tx_bus = HostLocalMulticastBus(GROUP, port, node="plant")
     rx, tx = raw_pair(_port())
     dest = (GROUP, rx.getsockname()[1])
-    payload = codec.encode_position_sample(7, 1e-6, codec.PS_REALTIME, 0)
+    cdc = codec.ServoCodec()           # bus v2 (E2E): the codec of one run's data ID
+    payload = cdc.encode_position_sample(7, 1e-6, codec.PS_REALTIME)
     msg = can.Message(arbitration_id=codec.ID_POSITION_SAMPLE, data=payload, is_extended_id=False, dlc=8)
     datagram = pack_message(msg)
     out: dict = {"n": n}
@@ -132,13 +137,26 @@ def measure(n: int) -> dict:
             except BlockingIOError:
                 break
         out["datagram_bytes"] = len(datagram)
+        if hasattr(rx_bus, "recv_raw"):          # the fast path (absent in a tree from before it)
+            recv_raw, send_raw = rx_bus.recv_raw, tx_bus.send_raw
+            pid = codec.ID_POSITION_SAMPLE
+            while recv_raw() is not None:
+                pass
+            out["poll_empty_fast_ns"] = per_call_ns(recv_raw, n)
+            out["recv_frame_fast_ns"] = per_call_ns(recv_raw, n // 4, setup=lambda: send_raw(pid, payload))
+            out["send_frame_fast_ns"] = per_call_ns(lambda: send_raw(pid, payload), n // 4)
+            while recv_raw() is not None:
+                pass
+            out["fast_datagram_bytes"] = 11 + len(payload)
     finally:
         rx_bus.shutdown()
         tx_bus.shutdown()
         rx.close()
         tx.close()
-    out["encode_command_ns"] = per_call_ns(lambda: codec.encode_current_command(7, 1e-3, 3, 0), n)
-    out["decode_sample_ns"] = per_call_ns(lambda: codec.decode_position_sample(payload), n)
+    out["encode_command_ns"] = per_call_ns(lambda: cdc.encode_current_command(7, 1e-3, 3, 0), n)
+    out["decode_sample_ns"] = per_call_ns(lambda: cdc.decode_position_sample(payload, 6), n)
+    if hasattr(cdc, "read_position_sample_data"):
+        out["read_sample_data_ns"] = per_call_ns(lambda: cdc.read_position_sample_data(payload, 6), n)
     scn = load_scenario("timing", rate_hz=19_900.0, duration_s=1.0)
     ctrl = make_controller("idcarc", scn, scn.trajectory())
     k = [0]
@@ -188,6 +206,17 @@ def report(r: dict) -> str:
         f"{plant_recv:.1f} + one poll iteration of detection latency {poll:.1f} = {total:.1f} us "
         f"(the same exchange on raw sockets, 8 bytes, from Python: {raw:.1f} us plus the step)",
     ]
+    if "recv_frame_fast_ns" in r:
+        rd = us("read_sample_data_ns") if "read_sample_data_ns" in r else us("decode_sample_ns")
+        f_total = (2 * us("send_frame_fast_ns") + 2 * (us("recv_frame_fast_ns") + rd) + ctrl_compute
+                   + us("poll_empty_fast_ns") + 2 * us("clock_ns"))
+        lines += [
+            "",
+            f"fast path (the loops since issue 14): poll, nothing there {us('poll_empty_fast_ns'):.2f} us; receive a "
+            f"frame {us('recv_frame_fast_ns'):.2f} us; send a frame {us('send_frame_fast_ns'):.2f} us; payload read "
+            f"{rd:.2f} us; datagram {r['fast_datagram_bytes']} bytes",
+            f"one round trip's path on the fast path: {f_total:.1f} us (python-can message path above: {total:.1f} us)",
+        ]
     return "\n".join(lines)
 
 

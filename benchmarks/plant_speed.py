@@ -166,7 +166,7 @@ def bench_alternatives(spec, dt, steps: int, repeats: int) -> dict:
     n0 = np.array([b.n0 for b in spec.blocks])
     n1 = np.array([b.n1 for b in spec.blocks])
     nb = len(a0)
-    from rt_plant.linear import gamma, zoh
+    from rt_plant.linear import zoh
     P11, P12, P21, P22, G1, G2 = zoh(a0, a1, dt)
     u = _commands(steps)
     taus = [float(v) for v in np.random.default_rng(1).uniform(0.05, 0.95, steps)]
@@ -243,12 +243,15 @@ def bench_alternatives(spec, dt, steps: int, repeats: int) -> dict:
             u_old = uk
         return time.perf_counter() - t0, y
 
-    # 3. the numba kernel of Plant.step
-    from rt_plant import kernel
+    # 3. the numba kernel of Plant.step (absent in a tree from before it)
+    try:
+        from rt_plant import kernel
+    except ImportError:
+        kernel = None
     col = lambda v: np.asarray(v, float).reshape(nb, 1)  # noqa: E731
-    C = kernel.coefficients(col(a0), col(a1), col(n0), col(n1), [col(v) for v in (P11, P12, P21, P22)],
+    C = None if kernel is None else kernel.coefficients(col(a0), col(a1), col(n0), col(n1), [col(v) for v in (P11, P12, P21, P22)],
                             [col(G1), col(G2)], [col(G1), col(G2)])
-    step_one = kernel.step_one
+    step_one = None if kernel is None else kernel.step_one
 
     def numba_kernel() -> tuple[float, float]:
         X = np.zeros((2, nb, 1))
@@ -261,7 +264,9 @@ def bench_alternatives(spec, dt, steps: int, repeats: int) -> dict:
         return time.perf_counter() - t0, y
 
     ys = {}
-    for name, fn in (("python_loop", python_loop), ("numpy_vectorised", numpy_update), ("numba_kernel", numba_kernel)):
+    ways = (("python_loop", python_loop), ("numpy_vectorised", numpy_update)) + (
+        (("numba_kernel", numba_kernel),) if kernel is not None else ())
+    for name, fn in ways:
         fn()
         times, y = [], 0.0
         for _ in range(repeats):
@@ -389,6 +394,8 @@ def main(argv=None) -> int:
     if alt:
         print(f"  the linear update alone, 16 modes ({alt['sections']} sections, per-step tau), us/step median (min):")
         for name in ("python_loop", "numpy_vectorised", "numba_kernel"):
+            if name not in alt:
+                continue
             print(f"    {name:17s} {alt[name]['us_per_step']:6.2f} ({alt[name]['min_us_per_step']:.2f})")
         print(f"    (the three agree to {alt['agree_rel']:.1e} relative)")
     return 0
