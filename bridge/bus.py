@@ -13,12 +13,22 @@ Spec grammar (``--bus``)::
 typically written for a desk adapter, never silently puts the loop on a
 physical bus.
 
-The udp_multicast transport is :class:`HostLocalMulticastBus`, wire-compatible
-with python-can's ``udp_multicast`` (same msgpack datagrams, same default
-group and port) but stricter: IPv4 only, TTL 0, group joined on the loopback
-device and sent through it, so neither a frame nor an IGMP membership report
-reaches any wire; it receives only datagrams that arrived on loopback, and it
-drops its own frames by their source address.
+The udp_multicast transport is :class:`HostLocalMulticastBus`, python-can's
+``udp_multicast`` idea (same default group and port) but stricter: IPv4 only, TTL 0,
+group joined on the loopback device and sent through it, so neither a frame nor an IGMP
+membership report reaches any wire; it receives only datagrams that arrived on loopback.
+Its datagram is the CAN frame itself (an 11-byte header: a marker, the sender's port, the
+identifier with SocketCAN-style flags; then the data bytes) instead of python-can's
+msgpack dictionary (``wire="msgpack"`` sends those, for a stock python-can listener; both
+are received).
+
+The servo loops use the **fast path** every bus offers through :func:`raw_io`:
+``recv_raw() -> (flagged_id, data) | None`` (no ``can.Message``, no exception on an empty
+poll) and ``send_raw(can_id, data)``; :class:`HostLocalMulticastBus` implements them
+natively, any other python-can bus (socketcan, ...) through its ``recv``/``send``.
+``flagged_id`` is the 11- or 29-bit identifier with :data:`FLAG_EFF`, :data:`FLAG_RTR`,
+:data:`FLAG_ERR` and :data:`FLAG_FD` or-ed in, so a classic data frame's flagged id is
+its identifier and compares equal to the servo ids; anything else never does.
 """
 from __future__ import annotations
 
@@ -28,7 +38,9 @@ import json
 import os
 import random
 import re
+import select
 import socket
+import struct
 import subprocess
 import sys
 from collections.abc import Iterable, Mapping
@@ -48,8 +60,13 @@ from . import codec
 DEFAULT_GROUP = "239.74.163.2"
 DEFAULT_PORT = 43113  # python-can's udp_multicast default
 DEFAULT_VCAN = "vcan0"
+RX_BUFFER_BYTES = 4 << 20   #: the host-local bus's receive queue asked for (capped by rmem_max)
+#: the environment variable that overrides it (bytes; tests make the queue tiny to lose frames)
+RX_BUFFER_ENV = "HDD_HIL_RX_BUFFER"
 _ARPHRD_CAN = 280
 _IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # Linux; Python does not export it
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)       # Linux: kernel receive time, struct timespec
+_TIMESPEC = struct.Struct("@qq")
 _LOOPBACK = socket.inet_aton("127.0.0.1")
 _NETDEV = re.compile(r"[A-Za-z0-9_.-]{1,15}")
 _FORMS = "expected auto, socketcan:vcan0, udp_multicast[:GROUP[:PORT]] or INTERFACE:CHANNEL"
@@ -60,6 +77,62 @@ DEFAULT_RECEIVE_IDS: dict[str, frozenset[int] | None] = {
     "controller": frozenset({codec.ID_RUN_CONTROL, codec.ID_POSITION_SAMPLE}),
 }
 _NODE_DEFAULT: Any = object()
+
+
+#: flags or-ed into the identifier by the fast path (SocketCAN's can_id bits 31..29; FD is
+#: this project's bit 32: SocketCAN tells an FD frame by its size)
+FLAG_EFF = 0x80000000
+FLAG_RTR = 0x40000000
+FLAG_ERR = 0x20000000
+FLAG_FD = 1 << 32
+ID_MASK = 0x1FFFFFFF
+
+#: the host-local bus's datagram: marker 0xC1 (a byte msgpack never uses), the sender's
+#: UDP port (u16, own-frame suppression), the flagged id (u64), little-endian; then the data
+RAW_MARKER = 0xC1
+_RAW_HDR = struct.Struct("<BHQ")
+
+
+def flagged_id(msg: can.Message) -> int:
+    """The fast path's identifier of a python-can message (module doc)."""
+    return (msg.arbitration_id | (FLAG_EFF if msg.is_extended_id else 0) | (FLAG_RTR if msg.is_remote_frame else 0)
+            | (FLAG_ERR if msg.is_error_frame else 0) | (FLAG_FD if msg.is_fd else 0))
+
+
+def message_of(fid: int, data, timestamp: float = 0.0, channel=None) -> can.Message:
+    """A python-can message from the fast path's ``(flagged_id, data)``."""
+    return can.Message(timestamp=timestamp, arbitration_id=fid & ID_MASK, is_extended_id=bool(fid & FLAG_EFF),
+                       is_remote_frame=bool(fid & FLAG_RTR), is_error_frame=bool(fid & FLAG_ERR),
+                       is_fd=bool(fid & FLAG_FD), data=bytes(data), dlc=len(data), channel=channel, check=False)
+
+
+def raw_io(bus: can.BusABC):
+    """``(recv_raw, send_raw)`` of ``bus``: its own fast methods when it has them
+    (:class:`HostLocalMulticastBus`), else built on ``recv(0)`` / ``send`` (any python-can bus:
+    socketcan; one reused ``can.Message`` for the sends)."""
+    if hasattr(bus, "recv_raw") and hasattr(bus, "send_raw"):
+        return bus.recv_raw, bus.send_raw
+    recv, send = bus.recv, bus.send
+    out: dict[int, can.Message] = {}
+
+    def recv_raw():
+        m = recv(0)
+        if m is None:
+            return None
+        fid = m.arbitration_id
+        if m.is_extended_id or m.is_remote_frame or m.is_error_frame or m.is_fd:
+            fid = flagged_id(m)
+        return fid, m.data
+
+    def send_raw(can_id: int, data) -> None:
+        m = out.get(can_id)
+        if m is None:
+            m = out[can_id] = can.Message(arbitration_id=can_id, is_extended_id=False, data=bytes(data), dlc=len(data))
+        m.data = bytearray(data)
+        m.dlc = len(data)
+        send(m)
+
+    return recv_raw, send_raw
 
 
 # --- spec -----------------------------------------------------------------
@@ -352,19 +425,40 @@ def _open(choice: BusChoice, node: str, filters: list[Any] | None, options: dict
     return can.Bus(interface=choice.interface, channel=choice.channel, can_filters=filters, **kwargs)
 
 
+def _rx_buffer_bytes() -> int:
+    raw = os.environ.get(RX_BUFFER_ENV)
+    if raw is None:
+        return RX_BUFFER_BYTES
+    try:
+        v = int(raw)
+        if v <= 0:
+            raise ValueError
+    except ValueError:
+        raise can.CanInitializationError(f"{RX_BUFFER_ENV}={raw!r}: expected a positive number of bytes") from None
+    return v
+
+
 # --- the host-local multicast bus --------------------------------------------------
 class HostLocalMulticastBus(can.BusABC):
-    """python-can ``udp_multicast`` datagrams, confined to this host.
+    """CAN frames as UDP multicast datagrams, confined to this host.
 
     Receive socket: bound to ``(group, port)``, group joined on loopback,
     ``IP_MULTICAST_ALL`` off, so it takes only datagrams for this group that
     arrived on loopback (no unicast, nothing from the network).  Send socket:
     its own ephemeral port on 127.0.0.1, TTL 0, multicast interface loopback;
     every member on the host, this bus included, gets each frame, and this
-    bus drops the ones whose source is its own send socket.
+    bus drops its own (the sender port in the datagram; a msgpack datagram by its
+    source address).
 
-    Exact 11-bit id filters are applied as one set lookup per frame; other
-    filters fall back to python-can's software filtering.
+    Datagrams: the raw frame (module doc) or, with ``wire="msgpack"``, python-can's
+    ``udp_multicast`` msgpack dictionary (for a stock listener such as ``can.logger -i
+    udp_multicast``); both are received. The fast path :meth:`recv_raw` / :meth:`send_raw`
+    (module doc) skips ``can.Message`` and never raises on an empty poll (``poll(0)``
+    first); ``recv`` and ``send`` are python-can's.
+
+    Exact 11-bit id filters are applied as one set lookup per frame (``recv`` only: the
+    fast path delivers every frame, its caller sorts them); other filters fall back to
+    python-can's software filtering.
     """
 
     def __init__(
@@ -376,10 +470,14 @@ class HostLocalMulticastBus(can.BusABC):
         fd: bool = False,
         can_filters: can.typechecking.CanFilters | None = None,
         node: str = "",
+        wire: str = "raw",
         **kwargs: Any,
     ) -> None:
         if hop_limit != 0:
             _refuse_hop_limit(hop_limit)
+        if wire not in ("raw", "msgpack"):
+            raise ValueError(f"wire {wire!r}: raw or msgpack")
+        self._msgpack = wire == "msgpack"
         group, port = parse_group(f"udp_multicast:{channel}", f"{channel}:{port}")
         self._dest = (group, port)
         self._keep_own = bool(receive_own_messages)
@@ -389,13 +487,22 @@ class HostLocalMulticastBus(can.BusABC):
         #: Datagrams on the group that were not python-can frames (dropped).
         self.malformed = 0
         self._rx = self._tx = None
+        rcvbuf = _rx_buffer_bytes()
         try:
             rx = self._rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             if sys.platform == "linux":
                 rx.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
+            # a deep receive queue (the kernel caps it at net.core.rmem_max): a node that loses the
+            # CPU for a while, or a flood on the bus, must not cost the loop its frames
+            rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
             rx.bind((group, port))
+            try:            # receive timestamps from the kernel (recv's messages; the fast path ignores them)
+                rx.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._kernel_ts = True
+            except OSError:
+                self._kernel_ts = False
             rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + _LOOPBACK)
             tx = self._tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
@@ -403,11 +510,16 @@ class HostLocalMulticastBus(can.BusABC):
             tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, _LOOPBACK)
             tx.bind(("127.0.0.1", 0))
             self._own = tx.getsockname()
+            self._poll = select.poll()
+            self._poll.register(rx.fileno(), select.POLLIN)
         except OSError as exc:
             self._close()
             raise can.CanInitializationError(f"udp_multicast {group}:{port} on loopback: {exc}") from exc
         self.channel_info = f"udp_multicast {group}:{port} (loopback, TTL 0){' ' + node if node else ''}"
+        self._port = self._own[1]
+        self._hdr: dict[int, bytes] = {}
         super().__init__(channel=f"{group}:{port}", can_filters=can_filters, **kwargs)
+        self._build_fast()
 
     @property
     def hop_limit(self) -> int:
@@ -432,18 +544,34 @@ class HostLocalMulticastBus(can.BusABC):
         already_filtered = ids is not None or not self._filters
         while True:
             try:
-                data, addr = sock.recvfrom(4096)
+                data, anc, _flags, addr = sock.recvmsg(4096, 64)
             except (BlockingIOError, TimeoutError):
                 return None, False
             except OSError as exc:
                 raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
-            if addr != self._own or self._keep_own:
+            ts = None
+            for level, kind, value in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(value) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(value)
+                    ts = sec + nsec * 1e-9
+            if data[:1] == b"\xc1":                       # a raw frame (module doc)
+                if len(data) >= _RAW_HDR.size and len(data) <= _RAW_HDR.size + 64:
+                    _, sender, fid = _RAW_HDR.unpack_from(data)
+                    if addr != self._own or self._keep_own:
+                        if (ids is None or (fid & ID_MASK in ids and not fid & FLAG_EFF)) and (
+                            self._fd or not fid & FLAG_FD
+                        ):
+                            return (message_of(fid, data[_RAW_HDR.size:], ts or time(), self.channel_info),
+                                    already_filtered)
+                else:
+                    self.malformed += 1
+            elif addr != self._own or self._keep_own:
                 try:
                     d = msgpack.unpackb(data, raw=False)
                     if (ids is None or (d["arbitration_id"] in ids and not d["is_extended_id"])) and (
                         self._fd or not d["is_fd"]
                     ):
-                        d["timestamp"] = time()
+                        d["timestamp"] = ts or time()
                         return can.Message(check=False, **d), already_filtered
                 except (ValueError, TypeError, KeyError, msgpack.UnpackException):
                     self.malformed += 1
@@ -460,12 +588,118 @@ class HostLocalMulticastBus(can.BusABC):
             raise can.CanOperationError("CAN FD frame on a classic (fd=False) bus")
         assert self._tx is not None
         try:
-            self._tx.sendto(pack_message(msg), self._dest)
+            if self._msgpack:
+                self._tx.sendto(pack_message(msg), self._dest)
+            else:
+                self._tx.sendto(self._header(flagged_id(msg)) + bytes(msg.data), self._dest)
         except OSError as exc:
             raise can.CanOperationError(f"udp_multicast send failed: {exc}") from exc
 
+    def _header(self, fid: int) -> bytes:
+        h = self._hdr.get(fid)
+        if h is None:
+            h = self._hdr[fid] = _RAW_HDR.pack(RAW_MARKER, self._port, fid)
+        return h
+
+    def _build_fast(self) -> None:
+        """The fast path (class doc) as two closures over the sockets."""
+        poll = self._poll.poll
+        recv = self._rx.recv
+        sendto = self._tx.sendto
+        dest = self._dest
+        port = self._port
+        unpack = _RAW_HDR.unpack_from
+        hsize = _RAW_HDR.size
+        header = self._header
+        hdr = self._hdr
+        keep_own = self._keep_own
+        own = self._own
+        recvfrom = self._rx.recvfrom
+        from_msgpack = self._from_msgpack
+
+        def recv_raw():
+            """``(flagged_id, data)`` of the next frame, or None when none is queued (never blocks)."""
+            while poll(0):
+                try:
+                    data = recv(4096)
+                except (BlockingIOError, InterruptedError):
+                    return None
+                except OSError as exc:
+                    raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
+                if data[:1] == b"\xc1" and hsize <= len(data) <= hsize + 64:
+                    _, sender, fid = unpack(data)
+                    if sender != port or keep_own:
+                        return fid, data[hsize:]
+                    continue                                   # our own frame
+                m = from_msgpack(data)         # a stock sender's (this bus sends raw frames)
+                if m is not None:
+                    return m
+            return None
+
+        def recv_raw_msgpack():
+            """As recv_raw, for a bus that sends msgpack: its own frames are told by their source."""
+            while poll(0):
+                try:
+                    data, addr = recvfrom(4096)
+                except (BlockingIOError, InterruptedError):
+                    return None
+                except OSError as exc:
+                    raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
+                if addr == own and not keep_own:
+                    continue
+                if data[:1] == b"\xc1" and hsize <= len(data) <= hsize + 64:
+                    _, _sender, fid = unpack(data)
+                    return fid, data[hsize:]
+                m = from_msgpack(data)
+                if m is not None:
+                    return m
+            return None
+
+
+        def send_raw(can_id: int, data) -> None:
+            """Send a classic frame ``can_id`` with ``data`` (bytes) to every member on this host."""
+            h = hdr.get(can_id)
+            if h is None:
+                h = header(can_id)
+            try:
+                sendto(h + data, dest)
+            except OSError as exc:
+                raise can.CanOperationError(f"udp_multicast send failed: {exc}") from exc
+
+        self.recv_raw = recv_raw if not self._msgpack else recv_raw_msgpack
+        self.send_raw = send_raw if not self._msgpack else self._send_raw_msgpack
+
+    def _send_raw_msgpack(self, can_id: int, data) -> None:
+        self.send(can.Message(arbitration_id=can_id, is_extended_id=False, data=bytes(data), dlc=len(data)))
+
+    def _from_msgpack(self, data: bytes):
+        """A msgpack datagram on the fast path: ``(flagged_id, data)``, or None (malformed: counted)."""
+        try:
+            d = msgpack.unpackb(data, raw=False)
+            m = can.Message(check=False, **d)
+        except (ValueError, TypeError, KeyError, msgpack.UnpackException):
+            self.malformed += 1
+            return None
+        return flagged_id(m), m.data
+
     def fileno(self) -> int:
         return self._rx.fileno() if self._rx is not None else -1
+
+    def rx_drops(self) -> int | None:
+        """Datagrams the kernel dropped for this bus's receive socket (its queue was full),
+        from ``/proc/net/udp``; None where that is not readable."""
+        if self._rx is None or sys.platform != "linux":
+            return None
+        try:
+            inode = str(os.fstat(self._rx.fileno()).st_ino)
+            with open("/proc/net/udp", encoding="ascii") as f:
+                for line in f:
+                    cols = line.split()
+                    if len(cols) >= 13 and cols[9] == inode:
+                        return int(cols[12])
+        except (OSError, ValueError):
+            return None
+        return None
 
     def _close(self) -> None:
         for sock in (self._rx, self._tx):

@@ -126,6 +126,10 @@ class RunRequest:
     data_id: int | None = None
     #: the plant's watchdog: periods without a command before the safe state (None: never)
     watchdog_periods: int | None = 100
+    #: a modelled CAN wire for both nodes (bridge/wirebus.py): "can:1000000", "canfd:1000000:8000000"
+    wire: str | None = None
+    #: injected latency on the controller (rt_controller/inject.py): "fixed:20", "uniform:0:40", "hist:FILE"
+    inject_delay: str | None = None
     #: extra command-line arguments for each node (e.g. telemetry options)
     plant_args: list[str] = field(default_factory=list)
     controller_args: list[str] = field(default_factory=list)
@@ -199,6 +203,12 @@ def _validate(req: RunRequest) -> Scenario:
         raise UserError(f"--watchdog-periods {req.watchdog_periods}: expected 1 .. 10000000 or none")
     if req.telemetry is not None:
         _validate_telemetry(req.telemetry)
+    if req.wire:
+        from bridge.wire import parse_wire
+        parse_wire(req.wire)                 # UserError, one line, before anything starts
+    if req.inject_delay:
+        from rt_controller.inject import parse_delay
+        parse_delay(req.inject_delay)
     scn = load_scenario(req.scenario, plant=req.plant, rate_hz=req.rate_hz, duration_s=req.duration_s)
     if not scn.duration_s <= rtnode.MAX_DURATION_S:
         raise UserError(f"{scn.path}: duration {scn.duration_s:g} s: a run lasts at most {rtnode.MAX_DURATION_S:g} s")
@@ -322,6 +332,8 @@ def _node_args(req: RunRequest, spec: str, records: Path, core: int | None) -> l
         args += ["--duration", repr(req.duration_s)]
     if req.rt:
         args.append("--rt")
+    if req.wire:
+        args += ["--wire", req.wire]
     if req.telemetry is not None:
         args += _telemetry_node_args(req.telemetry)
     return args
@@ -465,7 +477,8 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
             rtnode.enlarge_receive_buffer(bus, int(min(512 << 20, max(8 << 20, 1536 * (2 * scn.n_steps + 1000)))))
         for name, module, core, extra in (
                 ("controller", "rt_controller", req.controller_core,
-                 ["--controller", req.controller] + list(req.controller_args)),
+                 ["--controller", req.controller] + list(req.controller_args)
+                 + (["--inject-delay", req.inject_delay] if req.inject_delay else [])),
                 ("plant", "rt_plant", req.plant_core,
                  (["--seed", str(req.seed)] if req.seed is not None else [])
                  + (["--wall-clock"] if req.wall_clock else [])
@@ -479,7 +492,7 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
             nodes[name] = _Node(name, proc, records, stderr)
         _await_ready(bus, cdc, nodes, req.ready_timeout_s, frames)
         seed = scn.seed if req.seed is None else req.seed
-        bus.send(rtnode.run_control_frame(cdc, codec.RUN_START, seed))
+        _start(bus, cdc, nodes, seed, frames)
         started = True
         if on_start is not None:
             on_start(nodes, choice)
@@ -639,6 +652,50 @@ def _await_ready(bus: can.BusABC, cdc: codec.ServoCodec, nodes: dict[str, _Node]
                 seen.add(name)
 
 
+#: START again when a node still says READY this long after the last START (a frame lost)
+START_REPEAT_S = 0.03
+
+
+def _start(bus: can.BusABC, cdc: codec.ServoCodec, nodes: dict[str, _Node], seed: int,
+           frames: list[can.Message] | None, timeout_s: float = 2.0) -> None:
+    """Send RunControl START until each node is seen to have started: the plant by a
+    PositionSample of this run, the controller by a CurrentCommand, either by a heartbeat
+    other than READY. A node still sending READY after :data:`START_REPEAT_S` missed the
+    START (a frame lost on a full receive queue): START again (a running node ignores it).
+    Gives up listening after ``timeout_s``; the nodes' own timeouts judge the rest."""
+    frame = rtnode.run_control_frame(cdc, codec.RUN_START, seed)
+    bus.send(frame)
+    t_sent = time.monotonic()
+    deadline = t_sent + timeout_s
+    hb = {codec.ID_HEARTBEAT_PLANT: "plant", codec.ID_HEARTBEAT_CONTROLLER: "controller"}
+    started: set[str] = set()
+    while started != set(nodes) and time.monotonic() < deadline:
+        if any(n.proc.poll() is not None for n in nodes.values()):
+            return
+        msg = bus.recv(0.005)
+        if msg is None:
+            continue
+        if frames is not None:
+            frames.append(msg)
+        aid = msg.arbitration_id
+        if aid == codec.ID_POSITION_SAMPLE:
+            if cdc.read_position_sample(msg, 0)[0] == 0:
+                started.add("plant")
+        elif aid == codec.ID_CURRENT_COMMAND:
+            if cdc.read_current_command(msg, 0)[0] == 0:
+                started.add("controller")
+        elif aid in hb:
+            cause, state, *_ = cdc.read_heartbeat(msg)
+            if cause:
+                continue
+            if state != codec.STATE_READY:
+                started.add(hb[aid])
+            elif hb[aid] not in started and time.monotonic() - t_sent > START_REPEAT_S:
+                frame = rtnode.run_control_frame(cdc, codec.RUN_START, seed)
+                bus.send(frame)
+                t_sent = time.monotonic()
+
+
 def _await_exit(nodes: dict[str, _Node], limit_s: float) -> None:
     deadline = time.monotonic() + limit_s
     while any(n.proc.poll() is None for n in nodes.values()):
@@ -697,6 +754,15 @@ def build_record(scn: Scenario, pc: dict, pm: dict, cc: dict, cm: dict) -> Recor
                   meta={"controller": cm.get("controller", "?"), "scenario": scn.name, "seed": pm["seed"],
                         "rate_hz": scn.rate_hz, "delay_fraction": scn.delay_fraction,
                         "trajectory_end_s": scn.trajectory().end_s})
+
+
+def _inject_summary(cm: dict, cc: dict, rx_ok) -> dict | None:
+    """``details.inject_delay``: the distribution asked for and the delays injected (us)."""
+    inj = cm.get("inject_delay")
+    if not inj:
+        return None
+    d = cc.get("inject_ns", np.zeros(0))[rx_ok] if "inject_ns" in cc else np.zeros(0)
+    return {**inj, "injected_us": _us(d.astype(float))}
 
 
 def _bursts(miss: np.ndarray) -> int:
@@ -770,6 +836,11 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
                        "at_end": bool(pm.get("safe_at_end", False)),
                        "samples_seen_by_controller": int(ccnt.get("safe_samples", 0))},
         "controller_resyncs": int(ccnt.get("resyncs", 0)),
+        # lockstep: samples the plant sent again for want of an answer, and the repeated
+        # samples the controller answered again (a frame lost on the host bus)
+        # datagrams the kernel dropped for each node's full receive queue (host-local bus only)
+        "bus_rx_drops": {"plant": pcnt.get("bus_rx_drops"), "controller": ccnt.get("bus_rx_drops")},
+        "lockstep_resent": {"samples": int(pcnt.get("resent", 0)), "answers": int(ccnt.get("reanswered", 0))},
         "other_frames": int(pcnt.get("other", 0)) + int(ccnt.get("other", 0)),
         "arrival_fraction": ({"p1": float(np.percentile(tau, 1)), "p50": float(np.percentile(tau, 50)),
                               "p99": float(np.percentile(tau, 99))} if realtime and tau.size else None),
@@ -781,6 +852,8 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
                        "controller": _us(cc["pub_ns"][cc["pub_ns"] > 0].astype(float))},
         "settle_time_s": sim.get("settle_time_s", math.nan),
         "diverged": bool(pm.get("diverged", False)),
+        "wire": ({"plant": pm.get("wire"), "controller": cm.get("wire")} if pm.get("wire") or cm.get("wire") else None),
+        "inject_delay": _inject_summary(cm, cc, rx_ok),
         "plant": {k: pm.get(k) for k in ("status", "reason", "fault", "stopped_by", "core", "rt", "rcvbuf")},
         "controller": {k: cm.get(k) for k in ("status", "reason", "fault", "core", "rt", "rcvbuf", "end")},
     }
@@ -963,6 +1036,14 @@ def format_table(doc: dict) -> str:
         lines.append(f"outcome   {oc['status'].upper()} (exit {oc['exit_status']}): {oc['reason']}")
     if doc.get("telemetry"):
         lines += _telemetry_lines(doc["telemetry"])
+    if d.get("wire"):
+        w = d["wire"].get("plant") or d["wire"].get("controller") or {}
+        lines.append(f"wire      {w.get('description', w.get('spec'))}: {w.get('frames', 0)} frames on the plant's "
+                     f"model of it, longest queue wait {_f(w.get('max_queue_wait_us'))} us")
+    if d.get("inject_delay"):
+        ij = d["inject_delay"]
+        lines.append(f"injected  {ij['description']} before each command (p50 {_f(ij['injected_us']['p50'])} us, "
+                     f"max {_f(ij['injected_us']['max'])} us)")
     if d.get("bus_log"):
         bl = d["bus_log"]
         lines.append(f"bus log   {bl['frames']} frames written to {bl['path']}"

@@ -41,6 +41,7 @@ from bridge import codec
 from bridge.codec import (CC_CLAMPED, ID_HEARTBEAT_PLANT, ID_POSITION_SAMPLE, ID_RUN_CONTROL, NODE_CONTROLLER,
                           REJ_SEQUENCE, RUN_START, RUN_STOP, STATE_RUNNING, STATE_STOPPED,
                           TARGET_ALL)
+from bridge.bus import flagged_id, raw_io
 from hdd_hil import rtnode
 from hdd_hil.rt import clock_ns, gc_frozen
 from hdd_hil.rtnode import NodeFailure, filled, say
@@ -56,6 +57,8 @@ CONSUMES = frozenset({ID_RUN_CONTROL, ID_POSITION_SAMPLE})
 class ControllerOptions(rtnode.NodeOptions):
     controller: str = "idcarc"
     gains: str | None = None      # a gains file overriding the design (rt_controller/gains.py)
+    #: injected latency (rt_controller/inject.py), e.g. "uniform:0:20" (us); None: none
+    inject_delay: str | None = None
 
 
 class ControllerRecords:
@@ -72,10 +75,10 @@ class ControllerRecords:
     position it received; ``flags`` the sample's flags.  -1 / NaN: sample never seen.
     """
 
-    INT_COLUMNS = ("rx_ns", "enc_ns", "tx_ns", "pub_ns", "stall_ns", "mode", "flags", "rejected")
+    INT_COLUMNS = ("rx_ns", "enc_ns", "tx_ns", "pub_ns", "stall_ns", "mode", "flags", "rejected", "inject_ns")
     FLOAT_COLUMNS = ("u", "p", "y_m", "theta0", "theta1", "theta2", "theta3")
 
-    ZERO_COLUMNS = ("pub_ns", "stall_ns", "rejected")
+    ZERO_COLUMNS = ("pub_ns", "stall_ns", "rejected", "inject_ns")
 
     @classmethod
     def fill_values(cls) -> dict:
@@ -106,12 +109,18 @@ class ControllerNode:
         self.ctrl = make_controller(opts.controller, scn, scn.trajectory(), setup=self.setup)
         self.rec = ControllerRecords(self.n)
         self.counts = {"pos_received": 0, "cmd_sent": 0, "stale": 0, "lost": 0, "bad": 0, "other": 0,
-                       "resyncs": 0, "safe_samples": 0}
+                       "resyncs": 0, "safe_samples": 0, "reanswered": 0}
         self.rej = rtnode.new_rejected()
         self.codec = codec.ServoCodec(opts.data_id)
         self.meta: dict = {"node": NODE, "controller": self.ctrl.name, "scenario": scn.name,
                            "rate_hz": scn.rate_hz, "n_steps": self.n, "status": "booting", "reason": "",
                            "last_k": -1, "clamps": 0, "end": "", "fault": ""}
+        self.inject_ns = None
+        if opts.inject_delay:
+            from rt_controller.inject import parse_delay
+            dist = parse_delay(opts.inject_delay)
+            self.inject_ns = [int(v) for v in dist.draw_ns(self.n, scn.seed)]     # plain ints for the loop
+            self.meta["inject_delay"] = {"spec": dist.spec, "description": dist.describe(), "seed": scn.seed}
         self.bus = None
         self.publisher = None
 
@@ -150,6 +159,7 @@ class ControllerNode:
                     rtnode.close_publisher(self.publisher, {"rejected": rtnode.rejected_dict(self.rej),
                                           "status": self.meta["status"], "reason": self.meta["reason"]})
             finally:
+                self.counts["bus_rx_drops"] = rtnode.bus_rx_drops(self.bus)
                 self.counts["bad"] = rtnode.bad_count(self.rej)
                 self.counts["rejected"] = rtnode.rejected_dict(self.rej)
                 if o.records:
@@ -181,8 +191,10 @@ class ControllerNode:
             cdc.encode_current_command(k, u, scratch.mode, 0)
             m.data = bytearray(cdc.encode_position_sample(k, y, 0))
             cdc.read_position_sample(m, k - 1)
+            cdc.read_position_sample_data(bytes(m.data), k - 1)
+        recv_raw = raw_io(self.bus)[0]
         for _ in range(200):
-            self.bus.recv(0)
+            recv_raw()
             clock_ns()
 
     def _loop(self, first: can.Message | None) -> str | None:
@@ -195,11 +207,14 @@ class ControllerNode:
         ctrl = self.ctrl
         step = ctrl.step
         bus = self.bus
-        recv, send = bus.recv, bus.send
+        # the fast path: (flagged id, data), no can.Message; through the modelled wire with --wire
+        recv, send_raw, wired = rtnode.fast_io(bus, self.opts, clock_ns, self.meta)
+        inj = self.inject_ns                # --inject-delay: each command held back d[k] after its sample
+        A_inj = rec.inject_ns
         cdc = self.codec
-        out = rtnode.frame(codec.ID_CURRENT_COMMAND, bytes(8))
-        enc, readp = cdc.encode_current_command, cdc.read_position_sample
-        readrc, readhb = cdc.read_run_control, cdc.read_heartbeat
+        CMD = codec.ID_CURRENT_COMMAND
+        enc, readp = cdc.encode_current_command, cdc.read_position_sample_data
+        readrc, readhb = cdc.read_run_control_data, cdc.read_heartbeat_data
         clock = clock_ns
         pub = self.publisher
         POS, RUN, HBP, CLAMPED = ID_POSITION_SAMPLE, ID_RUN_CONTROL, ID_HEARTBEAT_PLANT, CC_CLAMPED
@@ -211,7 +226,7 @@ class ControllerNode:
         may_sleep = T_ns > spin_ns
         hb_every = max(1, int(self.scn.rate_hz * rtnode.HEARTBEAT_PERIOD_S))
         hb_next = hb_every
-        foreign = rtnode.is_foreign
+        foreign = rtnode.is_foreign_raw
         rej = self.rej
         nrej = sum(rej)
         R_SEQ = REJ_SEQUENCE
@@ -224,8 +239,11 @@ class ControllerNode:
         clamps = ctrl.clamps
         last_k = -1
         ahead = -2                 # a sample beyond last_k + 1 seen just before (resync candidate)
-        rx = stale = lost = skipped = resyncs = safe_samples = 0
-        carry = first
+        rx = stale = lost = skipped = resyncs = safe_samples = reanswered = 0
+        PS_RT = codec.PS_REALTIME
+        t_tx = -1
+        payload = b""
+        carry = None if first is None else (flagged_id(first), bytes(first.data))
         t_last = t_p = t_sent = clock()
         wake = 0
         reason = None
@@ -236,7 +254,7 @@ class ControllerNode:
                     if may_sleep and wake > clock():
                         sleep_until(wake)
                         t_p = clock()
-                    msg = recv(0)
+                    msg = recv()
                     t = clock()
                     g = t - t_p
                     t_p = t
@@ -255,16 +273,22 @@ class ControllerNode:
                 else:
                     msg, carry = carry, None
                     t = clock()
-                aid = msg.arbitration_id
+                aid, data = msg
                 if aid == POS:
                     t_rx = t
-                    cause, k, ym, flags = readp(msg, last_k)
+                    cause, k, ym, flags = readp(data, last_k)
                     d = k - last_k
                     if cause:
                         rej[cause] += 1
                         nrej += 1
                     elif d <= 0 or k >= n:
-                        stale += 1
+                        if d == 0 and not flags & PS_RT and t_tx >= 0:
+                            # lockstep: the plant sent the sample again for want of an answer (a
+                            # frame lost): the command already computed for it, again
+                            send_raw(CMD, payload)
+                            reanswered += 1
+                        else:
+                            stale += 1
                         t_last = t_rx
                     elif d != 1 and k != ahead + 1:     # not (yet) a sequence to resynchronise on
                         ahead = k
@@ -281,18 +305,22 @@ class ControllerNode:
                             # late (more than a period since the last command went out): if a newer
                             # sample is already queued, this command is superseded before it is sent
                             # (the plant would only discard it): catch up without sending it
-                            carry = recv(0)
-                            if carry is not None and carry.arbitration_id == POS:
-                                ck = readp(carry, k)
+                            carry = recv()
+                            if carry is not None and carry[0] == POS:
+                                ck = readp(carry[1], k)
                                 superseded = ck[0] == 0 and ck[1] == k + 1
                         if superseded:
                             t_c = clock()
                             skipped += 1
                             t_tx = -1
                         else:
-                            out.data = enc(k, u, ctrl.mode, CLAMPED if cl != clamps else 0)
+                            payload = enc(k, u, ctrl.mode, CLAMPED if cl != clamps else 0)
                             t_c = clock()
-                            send(out)
+                            if inj is not None:    # injected latency: spin until t_rx + d[k]
+                                t_hold = t_rx + inj[k]
+                                while clock() < t_hold:
+                                    pass
+                            send_raw(CMD, payload)
                             t_tx = t_sent = clock()
                         # ---- after the send: records ----
                         clamps = cl
@@ -320,10 +348,13 @@ class ControllerNode:
                         A_t3[k] = th[3]
                         A_stall[k] = stall
                         stall = 0
+                        if inj is not None:
+                            A_inj[k] = inj[k]
                         if rx >= hb_next:
                             hb_next += hb_every
-                            send(rtnode.heartbeat_frame(cdc, NODE_CONTROLLER, STATE_RUNNING, self.sleeper.rt, 0,
-                                                        self.t_boot))
+                            hb = rtnode.heartbeat_frame(cdc, NODE_CONTROLLER, STATE_RUNNING, self.sleeper.rt, 0,
+                                                        self.t_boot)
+                            send_raw(hb.arbitration_id, bytes(hb.data))
                         # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
                         if pub is not None:
                             tp = clock()
@@ -332,7 +363,7 @@ class ControllerNode:
                         t_p = clock()
                         continue                   # accepted: t_last is fresh
                 elif aid == RUN:
-                    cause, cmd, target, _seed, _ctr = readrc(msg)
+                    cause, cmd, target, _seed, _ctr = readrc(data)
                     if cause:
                         rej[cause] += 1
                         nrej += 1
@@ -344,7 +375,7 @@ class ControllerNode:
                     elif cmd != RUN_START:
                         c["other"] += 1
                 elif aid == HBP:
-                    cause, state, _fl, _mi, _up, ctr = readhb(msg)
+                    cause, state, _fl, _mi, _up, ctr = readhb(aid, data)
                     if cause:
                         rej[cause] += 1
                         nrej += 1
@@ -355,7 +386,7 @@ class ControllerNode:
                     else:
                         c["other"] += 1
                 else:
-                    cause = foreign(msg)
+                    cause = foreign(aid)
                     if cause:
                         rej[cause] += 1
                         nrej += 1
@@ -373,10 +404,12 @@ class ControllerNode:
             reason = f"the controller computed a non-finite command at sample {k} ({exc}); not sent"
         except rtnode.Interrupted as exc:
             reason = f"{exc} after sample {last_k}"
-        c.update(pos_received=c["stale"] + stale + rx, cmd_sent=rx - skipped, skipped=skipped,
-                 stale=c["stale"] + stale, lost=lost, resyncs=resyncs, safe_samples=safe_samples,
+        c.update(pos_received=c["stale"] + stale + rx + reanswered, cmd_sent=rx - skipped + reanswered, skipped=skipped,
+                 stale=c["stale"] + stale, lost=lost, resyncs=resyncs, safe_samples=safe_samples, reanswered=reanswered,
                  stalls=stalls, stalled_us=float(A_stall.sum()) / 1000)
         self.meta["stall_threshold_us"] = stall_thr / 1000
+        if wired is not None:
+            self.meta["wire"].update(wired.stats())
         self.meta["last_k"] = last_k
         self.meta["answered"] = rx
         return reason

@@ -139,6 +139,56 @@ def test_random_payloads_with_the_runs_ids_change_nothing() -> None:
     same_as_simulate(res, duration_s=0.1)
 
 
+_FLOOD = """
+import socket, struct, sys, time
+group, port = sys.argv[1], int(sys.argv[2])
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+s.bind(("127.0.0.1", 0))
+d = struct.pack("<BHQ", 0xC1, s.getsockname()[1], 0x7A0) + bytes(8)   # an id nobody consumes
+t_end = time.monotonic() + 30
+while time.monotonic() < t_end:
+    for _ in range(BURST):
+        s.sendto(d, (group, port))
+    time.sleep(0.002)
+"""
+
+
+def test_lockstep_survives_lost_frames(monkeypatch) -> None:
+    """A receive queue of a few datagrams on every node and bursts of frames on the bus from
+    another process: the kernel drops frames, the run's own among them. Lockstep sends an
+    unanswered sample again and the controller answers a repeated sample with the command it
+    sent: the run completes, still bit for bit the offline simulation (before: one lost frame
+    ended it after 2 s)."""
+    from bridge.bus import RX_BUFFER_ENV
+    monkeypatch.setenv(RX_BUFFER_ENV, "2048")           # the kernel's floor: a few datagrams
+    resent = []
+    for _attempt in range(4):           # which frames the kernel drops is chance: until a run lost its own
+        procs = []
+
+        def on_bus(choice) -> None:
+            group, port = choice.channel.split(":")
+            procs.append(subprocess.Popen([sys.executable, "-c", _FLOOD.replace("BURST", "300"), group, port]))
+
+        try:
+            res = run(RunRequest(controller="idcarc", scenario="set1", mode="lockstep", duration_s=0.15),
+                      on_bus=on_bus)
+        finally:
+            for p in procs:
+                p.kill()
+                p.wait()
+        d = res.summary["details"]
+        drops = d["bus_rx_drops"]
+        assert drops["plant"] + drops["controller"] > 0, drops
+        same_as_simulate(res, duration_s=0.15)     # every run completes, exactly
+        resent.append(d["lockstep_resent"]["samples"])
+        if resent[-1]:
+            assert d["lockstep_resent"]["answers"] <= resent[-1]
+            break
+    assert max(resent) > 0, resent
+
+
 # ------------------------------------------------------------------ replays after the seq wrapped
 def test_frames_replayed_after_the_wrap_never_pass() -> None:
     """Capture the run's own frames of epoch 0, re-send them once the 16-bit seq has wrapped, a
