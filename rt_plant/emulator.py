@@ -49,9 +49,10 @@ from rt_plant.plant import Plant
 
 MODES = ("realtime", "lockstep")
 NODE = "plant"
-#: lockstep: a sample not answered within this is sent again (a lost frame must not end the
-#: run; the controller answers a repeated sample with the command it already sent)
-LOCKSTEP_RESEND_S = 0.01
+#: lockstep: a sample not answered within this (or 4x the slowest answer yet, if longer) is
+#: sent again (a lost frame must not end the run; the controller answers a repeated sample
+#: with the command it already sent)
+LOCKSTEP_RESEND_S = 0.02
 CONSUMES = frozenset({ID_RUN_CONTROL, ID_CURRENT_COMMAND})
 
 
@@ -583,6 +584,7 @@ class PlantEmulator:
         ILIM = self.i_lim
         timeout_ns = int(self.opts.timeout_s * 1e9)
         resend_ns = int(LOCKSTEP_RESEND_S * 1e9)
+        rt_max = 0                  # the longest round trip answered without a resend, ns
         resent = 0
         hb_every_ns = int(rtnode.HEARTBEAT_PERIOD_S * 1e9)
         foreign = rtnode.is_foreign_raw
@@ -610,7 +612,8 @@ class PlantEmulator:
                 A_tick[k] = now
                 A_sent[k] = t_sent
                 give_up = t_sent + timeout_ns
-                resend_at = t_sent + resend_ns
+                resent_k = False
+                resend_at = t_sent + (resend_ns if resend_ns > 4 * rt_max else 4 * rt_max)
                 got = False
                 while True:
                     msg = recv()
@@ -619,8 +622,9 @@ class PlantEmulator:
                         break
                     if t_a > resend_at:         # no answer yet: the sample or its command may have been
                         send_raw(POS, payload)  # lost (a full receive buffer); the same frame again
-                        resend_at = t_a + resend_ns
+                        resend_at = t_a + (resend_ns if resend_ns > 4 * rt_max else 4 * rt_max)
                         resent += 1
+                        resent_k = True
                     if msg is None:
                         continue
                     aid, data = msg
@@ -673,6 +677,8 @@ class PlantEmulator:
                                   "is the controller alive?")
                     break
                 t_d = clock()
+                if t_a - t_sent > rt_max and not resent_k:
+                    rt_max = t_a - t_sent    # the slowest answer yet: a slow machine waits longer
                 A_arr[k] = t_a
                 A_arrp[k] = k
                 A_app[k] = k

@@ -29,9 +29,19 @@ plant is the batch of one (j = 0).
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
-from numba import njit
+
+if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
+    # numba's own switch for "run the plain Python": then numba is not even imported (its
+    # import alone takes seconds in the emulated VM guest of the SocketCAN tests)
+    def njit(*args, **_kw):
+        if len(args) == 1 and callable(args[0]):
+            return args[0]
+        return lambda f: f
+else:
+    from numba import njit
 
 # rows of the coefficient array C[row, section, run]
 P11, P12, P21, P22, G1, G2, H1, H2, N0, N1, RIGID, SIGMA, OMEGA, INV_A0, S_OVER_W, INV_W = range(16)

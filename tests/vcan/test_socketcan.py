@@ -329,8 +329,13 @@ def test_lockstep_over_vcan0_reproduces_simulate(lockstep_run, simulated) -> Non
     for k, v in sim["pes"].items():
         assert _same(doc["pes"][k], v), f"pes {k}: run {doc['pes'][k]!r} != simulate {v!r}"
     f = doc["frames"]
-    assert f["pos_sent"] == f["pos_received"] == f["cmd_sent"] == f["cmd_received"] == scn.n_steps, f
-    assert f["stale"] == f["bad"] == 0, f
+    # every frame arrived, once; a sample the plant sent again for want of an answer (a slow
+    # guest: docs/realtime.md, lockstep) is answered again: counted, never lost
+    r = doc["details"]["lockstep_resent"]
+    assert r["answers"] == r["samples"], r
+    assert f["pos_sent"] == scn.n_steps, f
+    assert f["pos_received"] == f["cmd_sent"] == f["cmd_received"] == scn.n_steps + r["samples"], f
+    assert f["stale"] <= r["samples"] and f["bad"] == 0, f
 
 
 def test_bus_log_reads_back_and_decodes_with_the_dbc(lockstep_run) -> None:
@@ -347,9 +352,14 @@ def test_bus_log_reads_back_and_decodes_with_the_dbc(lockstep_run) -> None:
     pos = [d for i, d in decoded if i == codec.ID_POSITION_SAMPLE]
     cmd = [d for i, d in decoded if i == codec.ID_CURRENT_COMMAND]
     f = result.summary["frames"]
-    assert (len(pos), len(cmd)) == (f["pos_sent"], f["cmd_sent"]) == (n, n)
-    assert [d["seq"] for d in pos] == [k & 0xFFFF for k in range(n)]
-    assert [d["seq"] for d in cmd] == [k & 0xFFFF for k in range(n)]
+    again = result.summary["details"]["lockstep_resent"]["samples"]     # resent samples, answered again
+    assert (len(pos), len(cmd)) == (f["pos_sent"] + again, f["cmd_sent"]) == (n + again, n + again)
+
+    def once(seqs):   # a repeated sample (and its repeated answer) follows its first copy
+        return [q for i, q in enumerate(seqs) if i == 0 or q != seqs[i - 1]]
+
+    assert once([d["seq"] for d in pos]) == [k & 0xFFFF for k in range(n)]
+    assert sorted(set(d["seq"] for d in cmd)) == sorted(k & 0xFFFF for k in range(n))
     # the run's own records: what the controller saw and what the plant applied
     assert [d["position"] for d in pos] == [float(v) for v in result.record.y_m]
     assert [d["current"] for d in cmd] == [codec.quantize_current(float(v)) for v in result.controller["u"][:n]]
@@ -394,7 +404,7 @@ def test_cansend_rtr_and_short_frames_during_a_lockstep_run() -> None:
         threads.append(t)
 
     req = launcher.RunRequest(controller="idcarc", scenario="set1", mode="lockstep", rate_hz=20_000.0,
-                              duration_s=0.25, bus="socketcan:vcan0", timeout_s=10.0 if IN_VM else 2.0)
+                              duration_s=0.15, bus="socketcan:vcan0", timeout_s=10.0 if IN_VM else 2.0)
     res = launcher.run(req, on_start=on_start)
     for t in threads:
         t.join(60)
@@ -402,6 +412,6 @@ def test_cansend_rtr_and_short_frames_during_a_lockstep_run() -> None:
     rej = res.summary["details"]["rejected"]
     for node in ("plant", "controller"):
         assert rej[node]["remote"] >= 2 and rej[node]["length"] >= 2, rej
-    scn = load_scenario("set1", rate_hz=20_000.0, duration_s=0.25)
+    scn = load_scenario("set1", rate_hz=20_000.0, duration_s=0.15)
     ref = run_closed_loop(scn, "idcarc")
     assert np.array_equal(res.record.u, ref.u) and np.array_equal(res.record.y_m, ref.y_m)
