@@ -121,14 +121,7 @@ def load_timing(path: str | Path, scn) -> tuple[tm.Schedule, dict]:
         sch.src[safe & (sch.src < 0)] = tm.SAFE
         kind = "rrd"
     elif suffix == ".npz":
-        from . import rtnode
-        try:
-            cols, meta = rtnode.load_records(p)
-        except (OSError, ValueError, KeyError) as exc:
-            raise UserError(f"--timing-from {path}: not a node records file ({exc})") from None
-        if "applied_seq" not in cols:
-            raise UserError(f"--timing-from {path}: not the plant's records (no applied_seq column)")
-        rows = int(meta.get("n_run", len(cols["applied_seq"])))
+        cols, rows = _plant_records(path, p, "applied_seq")
         sch = tm.from_plant_records(cols, rows, f"{p.name} (plant records)")
         kind = "plant records"
     elif suffix in BUS_LOG_SUFFIXES:
@@ -140,6 +133,18 @@ def load_timing(path: str | Path, scn) -> tuple[tm.Schedule, dict]:
     fitted, from_file, padded = _fit(sch, scn.n_steps, scn.delay_fraction)
     st = fitted.stats()
     return fitted, {"path": str(p), "kind": kind, "periods_from_file": from_file, "padded": padded, **st}
+
+
+def _plant_records(path, p: Path, column: str):
+    """The plant's records at ``p`` (columns, rows run), or a one-line error naming ``path``."""
+    from . import rtnode
+    try:
+        cols, meta = rtnode.load_records(p)
+    except (OSError, ValueError, KeyError) as exc:
+        raise UserError(f"--timing-from {path}: not a node records file ({exc})") from None
+    if column not in cols:
+        raise UserError(f"--timing-from {path}: not the plant's records (no {column} column)")
+    return cols, int(meta.get("n_run", len(cols[column])))
 
 
 def load_arrivals(path: str | Path, scn) -> tuple[np.ndarray, str]:
@@ -154,14 +159,7 @@ def load_arrivals(path: str | Path, scn) -> tuple[np.ndarray, str]:
     elif suffix in BUS_LOG_SUFFIXES:
         a = arrivals_from_bus_log(p, scn.rate_hz)
     elif suffix == ".npz":
-        from . import rtnode
-        try:
-            cols, meta = rtnode.load_records(p)
-        except (OSError, ValueError, KeyError) as exc:
-            raise UserError(f"--timing-from {path}: not a node records file ({exc})") from None
-        if "arrival_ns" not in cols:
-            raise UserError(f"--timing-from {path}: not the plant's records (no arrival_ns column)")
-        rows = int(meta.get("n_run", len(cols["arrival_ns"])))
+        cols, rows = _plant_records(path, p, "arrival_ns")
         arr, grid = np.asarray(cols["arrival_ns"][:rows], float), np.asarray(cols["grid_ns"][:rows], float)
         slip = np.cumsum(np.asarray(cols.get("slip_ns", np.zeros(rows))[:rows], float))
         a = np.where(arr >= 0, np.maximum(0.0, (arr - grid - slip) * scn.rate_hz / 1e9), math.inf)
