@@ -207,17 +207,45 @@ def cmd_demo(args, telemetry=None) -> int:
     prints the summary table and writes ``<out>/demo_run.png``.  ``telemetry``: the
     :func:`telemetry_options` of ``--record`` etc. (None: no telemetry)."""
     from .launcher import RunRequest
+    from rt_controller.scenario import load_scenario
 
     out = Path(getattr(args, "out", None) or "out")
     gains = getattr(args, "gains", None)
+    as_json = bool(getattr(args, "json", False))
+    info = sys.stderr if as_json else sys.stdout
     req = RunRequest(controller=DEMO_CONTROLLER, scenario=DEMO_SCENARIO, mode="realtime",
                      bus=getattr(args, "bus", None) or "auto", rt=bool(getattr(args, "rt", False)),
                      telemetry=telemetry, controller_args=["--gains", gains] if gains else [])
-    status, result = _run_and_print(req, bool(getattr(args, "json", False)))
+    period_us = 1e6 / load_scenario(DEMO_SCENARIO).rate_hz
+    floor = machine_floor(period_us)           # the machine's own floor, just before the run
+    status, result = _run_and_print(req, as_json)
     if result is not None and result.record is not None:
         path = plot_run(result, out / "demo_run.png")
-        print(f"plot      {path}", file=sys.stderr if getattr(args, "json", False) else sys.stdout)
+        print(f"plot      {path}", file=info)
+    print(f"floor     a busy loop just before the run lost the CPU for longer than a period "
+          f"{floor['gaps_per_s']:.0f} times/s, {100 * floor['lost']:.1f} % of the time (this machine's own "
+          "floor: read the misses against it)", file=info)
+    if status != 0 and floor["lost"] > FLOOR_BUSY:
+        print(f"note      this machine is busy: its floor lost {100 * floor['lost']:.1f} % of the time to other work, "
+              "so this real-time result measures the machine's load more than the controller; the offline "
+              "result above is the controller's. Run again on a quiet machine.", file=info)
     return status
+
+
+#: a floor that loses more than this share of the time marks the machine as busy (the quiet
+#: figure here is 0.1-3 %, docs/platform-facts.md)
+FLOOR_BUSY = 0.05
+
+
+def machine_floor(period_us: float, duration_s: float = 0.5) -> dict:
+    """A busy loop of ``duration_s``: how often per second and for what share of the time the
+    process lost the CPU for longer than ``period_us`` (:func:`hdd_hil.floor.measure_busy_loop`)."""
+    from .floor import measure_busy_loop
+
+    r = measure_busy_loop(duration_s, thresholds_us=(period_us,), keep_gaps=True)
+    lost_ns = sum(g[1] for g in r.get("gap_list_ns", ()) if g[1] > period_us * 1000)
+    return {"gaps_per_s": float(r["gaps_per_s"][next(iter(r["gaps_per_s"]))]),
+            "lost": lost_ns / (r["duration_s"] * 1e9), "period_us": period_us}
 
 
 def plot_run(result, path: str | Path) -> Path:

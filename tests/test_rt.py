@@ -286,3 +286,15 @@ def test_run_cyclictest_real():
         assert r["min_us"] <= r["max_us"]
     else:
         assert r["error"]
+
+
+def test_machine_floor_of_the_demo_adds_up() -> None:
+    """The demo's floor line: the lost share is the sum of the gaps longer than the period
+    over the duration, within [0, 1], and a period longer than the loop ever stalls loses
+    nothing."""
+    from hdd_hil.cli_run import machine_floor
+
+    f = machine_floor(50.0, duration_s=0.2)
+    assert 0.0 <= f["lost"] <= 1.0 and f["gaps_per_s"] >= 0.0 and f["period_us"] == 50.0
+    g = machine_floor(10e6, duration_s=0.2)          # a 10 s "period": no gap is that long
+    assert g["lost"] == 0.0 and g["gaps_per_s"] == 0.0
