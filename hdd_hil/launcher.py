@@ -658,18 +658,17 @@ START_REPEAT_S = 0.03
 
 def _start(bus: can.BusABC, cdc: codec.ServoCodec, nodes: dict[str, _Node], seed: int,
            frames: list[can.Message] | None, timeout_s: float = 2.0) -> None:
-    """Send RunControl START until each node is seen to have started: the plant by a
-    PositionSample of this run, the controller by a CurrentCommand, either by a heartbeat
-    other than READY. A node still sending READY after :data:`START_REPEAT_S` missed the
-    START (a frame lost on a full receive queue): START again (a running node ignores it).
-    Gives up listening after ``timeout_s``; the nodes' own timeouts judge the rest."""
-    frame = rtnode.run_control_frame(cdc, codec.RUN_START, seed)
-    bus.send(frame)
+    """Send RunControl START until the plant is seen to have started (a PositionSample of
+    this run, or a heartbeat other than READY); the controller starts on START or on the
+    plant's first sample, whichever it hears first. A plant still sending READY after
+    :data:`START_REPEAT_S` missed the START (a frame lost on a full receive queue): START
+    again (a running node ignores it). Returns at the first sign of the plant (this process
+    must not compete for the CPU with the two servo loops), or after ``timeout_s``; the
+    nodes' own timeouts judge the rest."""
+    bus.send(rtnode.run_control_frame(cdc, codec.RUN_START, seed))
     t_sent = time.monotonic()
     deadline = t_sent + timeout_s
-    hb = {codec.ID_HEARTBEAT_PLANT: "plant", codec.ID_HEARTBEAT_CONTROLLER: "controller"}
-    started: set[str] = set()
-    while started != set(nodes) and time.monotonic() < deadline:
+    while time.monotonic() < deadline:
         if any(n.proc.poll() is not None for n in nodes.values()):
             return
         msg = bus.recv(0.005)
@@ -680,19 +679,15 @@ def _start(bus: can.BusABC, cdc: codec.ServoCodec, nodes: dict[str, _Node], seed
         aid = msg.arbitration_id
         if aid == codec.ID_POSITION_SAMPLE:
             if cdc.read_position_sample(msg, 0)[0] == 0:
-                started.add("plant")
-        elif aid == codec.ID_CURRENT_COMMAND:
-            if cdc.read_current_command(msg, 0)[0] == 0:
-                started.add("controller")
-        elif aid in hb:
+                return
+        elif aid == codec.ID_HEARTBEAT_PLANT:
             cause, state, *_ = cdc.read_heartbeat(msg)
             if cause:
                 continue
             if state != codec.STATE_READY:
-                started.add(hb[aid])
-            elif hb[aid] not in started and time.monotonic() - t_sent > START_REPEAT_S:
-                frame = rtnode.run_control_frame(cdc, codec.RUN_START, seed)
-                bus.send(frame)
+                return
+            if time.monotonic() - t_sent > START_REPEAT_S:
+                bus.send(rtnode.run_control_frame(cdc, codec.RUN_START, seed))
                 t_sent = time.monotonic()
 
 
