@@ -5,7 +5,7 @@
                                                [--repeat 1] [--baseline DIR] [--json]
 
 For each rate (and each repeat), one after another, on the same two cores:
-  1. the floor: hdd_hil.floor.measure_busy_loop on both cores at once (the load pattern of
+  1. the floor: hdd_core.floor.measure_busy_loop on both cores at once (the load pattern of
      either loop: two processes spinning), half the duration (benchmarks/realtime.py's
      floor_windows, the busy loop of benchmarks/floor.py);
   2. the C pair (benchmarks/c_ref/c_ref.c, compiled now with the system compiler ``cc``;
@@ -20,7 +20,7 @@ For each rate (and each repeat), one after another, on the same two cores:
      side by side with what it changes, in the same pass and against the same floor;
   4. the floor again for the other half.
 The order of 2 and 3 alternates between repeats.  Both loops' figures come from their own
-per-sample records through the same statistics (hdd_hil.rt.summarize_us; miss = no command
+per-sample records through the same statistics (hdd_core.rt.summarize_us; miss = no command
 k by tick k+1; round trip = command arrival - tick).  Also recorded: the CPU other
 processes used meanwhile (another job on the machine makes every figure worse).
 
@@ -52,8 +52,8 @@ sys.path.insert(0, str(HERE))
 
 import realtime as rtbench  # noqa: E402  (benchmarks/realtime.py: floor windows, foreign load)
 
-from hdd_hil.cli import jsonable  # noqa: E402
-from hdd_hil.rt import summarize_us  # noqa: E402
+from hdd_core.output import jsonable  # noqa: E402
+from hdd_core.rt import summarize_us  # noqa: E402
 
 GROUP = "239.74.163.2"
 C_SOURCE = HERE / "c_ref" / "c_ref.c"

@@ -6,7 +6,7 @@
 Measures, one after another, each for --duration seconds:
   * the cost of the SCHED_FIFO <-> SCHED_OTHER switch of an rt Waiter;
   * a busy loop that only reads the clock (gaps per second over thresholds);
-  * hdd_hil.rt.Waiter lateness at --period-us for every --spin-us value,
+  * hdd_core.rt.Waiter lateness at --period-us for every --spin-us value,
     at SCHED_OTHER and (unless --no-rt) sleeping under SCHED_FIFO;
   * Debian's cyclictest at the same interval, when installed.
 Read any real-time figure of the project against these, taken side by side.
@@ -25,9 +25,9 @@ try:
 except ImportError:  # run from a checkout without installing
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from hdd_hil import floor, rt  # noqa: E402
-from hdd_hil.cli import jsonable  # noqa: E402
-from hdd_hil.errors import UserError  # noqa: E402
+from hdd_core import floor, rt  # noqa: E402
+from hdd_core.output import jsonable  # noqa: E402
+from hdd_core.errors import UserError  # noqa: E402
 
 
 

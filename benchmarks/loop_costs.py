@@ -17,7 +17,7 @@ per call), next to what the same step costs without python-can (a raw socket wit
   codec                encode_current_command / decode_position_sample
   controller step      IDCARC on the ``timing`` scenario (the real object, as the node steps it)
   plant step           the plant emulator's Plant.step with an arrival fraction
-  clock                hdd_hil.rt.clock_ns (two per poll iteration in the loops)
+  clock                hdd_core.rt.clock_ns (two per poll iteration in the loops)
   fast path            what the loops use since issue 14 (bridge.bus.raw_io): recv_raw() on an
                        empty bus (poll(0), no exception), recv_raw() of one raw datagram (no
                        msgpack, no can.Message), send_raw(id, data); with the payload readers
@@ -49,7 +49,7 @@ from can.interfaces.udp_multicast.utils import pack_message  # noqa: E402
 
 from bridge import codec  # noqa: E402
 from bridge.bus import HostLocalMulticastBus  # noqa: E402
-from hdd_hil.rt import clock_ns, pin_to_core  # noqa: E402
+from hdd_core.rt import clock_ns, pin_to_core  # noqa: E402
 from rt_controller.scenario import load_scenario  # noqa: E402
 from rt_controller.simulate import make_controller  # noqa: E402
 from rt_plant.plant import Plant  # noqa: E402

@@ -5,7 +5,7 @@
                                             [--controller idcarc] [--scenario runout] [--rt] [--json]
 
 For each rate, one after another:
-  1. the floor: hdd_hil.floor.measure_busy_loop (period_us = one servo period) in two
+  1. the floor: hdd_core.floor.measure_busy_loop (period_us = one servo period) in two
      processes at once, pinned to cores 0 and 1 - the load pattern of a run, where the
      plant and the controller each spin on one core - for half the duration;
   2. cyclictest (Debian rt-tests) at the same interval, when installed;
@@ -39,17 +39,17 @@ try:
 except ImportError:  # run from a checkout without installing
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from hdd_hil import floor  # noqa: E402
-from hdd_hil.cli import jsonable  # noqa: E402
-from hdd_hil.errors import UserError  # noqa: E402
+from hdd_core import floor  # noqa: E402
+from hdd_core.output import jsonable  # noqa: E402
+from hdd_core.errors import UserError  # noqa: E402
 from hdd_hil.launcher import RunFailed, RunRequest, run  # noqa: E402
 
 GROUP = "239.74.163.2"
 
 _FLOOR_CHILD = r"""
 import json, sys
-from hdd_hil import floor
-from hdd_hil.rt import pin_to_core
+from hdd_core import floor
+from hdd_core.rt import pin_to_core
 core, dur, period = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
 pin_to_core(core)
 r = floor.measure_busy_loop(dur, thresholds_us=[period], period_us=period, keep_gaps=True)

@@ -35,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from hdd_hil.cli import jsonable  # noqa: E402
+from hdd_core.output import jsonable  # noqa: E402
 from hdd_hil.launcher import RunFailed, RunRequest, TelemetryOptions, run  # noqa: E402
 
 import realtime as rtbench  # noqa: E402  (benchmarks/realtime.py: the floor windows)

@@ -53,7 +53,7 @@ import can
 import msgpack
 from can.interfaces.udp_multicast.utils import pack_message
 
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 
 from . import codec
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import can
 from can.io.generic import MessageWriter
 
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 
 _WRITERS: dict[str, type[MessageWriter]] = {
     ".log": can.CanutilsLogWriter,

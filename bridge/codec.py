@@ -98,7 +98,8 @@ CRC_POLY = 0x1D
 #: Data ID of nodes started without one (``--data-id`` / ``HDD_HIL_DATA_ID``); the launcher
 #: gives every run a random one.
 DEFAULT_DATA_ID = 0x4844
-DATA_ID_MIN, DATA_ID_MAX = 1, 0xFFFF
+# the data ID's bounds and check live with the other bounds (hdd_core.limits, below the bus)
+from hdd_core.limits import DATA_ID_MAX, DATA_ID_MIN, check_data_id  # noqa: E402,F401
 
 #: Reasons a received frame is rejected, by index: ``read_*`` return the index (0: taken).
 #: The codec decides ``extended`` .. ``counter``; the nodes ``unknown_id`` (not a servo-bus
@@ -141,13 +142,6 @@ def crc8(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
     for b in data:
         crc = t[crc ^ b]
     return crc
-
-
-def check_data_id(data_id: object) -> int:
-    """``data_id`` as an int in 1..65535, else :class:`ValueError`."""
-    if isinstance(data_id, bool) or not isinstance(data_id, int) or not DATA_ID_MIN <= data_id <= DATA_ID_MAX:
-        raise ValueError(f"data ID {data_id!r}: expected an integer {DATA_ID_MIN}..{DATA_ID_MAX}")
-    return data_id
 
 
 def heartbeat_id(node: int) -> int:

@@ -58,7 +58,7 @@ from typing import Any
 
 import can
 
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 
 from . import codec
 

@@ -7,40 +7,13 @@ documented in docs/cli.md and kept stable). A user mistake prints one line
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 
-from .errors import EXIT_OK, EXIT_VERDICT, UserError
-from .limits import (OneLineParser, bounded_duration, bounded_freq, bounded_rate, bounded_runs,
-                     parse_seed)
-
-
-def jsonable(o):
-    """``o`` made JSON-safe: non-finite floats -> None, numpy scalars -> Python."""
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if isinstance(o, dict):
-        return {k: jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [jsonable(v) for v in o]
-    if hasattr(o, "item") and callable(o.item):
-        return jsonable(o.item())
-    return o
-
-
-def print_json(doc) -> None:
-    print(json.dumps(jsonable(doc), indent=2, allow_nan=False))
-
-
-def positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
+from hdd_core.errors import EXIT_OK, EXIT_VERDICT, UserError
+from hdd_core.output import jsonable, print_json  # noqa: F401 (the commands' JSON)
+from hdd_core.limits import (OneLineParser, bounded_duration, bounded_freq, bounded_rate, bounded_runs,  # noqa: F401
+                             parse_seed, positive_float)
 
 
 # ----------------------------------------------------------------------------- frf
@@ -89,9 +62,8 @@ def cmd_frf(args) -> int:
 
 # ----------------------------------------------------------------------------- simulate
 def _scenario(args):
-    from rt_controller.scenario import load_scenario
-    return load_scenario(args.scenario, plant=getattr(args, "plant", None), rate_hz=getattr(args, "rate", None),
-                         duration_s=getattr(args, "duration", None))
+    from .cli_design import scenario_from_args
+    return scenario_from_args(args)
 
 
 def cmd_simulate(args) -> int:

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import argparse
 
-from .errors import EXIT_VERDICT, UserError
+from hdd_core.errors import EXIT_VERDICT, UserError
 
 
 def _positive(text: str) -> float:
-    from .cli import positive_float
+    from hdd_core.limits import positive_float
 
     return positive_float(text)
 
@@ -53,7 +53,7 @@ def busload_doc(rate_hz: float, wire_spec: str, *, f_clock: int | None = None, s
     """The ``busload --json`` document."""
     from bridge.wire import parse_wire, servo_bus_load
 
-    from .rtnode import HEARTBEAT_PERIOD_S
+    from bridge.rtnode import HEARTBEAT_PERIOD_S
 
     if not 1 <= rate_hz <= 1e6:
         raise UserError(f"--rate {rate_hz:g}: expected a servo rate within 1 Hz .. 1 MHz")
@@ -125,7 +125,7 @@ def format_text(doc: dict) -> str:
 
 
 def cmd_busload(args) -> int:
-    from .cli import print_json
+    from hdd_core.output import print_json
 
     doc = busload_doc(args.rate, args.wire, f_clock=args.f_clock, samples=args.samples)
     print_json(doc) if args.json else print(format_text(doc))

@@ -7,7 +7,14 @@ from __future__ import annotations
 import math
 import sys
 
-from .errors import UserError
+from hdd_core.errors import UserError
+
+
+def scenario_from_args(args):
+    """The scenario of ``--scenario`` with ``--plant``, ``--rate`` and ``--duration`` applied."""
+    from rt_controller.scenario import load_scenario
+    return load_scenario(args.scenario, plant=getattr(args, "plant", None), rate_hz=getattr(args, "rate", None),
+                         duration_s=getattr(args, "duration", None))
 
 
 def add_design_arguments(p, crossover: bool = False) -> None:
@@ -17,7 +24,7 @@ def add_design_arguments(p, crossover: bool = False) -> None:
     p.add_argument("--allow-low-margin", action="store_true",
                    help="run a loop below the required margins (GM 6 dB, PM 30 deg, |S|max 6 dB) anyway")
     if crossover:
-        from .limits import bounded_freq
+        from hdd_core.limits import bounded_freq
         p.add_argument("--crossover", type=bounded_freq, metavar="HZ",
                        help="target crossover (default: the best the margins allow)")
 
@@ -51,7 +58,7 @@ def register(sub) -> None:
                                    "harmonics (docs/design.md).")
     p.add_argument("--plant", default="idcarc_drive", help="plant file or shipped name (default idcarc_drive)")
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
-    from .limits import bounded_rate
+    from hdd_core.limits import bounded_rate
     p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the plant's)")
     p.add_argument("--delay-fraction", type=float, default=0.2, metavar="X",
                    help="command delay as a fraction of the period (default 0.2, as every scenario)")
@@ -69,7 +76,7 @@ def cmd_design(args) -> int:
     from rt_controller.scenario import load_scenario
     from rt_plant.disturbance import Disturbance
 
-    from .cli import print_json
+    from hdd_core.output import print_json
 
     if not 0.0 <= args.delay_fraction < 1.0:
         raise UserError(f"--delay-fraction {args.delay_fraction:g}: must be within [0, 1)")

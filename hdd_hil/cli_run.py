@@ -10,13 +10,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .errors import EXIT_RUN_FAILED, EXIT_VERDICT, UserError
-from .limits import bounded_duration as _duration
-from .limits import bounded_rate as _rate
-from .limits import bounded_seconds as _seconds
-from .limits import parse_data_id as _data_id
-from .limits import parse_seed as _seed
-from .limits import parse_watchdog as _watchdog
+from hdd_core.errors import EXIT_RUN_FAILED, EXIT_VERDICT, UserError
+from hdd_core.limits import bounded_duration as _duration
+from hdd_core.limits import bounded_rate as _rate
+from hdd_core.limits import bounded_seconds as _seconds
+from hdd_core.limits import parse_data_id as _data_id
+from hdd_core.limits import parse_seed as _seed
+from hdd_core.limits import parse_watchdog as _watchdog
 
 
 def register(sub) -> None:
@@ -152,7 +152,7 @@ def _request(args):
 
 def _run_and_print(req, as_json: bool):
     """Run, print the bus line, the summary (JSON or table); returns (exit status, result)."""
-    from .cli import print_json
+    from hdd_core.output import print_json
     from .launcher import RunFailed, format_table, run
 
     info = sys.stderr if as_json else sys.stdout
@@ -188,7 +188,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from .cli import print_json
+    from hdd_core.output import print_json
     from .replay import format_report, replay
 
     doc = replay(args.file, controller=args.controller, scenario=args.scenario, rate_hz=args.rate,

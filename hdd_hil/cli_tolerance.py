@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from .errors import EXIT_OK, UserError
+from hdd_core.errors import EXIT_OK, UserError
 
 MAX_POINTS = 400
 
@@ -48,7 +48,7 @@ def _list(lo: float, hi: float, what: str):
 
 def register(sub) -> None:
     from .cli_design import add_design_arguments
-    from .limits import bounded_duration, bounded_rate, parse_seed
+    from hdd_core.limits import bounded_duration, bounded_rate, parse_seed
 
     p = sub.add_parser("tolerance", help="delay, jitter and lost-command tolerance curves of a controller (offline)",
                        description="Every point one run of a batch on the nominal plant (same noise): the "
@@ -86,8 +86,10 @@ def _f(v, spec) -> str:
 def cmd_tolerance(args) -> int:
     from rt_controller.tolerance import plot, tolerance
 
-    from .cli import _scenario, print_json
+    from hdd_core.output import print_json
+
     from .cli_design import checked_setup, margins_line
+    from .cli_design import scenario_from_args as _scenario
 
     kind, values = (("delay", args.delay) if args.delay is not None else ("jitter", args.jitter_us)
                     if args.jitter_us is not None else ("drop", args.drop))

@@ -39,9 +39,9 @@ import numpy as np
 from bridge import codec
 from bridge.bus import BusChoice, open_bus
 from bridge.buslog import open_bus_log
-from hdd_hil import rtnode
-from hdd_hil.errors import UserError
-from hdd_hil.rt import child_env, summarize_us
+from bridge import rtnode
+from hdd_core.errors import UserError
+from hdd_core.rt import child_env, summarize_us
 from rt_controller.scenario import Scenario, load_scenario
 from rt_controller.simulate import CONTROLLERS, Record, quantize_position_array, summarize
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from rt_controller import timing as tm
 
-from .errors import UserError
+from hdd_core.errors import UserError
 
 BUS_LOG_SUFFIXES = (".log", ".blf", ".asc")
 
@@ -121,7 +121,7 @@ def load_timing(path: str | Path, scn) -> tuple[tm.Schedule, dict]:
         sch.src[safe & (sch.src < 0)] = tm.SAFE
         kind = "rrd"
     elif suffix == ".npz":
-        from . import rtnode
+        from bridge import rtnode
         try:
             cols, meta = rtnode.load_records(p)
         except (OSError, ValueError, KeyError) as exc:
@@ -154,7 +154,7 @@ def load_arrivals(path: str | Path, scn) -> tuple[np.ndarray, str]:
     elif suffix in BUS_LOG_SUFFIXES:
         a = arrivals_from_bus_log(p, scn.rate_hz)
     elif suffix == ".npz":
-        from . import rtnode
+        from bridge import rtnode
         try:
             cols, meta = rtnode.load_records(p)
         except (OSError, ValueError, KeyError) as exc:

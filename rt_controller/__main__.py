@@ -5,7 +5,7 @@ import argparse
 import os
 import sys
 
-from hdd_hil import rtnode
+from bridge import rtnode
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -19,7 +19,7 @@ def main(argv: list[str] | None = None) -> int:
                          "rt_controller/inject.py)")
     ap.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
                     help="accepted for symmetry with the plant; the controller behaves the same in both")
-    from telemetry.hooks import add_node_options
+    from telemetry.node_options import add_node_options
 
     add_node_options(ap)
     args = ap.parse_args(argv)
@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def body() -> int:
         from rt_controller.node import ControllerNode, ControllerOptions
-        from telemetry.hooks import factory_from_args, telemetry_requested
+        from telemetry.node_options import factory_from_args, telemetry_requested
 
         opts = ControllerOptions(**rtnode.common_options(args), controller=args.controller, gains=args.gains,
                                  inject_delay=args.inject_delay)

@@ -55,9 +55,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hdd_hil.config import Table
-from hdd_hil.errors import UserError
-from hdd_hil.ops import ops_for
+from hdd_core.config import Table
+from hdd_core.errors import UserError
+from hdd_core.ops import ops_for
 
 from .filters import CommandFilter
 
@@ -127,7 +127,7 @@ class ARC:
                 raise UserError(f"gains: theta0[{i}] = {th0[i]:g} lies outside the plant's bounds "
                                 f"[{design.theta_min[i]:g}, {design.theta_max[i]:g}] ([design] theta_min, "
                                 "theta_max of the plant file; docs/decisions.md D2)")
-        # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_hil.ops)
+        # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_core.ops)
         c = self._ops.const
         # per parameter: (index, adapted, Gamma_i, theta_min_i, theta_max_i)
         self._channels = tuple((i, gains.gamma[i] != 0.0, c(gains.gamma[i]), c(design.theta_min[i]),

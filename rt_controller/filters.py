@@ -9,7 +9,7 @@ stepped in transposed direct form II (two states per section, no allocation):
     y = b0 x + s1,     s1 <- b1 x - a1 y + s2,     s2 <- b2 x - a2 y.
 
 The chain multiplies the sections: u_out(z) = prod_i H_i(z) u(z). It is generic over its
-numeric state like the plant and the controllers (:mod:`hdd_hil.ops`): ``x`` a float
+numeric state like the plant and the controllers (:mod:`hdd_core.ops`): ``x`` a float
 (one loop, the real-time controller) or an array of shape (n_runs,) (a batch); the same
 :meth:`CommandFilter.step` serves both.
 
@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hdd_hil.ops import ops_for
+from hdd_core.ops import ops_for
 
 
 @dataclass(frozen=True)

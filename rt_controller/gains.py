@@ -22,8 +22,8 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-from hdd_hil.config import Table, load_toml
-from hdd_hil.errors import UserError
+from hdd_core.config import Table, load_toml
+from hdd_core.errors import UserError
 
 from .arc import adaptive_gains
 from .design import Design, cached_design, evaluate, law_from_gains

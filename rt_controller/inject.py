@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 
 MAX_DELAY_US = 1e5
 

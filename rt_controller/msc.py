@@ -38,8 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hdd_hil.config import Table
-from hdd_hil.ops import ops_for
+from hdd_core.config import Table
+from hdd_core.ops import ops_for
 
 from .arc import MODE_FOLLOW, MODE_SEEK
 from .filters import CommandFilter
@@ -88,7 +88,7 @@ class MSC:
         self.y_l = self.a_max / self.k1p                       # linear-zone half width
         self.switch_dist = gains.switch_tracks * track_pitch_m
         self.theta_hat = (design.J, design.B, 0.0, 0.0)       # fixed nominal model (telemetry)
-        # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_hil.ops)
+        # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_core.ops)
         c = self._ops.const
         self._T, self._J, self._B, self._one, self._zero = c(dt), c(design.J), c(design.B), c(1.0), c(0.0)
         self._K = c(getattr(design, "K", 0.0)) if getattr(design, "K", 0.0) else None   # pivot spring

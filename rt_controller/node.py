@@ -42,9 +42,9 @@ from bridge.codec import (CC_CLAMPED, ID_HEARTBEAT_PLANT, ID_POSITION_SAMPLE, ID
                           REJ_SEQUENCE, RUN_START, RUN_STOP, STATE_RUNNING, STATE_STOPPED,
                           TARGET_ALL)
 from bridge.bus import flagged_id, raw_io
-from hdd_hil import rtnode
-from hdd_hil.rt import clock_ns, gc_frozen
-from hdd_hil.rtnode import NodeFailure, filled, say
+from bridge import rtnode
+from hdd_core.rt import clock_ns, gc_frozen
+from bridge.rtnode import NodeFailure, filled, say
 from rt_controller.scenario import load_scenario
 from rt_controller.gains import controller_setup
 from rt_controller.simulate import make_controller

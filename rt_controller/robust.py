@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hdd_hil.config import Table, load_toml
-from hdd_hil.errors import UserError
+from hdd_core.config import Table, load_toml
+from hdd_core.errors import UserError
 from rt_plant.discrete import DiscretePlant
 from rt_plant.plant import PlantParams
 

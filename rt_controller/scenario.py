@@ -26,9 +26,9 @@ import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from hdd_hil.config import Table, load_toml
-from hdd_hil.errors import UserError
-from hdd_hil.limits import RATE_RANGE_HZ
+from hdd_core.config import Table, load_toml
+from hdd_core.errors import UserError
+from hdd_core.limits import RATE_RANGE_HZ
 from rt_plant.disturbance import Disturbance, ForceEvent
 from rt_plant.spec import PlantSpec, load_plant
 
@@ -193,7 +193,7 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
         disturbance=dist, pes_skip_revs=t.int("pes_skip_revs", 0, min=0), nominal_plant=nominal)
     if t.has("duration_s") and t.has("duration_revs"):
         raise t.error("duration_revs", "give either duration_s or duration_revs, not both")
-    from hdd_hil.limits import MAX_DURATION_S
+    from hdd_core.limits import MAX_DURATION_S
     if duration_s:
         dur = duration_s
     elif t.has("duration_revs"):

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bridge.codec import CURRENT_LSB_A, INT32_MAX, INT32_MIN, POSITION_LSB_M, quantize_current, quantize_position
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 from rt_plant.plant import Plant, PlantParams
 
 from .arc import ARC, DCARC, IDCARC
@@ -156,7 +156,7 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
     at, target_at = traj.at, traj.target_at
     step_c, step_p = ctrl.step, plant.step
     dt = scn.dt
-    diverge_m = np.array(DIVERGE_M) if batch else DIVERGE_M     # 0-d: see hdd_hil.ops.const
+    diverge_m = np.array(DIVERGE_M) if batch else DIVERGE_M     # 0-d: see hdd_core.ops.const
     rec_y_m, rec_u = rec["y_m"], rec["u"]
     if timing is not None:
         if timing.n < n or timing.runs != n_runs:

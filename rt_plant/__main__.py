@@ -6,7 +6,7 @@ import math
 import os
 import sys
 
-from hdd_hil import rtnode
+from bridge import rtnode
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
                          "(0 A) until commands come back; 'none': never (default 100)")
     ap.add_argument("--wall-clock", action="store_true",
                     help="never slip: a fixed wall-clock grid, every stall of either process counts")
-    from telemetry.hooks import add_node_options
+    from telemetry.node_options import add_node_options
 
     add_node_options(ap)
     args = ap.parse_args(argv)
@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def body() -> int:
         from rt_plant.emulator import PlantEmulator, PlantOptions
-        from telemetry.hooks import factory_from_args, telemetry_requested
+        from telemetry.node_options import factory_from_args, telemetry_requested
 
         opts = PlantOptions(**rtnode.common_options(args), mode=args.mode, seed=args.seed,
                             autostart=args.autostart, slip_us=math.inf if args.wall_clock else args.slip_us,

@@ -3,7 +3,7 @@
 Per period k (docs/realtime.md has the full timing model):
 
 * **realtime**: tick k is at ``t_k = t0 + k T`` on a fixed grid (CLOCK_MONOTONIC).
-  The plant waits for it (:class:`hdd_hil.rt.Waiter`: sleep, then spin at normal
+  The plant waits for it (:class:`hdd_core.rt.Waiter`: sleep, then spin at normal
   priority), sends PositionSample k, then polls the bus (``recv(0)``) until
   ``t_{k+1}``.  CurrentCommand k arriving at ``t_a < t_{k+1}`` is applied at once,
   ``plant.step(u, tau)`` with ``tau = (t_a - t_k) / T`` (the split-period update),
@@ -40,9 +40,9 @@ from bridge.codec import (CURRENT_LSB_A, ID_CURRENT_COMMAND, ID_HEARTBEAT_CONTRO
                           REJ_SEQUENCE, RUN_STOP, STATE_FAULT, STATE_RUNNING, STATE_STOPPED, TARGET_ALL,
                           quantize_position)
 from bridge.bus import message_of, raw_io
-from hdd_hil import rtnode
-from hdd_hil.rt import clock_ns, gc_frozen
-from hdd_hil.rtnode import NodeFailure, filled, say
+from bridge import rtnode
+from hdd_core.rt import clock_ns, gc_frozen
+from bridge.rtnode import NodeFailure, filled, say
 from rt_controller.scenario import Scenario, load_scenario
 from rt_controller.simulate import DIVERGE_M
 from rt_plant.plant import Plant

@@ -40,7 +40,7 @@ Mathematics (eq. (1) of the paper, the linear part replaced by the identified mo
 Generic over its numeric state. The same :meth:`Plant.step` runs on plain floats (one
 plant, for the real-time loop) and on numpy arrays of shape (n_runs,) (a batch of
 perturbed plants stepped together, for the robust verification and the tolerance
-curves): the numeric operations come from ``self._ops`` (:mod:`hdd_hil.ops`); there is no
+curves): the numeric operations come from ``self._ops`` (:mod:`hdd_core.ops`); there is no
 second, batched copy of the math. The linear update (every section, the split-period
 term, the outputs) is one compiled kernel, :mod:`rt_plant.kernel`, whose per-run body
 serves the single plant (run 0 of a batch of one) and every run of a batch. State layout:
@@ -60,7 +60,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hdd_hil.ops import ARRAY_OPS, FLOAT_OPS
+from hdd_core.ops import ARRAY_OPS, FLOAT_OPS
 
 from . import kernel
 from .delay import CommandDelay, split_delay
@@ -165,7 +165,7 @@ class Plant:
         self._C = kernel.coefficients(col(a0), col(a1), col(n0s), col(n1s), [col(v) for v in self._P],
                                       [col(v) for v in self._G], [col(H1), col(H2)])
         self._X = np.zeros((2, nb, runs))
-        # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_hil.ops)
+        # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_core.ops)
         c = self._ops.const
         self._tau = (c(self._tau_fixed), c(1.0 - self._tau_fixed))
         self._zero, self._one = c(0.0), c(1.0)

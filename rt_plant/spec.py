@@ -35,7 +35,7 @@ second-order sections
     G(s) = sum_b (n1_b s + n0_b) / (s^2 + alpha1_b s + alpha0_b),
 
 which is what :mod:`rt_plant.linear` discretises and steps. The file is read collecting
-(:meth:`hdd_hil.config.Table.parsed_all`): every missing or wrong key and every unknown
+(:meth:`hdd_core.config.Table.parsed_all`): every missing or wrong key and every unknown
 one is reported at once, one line each naming the file, the key, what is expected and an
 example line (:data:`EXAMPLES`); no plant file gives a traceback.
 """
@@ -48,9 +48,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hdd_hil.config import Table, load_toml
-from hdd_hil.errors import UserError
-from hdd_hil.limits import RATE_RANGE_HZ
+from hdd_core.config import Table, load_toml
+from hdd_core.errors import UserError
+from hdd_core.limits import RATE_RANGE_HZ
 
 PLANT_DIR = Path(__file__).parent / "plants"
 

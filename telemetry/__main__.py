@@ -6,9 +6,10 @@ import sys
 
 
 def main(argv=None) -> int:
-    from hdd_hil.cli_telemetry import add_record_arguments, cmd_record
-    from hdd_hil.errors import UserError
-    from hdd_hil.rt import die_with_parent
+    from hdd_core.errors import UserError
+    from hdd_core.rt import die_with_parent
+
+    from .record_main import add_record_arguments, cmd_record
 
     die_with_parent()                   # started by a launcher: never outlive it (SIGTERM: flush, close)
 

@@ -157,7 +157,7 @@ class Recorder:
                     self.viewer_proc.terminate()
                 self.viewer_proc = None
         if not sinks:
-            from hdd_hil.errors import UserError
+            from hdd_core.errors import UserError
             if spawn:
                 raise UserError("record --spawn: the native viewer did not start (no display?); "
                                 "use --serve for the web viewer or --out FILE.rrd")

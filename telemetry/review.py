@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 
 from . import layout
 
@@ -583,7 +583,7 @@ def write_report(docs: list, rds: list, out_dir) -> list:
 
 
 def review_main(args) -> int:
-    from hdd_hil.cli import print_json
+    from hdd_core.output import print_json
 
     doc_a, rd_a = review_file(args.file, args.rig)
     docs, rds = [doc_a], [rd_a]

@@ -41,7 +41,7 @@ import time
 
 import numpy as np
 
-from hdd_hil.rt import child_env
+from hdd_core.rt import child_env
 
 ALIGN = 64
 HEADER_BYTES = 64            # int64 progress (samples complete), reserved
@@ -187,7 +187,7 @@ def sidecar_factory(node: str, *, rig: str, scenario_args: dict, session_kwargs:
     """``publisher_factory`` that offloads the node's telemetry to a sidecar process
     (module doc).  ``scenario_args``: ``load_scenario`` keywords of the node (``scenario``,
     ``plant``, ``rate_hz``, ``duration_s``); ``cpus``: the sidecar's cores (None: any)."""
-    from hdd_hil.rtnode import NodeFailure
+    from bridge.rtnode import NodeFailure
 
     def factory(rec, node_meta):
         t0 = time.monotonic()
@@ -229,7 +229,7 @@ def sidecar_factory(node: str, *, rig: str, scenario_args: dict, session_kwargs:
 
 # ---------------------------------------------------------------- sidecar process
 def main(argv=None) -> int:
-    from hdd_hil.rt import die_with_parent
+    from hdd_core.rt import die_with_parent
 
     die_with_parent()                   # a sidecar never outlives its node
     argv = sys.argv[1:] if argv is None else argv

@@ -98,7 +98,7 @@ def publish(session, rig: str, node: str, arrays: dict, period: float, *, meta: 
 
 
 def main(argv=None) -> int:
-    from hdd_hil.errors import UserError
+    from hdd_core.errors import UserError
 
     from .zenoh_session import add_cli_options, open_session, session_kwargs_from_args
 

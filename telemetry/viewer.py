@@ -48,7 +48,7 @@ import threading
 import time
 from pathlib import Path
 
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 
 LOCALHOST = "127.0.0.1"
 CSP = ("default-src 'self' blob: data: 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval'; "

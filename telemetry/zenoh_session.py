@@ -35,7 +35,7 @@ from __future__ import annotations
 import ipaddress
 import json
 
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 
 DEFAULT_PORT = 7447 + 3      # 7450: the project's local hub port (zenohd's default 7447 + 3)
 MODES = ("peer", "router", "client")

@@ -21,7 +21,7 @@ from bridge.bus import (
     parse_bus_spec,
 )
 from bridge.buslog import open_bus_log, read_bus_log
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 
 C = codec.ServoCodec()    # the default data ID
 

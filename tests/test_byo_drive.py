@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 from rt_controller.design import find_doublets
 from rt_controller.gains import controller_setup
 from rt_controller.robust import load_perturbation, robust_run, robust_summary

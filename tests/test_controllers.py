@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hdd_hil.config import Table
+from hdd_core.config import Table
 from rt_controller.arc import ARC, DCARC, IDCARC
 from rt_controller.gains import controller_setup
 from rt_controller.robust import robust_run, run_seeds

@@ -114,7 +114,7 @@ def test_design_at_other_rates(rate):
 def test_closed_loop_poles_agree_with_simulation():
     """A loop the design calls unstable grows in simulation; one it calls stable does not."""
     unstable = controller_setup("dcarc", load_scenario("runout"), gains=None)
-    from hdd_hil.config import Table
+    from hdd_core.config import Table
     from pathlib import Path
     k_s = unstable.gains.k_s
     over = Table({"dcarc": {"k_s": 3.0 * k_s}}, Path("x3.toml"), "")

@@ -398,7 +398,7 @@ def test_killed_controller_records_show_zero_current_after_the_watchdog(tmp_path
         pytest.skip("the loop diverged before the kill: this machine starved both processes (misses "
                     f"{100 * summary['timing']['miss_rate']:.0f} %)")
     assert "no command from the controller" in reason, reason
-    from hdd_hil.rtnode import load_records
+    from bridge.rtnode import load_records
 
     pc, pm = load_records(tmp_path / "rec" / "plant.npz")
     n = pm["n_run"]
@@ -615,7 +615,7 @@ def test_telemetry_with_authentication_refuses_an_anonymous_session(tmp_path: Pa
 
 
 def test_an_auth_file_readable_by_others_is_refused(tmp_path: Path) -> None:
-    from hdd_hil.errors import UserError
+    from hdd_core.errors import UserError
     from telemetry.zenoh_session import read_auth_file
 
     f = tmp_path / "auth.txt"

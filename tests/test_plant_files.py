@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 from rt_plant.plant import PlantParams
 from rt_plant.spec import PLANT_DIR, load_plant
 

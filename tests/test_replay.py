@@ -10,7 +10,7 @@ import pytest
 from bridge import codec
 from bridge.buslog import open_bus_log
 from hdd_hil import cli
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 from hdd_hil.launcher import RunRequest, run
 from hdd_hil.replay import read_servo_stream, replay
 

@@ -1,4 +1,4 @@
-"""hdd_hil.rt and hdd_hil.floor: behaviour only, no timing-value assertions
+"""hdd_core.rt and hdd_core.floor: behaviour only, no timing-value assertions
 (the machine is a noisy shared VM)."""
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import time
 import numpy as np
 import pytest
 
-from hdd_hil import floor, rt
-from hdd_hil.errors import UserError
+from hdd_core import floor, rt
+from hdd_core.errors import UserError
 
 
 @pytest.fixture
@@ -191,7 +191,7 @@ def test_pin_to_invalid_core_is_clear_error(restore_affinity):
 
 def test_lock_memory_in_subprocess():
     # mlockall(MCL_FUTURE) would stay on the test process: do it elsewhere
-    code = "from hdd_hil import rt; m = rt.lock_memory(); print(m); print(rt.unlock_memory())"
+    code = "from hdd_core import rt; m = rt.lock_memory(); print(m); print(rt.unlock_memory())"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=30, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert out.returncode == 0, out.stderr

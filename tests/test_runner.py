@@ -397,7 +397,7 @@ def test_controller_steps_a_backlog_but_sends_only_the_newest(monkeypatch) -> No
     periods); 15-19 on time.  Every sample is stepped (the estimator sees each, as
     offline); of the backlog only the newest command, 14's, is sent."""
     import rt_controller.node as node_mod
-    from hdd_hil.rt import Waiter
+    from hdd_core.rt import Waiter
     from rt_controller.simulate import make_controller
 
     T = 100_000   # 10 kHz
@@ -427,6 +427,6 @@ def test_controller_steps_a_backlog_but_sends_only_the_newest(monkeypatch) -> No
 
 
 def rtnode_frame(arbitration_id: int, data: bytes) -> can.Message:
-    from hdd_hil.rtnode import frame
+    from bridge.rtnode import frame
 
     return frame(arbitration_id, data)

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from hdd_hil.config import load_toml
-from hdd_hil.errors import UserError
+from hdd_core.config import load_toml
+from hdd_core.errors import UserError
 from rt_controller.gains import GAINS_DIR, load_gains_file as load_gains
 from rt_controller.scenario import SCENARIO_DIR, load_scenario
 from rt_plant.spec import PLANT_DIR, load_plant
@@ -192,7 +192,7 @@ def test_fuzzed_bus_logs_raise_only_user_errors(tmp_path: Path, suffix: str, raw
 def test_fuzzed_frames_never_raise_in_the_node_classifier(data: bytes, aid: int, ext: bool, rtr: bool, err: bool):
     import can
 
-    from hdd_hil import rtnode
+    from bridge import rtnode
 
     m = can.Message(arbitration_id=aid, data=data, is_extended_id=ext, is_remote_frame=rtr, is_error_frame=err,
                     check=False)

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 from telemetry import Publisher, layout
 from telemetry import zenoh_session as zs
 

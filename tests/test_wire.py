@@ -21,7 +21,7 @@ from bridge import codec, wire
 from bridge.wire import (CRC15, CRC17, CRC21, FD_LENGTHS, arbitration_winner, classic_frame, crc, fd_frame,
                          frame_bits, parse_wire, stuff, unstuffed_bits, worst_bits)
 from hdd_hil.cli import main
-from hdd_hil.errors import EXIT_VERDICT, UserError
+from hdd_core.errors import EXIT_VERDICT, UserError
 
 
 def bitstr(data: bytes) -> str:

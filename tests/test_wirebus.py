@@ -17,7 +17,7 @@ from bridge import codec
 from bridge.bus import FLAG_EFF, FLAG_FD, FLAG_RTR, HostLocalMulticastBus, flagged_id, message_of, raw_io
 from bridge.wire import parse_wire
 from bridge.wirebus import WiredIO
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 from hdd_hil.launcher import RunRequest, run
 from rt_controller.inject import parse_delay
 from rt_controller.scenario import load_scenario

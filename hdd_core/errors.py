@@ -12,7 +12,7 @@ class UserError(Exception):
 
 class UserErrors(UserError):
     """Several mistakes in one file, reported at once: one line per mistake, each naming
-    the file and the key (:meth:`hdd_hil.config.Table.parsed_all`)."""
+    the file and the key (:meth:`hdd_core.config.Table.parsed_all`)."""
 
     def __init__(self, lines: list[str]):
         self.lines = list(lines)

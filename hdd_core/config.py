@@ -17,7 +17,7 @@ problems instead of raising at the first.  A getter whose key is missing or wron
 example's value (or the default) as a stand-in, so the parse goes on and finds the rest;
 :meth:`Table.problem` records a semantic problem the same way.  At the end every problem,
 and every unknown key (with the nearest known key as a suggestion), is raised as one
-:class:`hdd_hil.errors.UserErrors`: one line per problem.  A check the parser raises
+:class:`hdd_core.errors.UserErrors`: one line per problem.  A check the parser raises
 (``raise t.error(...)``) still stops the parse; what was collected before it is reported
 with it.
 """

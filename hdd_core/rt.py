@@ -22,7 +22,7 @@ SCHED_FIFO, sleeps until ``deadline - spin_ns``, switches back to SCHED_OTHER
 and spins on the clock until the deadline.  The two ``sched_setscheduler``
 calls cost about 0.6 us + 0.8 us (pair: median 1.4 us, p99 1.6-1.9 us,
 p99.9 4-21 us, max up to ~80 us) on the development machine;
-``hdd_hil.floor.measure_fifo_switch`` measures it.  The tail is the switch
+``hdd_core.floor.measure_fifo_switch`` measures it.  The tail is the switch
 back to SCHED_OTHER letting a waiting SCHED_OTHER task run, right before the
 spin phase.  The alternative,
 when that matters more than the throttling risk, is ``spin_ns=0`` with

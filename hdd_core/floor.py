@@ -5,15 +5,15 @@ then; a real-time figure means nothing without that floor next to it).
 
 * :func:`measure_busy_loop` - a loop that only reads the clock: how often and
   how long the process loses the CPU.
-* :func:`measure_sleep_wakeup` - :class:`hdd_hil.rt.Waiter` lateness on a
+* :func:`measure_sleep_wakeup` - :class:`hdd_core.rt.Waiter` lateness on a
   fixed period grid.
 * :func:`measure_fifo_switch` - what the SCHED_FIFO <-> SCHED_OTHER switch of
   an ``rt`` waiter costs.
 * :func:`run_cyclictest` - Debian's ``cyclictest`` (package rt-tests), when
   installed: the C floor for a sleeping SCHED_FIFO thread.
 
-All times are CLOCK_MONOTONIC (``hdd_hil.rt.clock_ns``).  Every loop records
-ints into preallocated buffers and runs inside :func:`hdd_hil.rt.gc_frozen`;
+All times are CLOCK_MONOTONIC (``hdd_core.rt.clock_ns``).  Every loop records
+ints into preallocated buffers and runs inside :func:`hdd_core.rt.gc_frozen`;
 statistics are computed afterwards.  Results are plain dicts of numbers (JSON
 ready); durations in seconds, times in microseconds unless a key says so.
 """

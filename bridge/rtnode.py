@@ -26,7 +26,7 @@ RunControl STOP from anyone without the data ID does nothing.
 Exit status of a node: 0 done, 2 usage error, 3 the run failed (the reason is the
 last line on stderr and ``meta["reason"]`` in the records file).  SIGTERM and SIGINT end
 the loop like a fault (:class:`Interrupted`): the records written so far are saved.
-A node dies with its launcher (``PR_SET_PDEATHSIG``, :func:`hdd_hil.rt.die_with_parent`).
+A node dies with its launcher (``PR_SET_PDEATHSIG``, :func:`hdd_core.rt.die_with_parent`).
 """
 from __future__ import annotations
 
@@ -47,12 +47,12 @@ import numpy as np
 
 from bridge import codec
 from bridge.bus import open_bus
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 # the option bounds, re-exported for the node mains and the launcher
-from hdd_hil.limits import (MAX_DURATION_S, MAX_TIMEOUT_S, MIN_DURATION_S, RATE_RANGE_HZ,  # noqa: F401
+from hdd_core.limits import (MAX_DURATION_S, MAX_TIMEOUT_S, MIN_DURATION_S, RATE_RANGE_HZ,  # noqa: F401
                             bounded_duration, bounded_rate, bounded_seconds, bounded_us, parse_data_id,
                             parse_seed, parse_watchdog)
-from hdd_hil.rt import Waiter, die_with_parent, lock_memory, pin_to_core
+from hdd_core.rt import Waiter, die_with_parent, lock_memory, pin_to_core
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -278,7 +278,7 @@ def enlarge_receive_buffer(bus: can.BusABC, nbytes: int = 4 << 20) -> str:
 def open_node(node: str, opts: NodeOptions, meta: dict[str, Any], spin_ns: int):
     """What both processes do before their loop: pin to ``opts.core``, open the bus
     (unfiltered: junk is counted), enlarge its receive buffer, make the
-    :class:`~hdd_hil.rt.Waiter` (``--rt``: SCHED_FIFO while sleeping, memory locked; a
+    :class:`~hdd_core.rt.Waiter` (``--rt``: SCHED_FIFO while sleeping, memory locked; a
     warning when refused).  Records each step in ``meta``; returns ``(bus, choice, waiter)``."""
     meta["core"] = pin_to_core(opts.core)
     bus, choice = open_bus(opts.bus, node=node, receive_ids=None)

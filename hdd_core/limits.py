@@ -1,18 +1,39 @@
 """Bounds of the command-line values (argparse types): a value beyond them is one line and
 exit 2, before anything is allocated or started (issue 13: ``--duration 1e9`` asked numpy
-for 145 TiB, ``--timeout 1e308`` waited forever).  Light: only :mod:`bridge.codec` (no python-can)."""
+for 145 TiB, ``--timeout 1e308`` waited forever).  Light: the standard library only (the
+foundation layer: it imports nothing of the project above it)."""
 from __future__ import annotations
 
 import argparse
 import math
 
-from bridge.codec import check_data_id
+
+#: The E2E data ID's range (bridge.codec's frames carry it in their CRC).
+DATA_ID_MIN, DATA_ID_MAX = 1, 0xFFFF
 
 #: Bounds of the options every run takes (one line and exit 2 beyond them).
 MAX_DURATION_S = 3600.0          # an hour of samples: 72 M periods at 20 kHz, ~12 GB of records
 MIN_DURATION_S = 1e-3
 MAX_TIMEOUT_S = 3600.0
 RATE_RANGE_HZ = (5_000.0, 100_000.0)   # the servo rate of any command (issue 12: 5 .. 100 kHz)
+
+
+def check_data_id(data_id: object) -> int:
+    """``data_id`` as an int in 1..65535, else :class:`ValueError`."""
+    if isinstance(data_id, bool) or not isinstance(data_id, int) or not DATA_ID_MIN <= data_id <= DATA_ID_MAX:
+        raise ValueError(f"data ID {data_id!r}: expected an integer {DATA_ID_MIN}..{DATA_ID_MAX}")
+    return data_id
+
+
+def positive_float(text: str) -> float:
+    """An option that must be a finite number > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
 
 
 def _number(text: str) -> float:
