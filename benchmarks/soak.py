@@ -6,7 +6,7 @@
 
 1. the busy-loop floor on both cores (``benchmarks/realtime.py``'s windows) for half of
    ``--floor-s``;
-2. ``hdd-hil run --mode realtime --record out/soak/soak.rrd`` of the scenario for
+2. ``hdd-hil run --mode realtime --out out/soak/soak.rrd`` of the scenario for
    ``--minutes`` in real time (the ``workload`` scenario: its seeks, then track following
    under runout for the rest), while a thread samples every 5 s the resident memory (RSS)
    of every process of the run: the two nodes, their telemetry sidecars and the recorder;

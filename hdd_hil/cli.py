@@ -13,7 +13,7 @@ import sys
 from hdd_core.errors import EXIT_OK, EXIT_VERDICT, UserError
 from hdd_core.output import jsonable, print_json  # noqa: F401 (the commands' JSON)
 from hdd_core.limits import (OneLineParser, bounded_duration, bounded_freq, bounded_rate, bounded_runs,  # noqa: F401
-                             parse_seed, positive_float)
+                             parse_seed, positive_float, renamed_option)
 
 
 # ----------------------------------------------------------------------------- frf
@@ -134,8 +134,8 @@ def cmd_compare(args) -> int:
     pi = pi_limit_study()
     pi_md = pi_limit_markdown(pi)
     report = None
-    if args.out:
-        out = Path(args.out)
+    if args.out_dir:
+        out = Path(args.out_dir)
         for plant in STUDY_PLANTS:
             sub = out if plant == STUDY_PLANTS[0] else out / plant
             names = study_plots(recs_all[plant], sub)
@@ -157,7 +157,7 @@ def cmd_compare(args) -> int:
     print("\n## The limit of IDCARC's PI gain\n")
     print(pi_md)
     if report:
-        print(f"\nreport {report} and {sum(len(v) for v in files.values())} plots in {args.out}")
+        print(f"\nreport {report} and {sum(len(v) for v in files.values())} plots in {args.out_dir}")
     return 0
 
 
@@ -252,7 +252,7 @@ def cmd_demo(args) -> int:
     from .launcher import pes_text, verdict_text
 
     telemetry = telemetry_options(args)    # a telemetry usage error before any work
-    out = Path(args.out)
+    out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scn = load_scenario(DEMO_SCENARIO)
     st = checked_setup(DEMO_CONTROLLER, scn, args)
@@ -295,17 +295,33 @@ class _VersionAction(argparse.Action):
         parser.exit()
 
 
+class _CommandListFormatter(argparse.HelpFormatter):
+    """``hdd-hil --help``: every subcommand and its description on one line (the help column
+    starts after the longest name, ``tolerance``)."""
+
+    def __init__(self, prog):
+        super().__init__(prog, max_help_position=16)
+        self._action_max_length = 14
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from rt_plant.spec import DEFAULT_PLANT
+
     from .cli_design import add_design_arguments
 
-    ap = OneLineParser(prog="hdd-hil", description=__doc__.splitlines()[0])   # usage errors: one line, exit 2
+    ap = OneLineParser(prog="hdd-hil",         # usage errors: one line, exit 2
+                       description="Real-time runner for hard-disk-drive servo controllers: a plant emulator and "
+                                   "a controller over a CAN bus, offline studies, telemetry (README.md).",
+                       epilog="Every COMMAND has --help; exit status 0 ok, 2 a mistake in a file or an option, "
+                              "3 a run failed, 4 a run failed its verdict (docs/cli.md).",
+                       formatter_class=_CommandListFormatter)
     ap.add_argument("--version", action=_VersionAction, help="print the version and those of its libraries")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("frf", help="frequency response of a plant file (Bode report)",
                        description="Magnitude and phase of the comprehensive model, the simple design "
                                    "model and the ZOH-discretised model.")
-    p.add_argument("--plant", default="idcarc_paper", help="plant TOML file or shipped name (default idcarc_paper)")
+    p.add_argument("--plant", default=DEFAULT_PLANT, help=f"plant TOML file or shipped name (default {DEFAULT_PLANT})")
     p.add_argument("--freq", type=bounded_freq, nargs="+", metavar="HZ", help="frequencies (default: log grid)")
     p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo sample rate (default: plant's)")
     p.add_argument("--json", action="store_true", help="print the JSON document")
@@ -332,10 +348,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compare", help="the paper's comparison study (Table II, PES, Figs. 6-11)")
     p.add_argument("--json", action="store_true", help="print every run's JSON document")
-    p.add_argument("--out", metavar="DIR", help="write compare.md and PNG plots into DIR")
+    p.add_argument("--out-dir", metavar="DIR", help="write compare.md and PNG plots into DIR")
+    renamed_option(p, "--out", "--out-dir", dest="out_dir", metavar="DIR")
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("robust", help="robust performance verification over N perturbed plants at once",
+    p = sub.add_parser("robust", help="robust verification: N perturbed plants stepped together",
                        description="Robust verification over perturbed plants stepped together: random plants "
                                    "from a perturbation file's ranges (--perturb, default: the shipped 'default') "
                                    "or an explicit list of cases (--cases); per run the verdict, the margins of "
@@ -355,14 +372,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the JSON document")
     p.set_defaults(func=cmd_robust)
 
-    p = sub.add_parser("demo", help="the main job: plant report + realtime two-process run (README)")
-    p.add_argument("--out", default="out", help="directory for plots (default out/)")
+    p = sub.add_parser("demo", help="the main job: plant, loop, offline run, then the real-time run",
+                       description="The README's main job on the drive: the plant report (Bode plot), the margins "
+                                   "of the IDCARC loop designed for it, the demo scenario offline, then the plant "
+                                   "and the controller as two real-time processes over the servo bus.")
+    p.add_argument("--out-dir", default="out", metavar="DIR", help="directory for the plots (default out/)")
+    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+                   help="realtime (default): ticks on the clock; lockstep: each command awaited (deterministic)")
+    p.add_argument("--duration", type=bounded_duration, metavar="S",
+                   help="run length (default: the scenario's; at most 3600)")
     add_design_arguments(p)
     p.add_argument("--bus", default="auto", help="bus: auto | socketcan:vcan0 | udp_multicast:GROUP[:PORT] | IF:CH")
     p.add_argument("--rt", action="store_true", help="ask for SCHED_FIFO while sleeping (warns when refused)")
     p.add_argument("--json", action="store_true", help="print the run's JSON summary")
     cli_run = __import__("hdd_hil.cli_run", fromlist=["register"])
-    cli_run.add_telemetry_arguments(p)         # demo --record FILE.rrd [--serve], as run
+    cli_run.add_telemetry_arguments(p)         # demo --out FILE.rrd [--serve], as run
     p.set_defaults(func=cmd_demo)
     cli_run.register(sub)  # run, replay (hdd_hil/cli_run.py)
     __import__("hdd_hil.cli_design", fromlist=["register"]).register(sub)  # design

@@ -31,7 +31,7 @@ def _count(text: str) -> int:
 
 def register(sub) -> None:
     """Add ``busload`` to the ``hdd-hil`` subparsers."""
-    p = sub.add_parser("busload", help="bits, wire time and bus load of the servo frames on a real CAN bus",
+    p = sub.add_parser("busload", help="bits, wire time and load of the servo frames on a real CAN bus",
                        description="The servo frames as the codec encodes them, on a classic CAN or CAN FD "
                                    "wire: each frame's bits (bit stuffing from its actual bits) and time, the "
                                    "bus load at the servo rate, the arbitration wait when the two servo frames "

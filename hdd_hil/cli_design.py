@@ -51,12 +51,14 @@ def margins_line(dsg) -> str:
 
 
 def register(sub) -> None:
+    from rt_plant.spec import DEFAULT_PLANT
+
     p = sub.add_parser("design", help="design a controller's loop for a plant and print its margins",
                        description="Design the track-following loop of a controller for a plant file at a rate "
                                    "(gains, notches, roll-off), judged on the ZOH-discretised plant with the "
                                    "command delay: crossover, gain and phase margins, |S|max, |S| at the RRO "
                                    "harmonics (docs/design.md).")
-    p.add_argument("--plant", default="idcarc_drive", help="plant file or shipped name (default idcarc_drive)")
+    p.add_argument("--plant", default=DEFAULT_PLANT, help=f"plant file or shipped name (default {DEFAULT_PLANT})")
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
     from hdd_core.limits import bounded_rate
     p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the plant's)")

@@ -17,11 +17,13 @@ from hdd_core.limits import bounded_seconds as _seconds
 from hdd_core.limits import parse_data_id as _data_id
 from hdd_core.limits import parse_seed as _seed
 from hdd_core.limits import parse_watchdog as _watchdog
+from hdd_core.limits import renamed_option
+from hdd_core.limits import renamed_option
 
 
 def register(sub) -> None:
     """Add ``run`` and ``replay`` to the ``hdd-hil`` subparsers."""
-    p = sub.add_parser("run", help="two-process real-time run (plant and controller over the servo bus)",
+    p = sub.add_parser("run", help="the two-process real-time run over the servo bus, verdict",
                        description="Start the plant and the controller as two processes on the servo bus, "
                                    "start them together, wait, and print one summary (docs/realtime.md).")
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
@@ -75,21 +77,23 @@ def register(sub) -> None:
 
 
 def add_telemetry_arguments(p) -> None:
-    """``--record``, ``--serve``, ``--spawn``, ``--telemetry``, ``--rig`` and the zenoh options
-    of ``hdd-hil run`` (docs/telemetry.md)."""
+    """``--out FILE.rrd``, ``--serve``, ``--spawn``, ``--telemetry``, ``--rig`` and the zenoh options
+    of ``hdd-hil run`` and ``demo`` (docs/telemetry.md)."""
+    from telemetry.layout import DEFAULT_RIG
     from telemetry.zenoh_session import MODES
 
     g = p.add_argument_group("telemetry (docs/telemetry.md; without these no zenoh session is opened)")
-    g.add_argument("--record", metavar="FILE.rrd",
+    g.add_argument("--out", dest="record", metavar="FILE.rrd",
                    help="start the recorder before the nodes, publish from both, save the recording here and "
                         "report its completeness")
+    renamed_option(g, "--record", "--out", dest="record", metavar="FILE.rrd")
     g.add_argument("--serve", action="store_true",
                    help="with the recorder: a live web viewer on 127.0.0.1 (its address is printed)")
     g.add_argument("--spawn", action="store_true", help="with the recorder: stream to a native rerun viewer")
     g.add_argument("--web-port", type=int, metavar="PORT", help="port of the --serve web viewer (default: free)")
     g.add_argument("--telemetry", action="store_true",
                    help="publish only (no recorder: run `hdd-hil record` yourself)")
-    g.add_argument("--rig", metavar="NAME", help="rig name in the key expressions hdd/<rig>/... (default rig0)")
+    g.add_argument("--rig", metavar="NAME", help=f"rig name in the key expressions hdd/<rig>/... (default {DEFAULT_RIG})")
     g.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append", default=None,
                    help="every zenoh session (nodes, recorder) connects here (repeatable): a router or peers; "
                         "replaces the loopback default")
@@ -113,6 +117,8 @@ def add_telemetry_arguments(p) -> None:
 
 def telemetry_options(args):
     """The :class:`~hdd_hil.launcher.TelemetryOptions` of the parsed arguments (None: no telemetry)."""
+    from telemetry.layout import DEFAULT_RIG
+
     from .launcher import TelemetryOptions
 
     named = bool(args.zenoh_connect or args.zenoh_listen or args.zenoh_port is not None or args.rig
@@ -120,14 +126,14 @@ def telemetry_options(args):
     want = bool(args.record or args.serve or args.spawn or args.telemetry)
     if not want:
         if named or args.web_port is not None:
-            raise UserError("--rig, --web-port, --telemetry-inline and the --zenoh-* options need --record "
+            raise UserError("--rig, --web-port, --telemetry-inline and the --zenoh-* options need --out FILE.rrd "
                             "(or --serve, --spawn) or --telemetry")
         return None
     if args.web_port is not None and not args.serve:
         raise UserError("--web-port needs --serve")
     if not 0 <= args.telemetry_wait <= 600:
         raise UserError(f"--telemetry-wait {args.telemetry_wait:g}: expected 0 .. 600 s")
-    return TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=args.rig or "rig0",
+    return TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=args.rig or DEFAULT_RIG,
                             connect=list(args.zenoh_connect or []), listen=list(args.zenoh_listen or []),
                             port=args.zenoh_port, mode=args.zenoh_mode, web_port=args.web_port, auth=args.zenoh_auth,
                             wait_s=args.telemetry_wait, inline=args.telemetry_inline)
@@ -204,13 +210,15 @@ DEMO_CONTROLLER = "idcarc"
 def cmd_demo(args, telemetry=None) -> int:
     """The README's main job: a realtime two-process run of the 2600-track seek followed by
     track following with runout (scenario ``demo``), IDCARC, the default rate, bus ``auto``;
-    prints the summary table and writes ``<out>/demo_run.png``.  ``telemetry``: the
-    :func:`telemetry_options` of ``--record`` etc. (None: no telemetry)."""
+    prints the summary table and writes ``<out_dir>/demo_run.png``.  ``telemetry``: the
+    :func:`telemetry_options` of ``--out FILE.rrd`` etc. (None: no telemetry); ``--mode`` and
+    ``--duration`` as ``run``'s."""
     from .launcher import RunRequest
 
-    out = Path(getattr(args, "out", None) or "out")
+    out = Path(getattr(args, "out_dir", None) or "out")
     gains = getattr(args, "gains", None)
-    req = RunRequest(controller=DEMO_CONTROLLER, scenario=DEMO_SCENARIO, mode="realtime",
+    req = RunRequest(controller=DEMO_CONTROLLER, scenario=DEMO_SCENARIO, mode=getattr(args, "mode", None) or "realtime",
+                     duration_s=getattr(args, "duration", None),
                      bus=getattr(args, "bus", None) or "auto", rt=bool(getattr(args, "rt", False)),
                      telemetry=telemetry, controller_args=["--gains", gains] if gains else [])
     status, result = _run_and_print(req, bool(getattr(args, "json", False)))

@@ -1,6 +1,7 @@
 """``hdd-hil record`` and ``hdd-hil review`` (telemetry; docs/telemetry.md)."""
 from __future__ import annotations
 
+from hdd_core.limits import renamed_option
 from telemetry.record_main import add_record_arguments, cmd_record  # noqa: F401 (python -m telemetry runs the same)
 
 
@@ -14,7 +15,7 @@ def cmd_review(args) -> int:
 def register(subparsers) -> None:
     """Add ``record`` and ``review`` to the ``hdd-hil`` subcommands."""
     p = subparsers.add_parser(
-        "record", help="record telemetry (zenoh hdd/**) to rerun: .rrd file and/or live viewer",
+        "record", help="record telemetry (zenoh hdd/**) into rerun: .rrd, live view",
         description="Subscribe to the telemetry of the plant and controller processes and log it to rerun "
                     "(servo_time and sample timelines). Detects lost blocks (gaps) and prints received vs "
                     "expected samples per stream. Servers bind 127.0.0.1; rerun analytics are off.")
@@ -22,7 +23,7 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_record)
 
     p = subparsers.add_parser(
-        "review", help="indices, PES statistics and timing histograms recomputed from a recording",
+        "review", help="indices, PES and timing recomputed from a recording (report)",
         description="Read a .rrd recording back with rerun's own API, recompute the performance indices, PES "
                     "statistics and timing histograms, and write a report (markdown + PNG).")
     p.add_argument("file", metavar="FILE.rrd", help="the recording")
@@ -30,5 +31,6 @@ def register(subparsers) -> None:
     p.add_argument("--rig", metavar="NAME", help="the rig to review when the recording holds several")
     p.add_argument("--json", action="store_true", help="print the JSON document (keys as in simulate, "
                                                        "plus samples and gaps)")
-    p.add_argument("--out", metavar="DIR", help="write report.md and PNG plots into DIR")
+    p.add_argument("--out-dir", metavar="DIR", help="write report.md and PNG plots into DIR")
+    renamed_option(p, "--out", "--out-dir", dest="out_dir", metavar="DIR")
     p.set_defaults(func=cmd_review)

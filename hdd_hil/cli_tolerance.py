@@ -50,7 +50,7 @@ def register(sub) -> None:
     from .cli_design import add_design_arguments
     from hdd_core.limits import bounded_duration, bounded_rate, parse_seed
 
-    p = sub.add_parser("tolerance", help="delay, jitter and lost-command tolerance curves of a controller (offline)",
+    p = sub.add_parser("tolerance", help="command delay, jitter and lost-command tolerance (offline)",
                        description="Every point one run of a batch on the nominal plant (same noise): the "
                                    "command delay (periods after the tick, beyond one period too), the jitter of "
                                    "the arrival time (U(0, J) on the design's delay) or the rate of lost commands "

@@ -44,6 +44,7 @@ from hdd_core.errors import UserError
 from hdd_core.rt import child_env, summarize_us
 from rt_controller.scenario import Scenario, load_scenario
 from rt_controller.simulate import CONTROLLERS, Record, quantize_position_array, summarize
+from telemetry import layout
 
 MODES = ("realtime", "lockstep")
 #: the recorder's signal streams of one rig: plant/plant, plant/timing, controller/controller, controller/timing
@@ -81,7 +82,7 @@ class TelemetryOptions:
     record: str | None = None
     serve: bool = False
     spawn: bool = False
-    rig: str = "rig0"
+    rig: str = layout.DEFAULT_RIG
     connect: list[str] = field(default_factory=list)
     listen: list[str] = field(default_factory=list)
     port: int | None = None
@@ -235,14 +236,14 @@ def _validate_telemetry(t: TelemetryOptions) -> None:
     check_endpoints(t.connect, True, "connect")       # syntax; named by the user, so remote is allowed
     check_endpoints(t.listen, True, "listen")
     if t.listen and not t.recorder:
-        raise UserError("--zenoh-listen names the recorder's endpoints: it needs --record (or --serve / "
+        raise UserError("--zenoh-listen names the recorder's endpoints: it needs --out FILE.rrd (or --serve / "
                         "--spawn); without a recorder the nodes only connect (--zenoh-connect)")
     if t.record:
         d = Path(t.record).expanduser().resolve().parent
         if not d.is_dir():
-            raise UserError(f"--record {t.record}: directory {d} does not exist")
+            raise UserError(f"--out {t.record}: directory {d} does not exist")
         if Path(t.record).suffix != ".rrd":
-            raise UserError(f"--record {t.record}: expected a .rrd file name")
+            raise UserError(f"--out {t.record}: expected a .rrd file name")
 
 
 def _wildcard_to_loopback(endpoint: str) -> str:

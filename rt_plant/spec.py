@@ -53,6 +53,9 @@ from hdd_core.errors import UserError
 from hdd_core.limits import RATE_RANGE_HZ
 
 PLANT_DIR = Path(__file__).parent / "plants"
+#: the plant every command takes without --plant (the shipped scenarios name it too): the
+#: paper's identified model as a physically scaled drive (docs/decisions.md D1)
+DEFAULT_PLANT = "idcarc_drive"
 
 _IN_UNITS = {"A": 1.0, "mA": 1e-3}
 _OUT_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6, "nm": 1e-9, "track": None}   # track: x track_pitch_m

@@ -70,6 +70,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: the rig name of every node, recorder and run that is not given --rig
+DEFAULT_RIG = "rig0"
+
 MAGIC = b"HDDT"
 VERSION = 1
 HEADER = struct.Struct("<4sBBH16s16sHHIqdII")

@@ -9,7 +9,7 @@ from .hooks import node_factory, sources
 from .sidecar import sidecar_factory
 
 #: the rig name when --telemetry is given without --rig
-DEFAULT_RIG = "rig0"
+DEFAULT_RIG = layout.DEFAULT_RIG
 
 
 def add_node_options(ap) -> None:

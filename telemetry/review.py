@@ -1,4 +1,4 @@
-"""``hdd-hil review FILE.rrd [--vs OTHER.rrd] [--json] [--out DIR]``.
+"""``hdd-hil review FILE.rrd [--vs OTHER.rrd] [--json] [--out-dir DIR]``.
 
 Reads a recording back with rerun's own API (``rr.server.Server`` on 127.0.0.1
 -> dataset -> ``reader(index="sample")`` -> Arrow; no hand-written .rrd
@@ -591,7 +591,7 @@ def review_main(args) -> int:
         doc_b, rd_b = review_file(args.vs, args.rig)
         docs.append(doc_b)
         rds.append(rd_b)
-    files = write_report(docs, rds, args.out) if args.out else []
+    files = write_report(docs, rds, args.out_dir) if args.out_dir else []
     status = 0 if all(d.get("verdict") == "pass" for d in docs) else 4     # a run that fails its verdict
     if args.json:
         print_json({"a": docs[0], "b": docs[1], "b_minus_a": diff_docs(docs[0], docs[1])} if args.vs else docs[0])

@@ -244,7 +244,7 @@ def test_cli_robust_json():
 
 
 def test_cli_compare_writes_report(tmp_path):
-    r = _cli("compare", "--out", str(tmp_path))
+    r = _cli("compare", "--out-dir", str(tmp_path))
     assert r.returncode == 0, r.stderr
     assert "| e_M | set1 |" in r.stdout
     assert (tmp_path / "compare.md").exists()

@@ -72,7 +72,7 @@ def lockstep_recorded(tmp_path_factory):
     rrd = tmp / "lockstep.rrd"
     # the CLI path, as a user types it (a subprocess: its stdout is the JSON document)
     r = subprocess.run([sys.executable, "-m", "hdd_hil.cli", "run", "--controller", "idcarc", "--scenario", "runout",
-                        "--mode", "lockstep", "--duration", "0.1", "--bus", _bus(), "--record", str(rrd),
+                        "--mode", "lockstep", "--duration", "0.1", "--bus", _bus(), "--out", str(rrd),
                         "--zenoh-port", _zport(), "--json"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout), rrd, r.stderr
@@ -154,7 +154,7 @@ def test_lockstep_record_telemetry_cost_is_reported(lockstep_recorded):
 def test_realtime_record_completes_and_shows_the_cost(tmp_path, capsys):
     rrd = tmp_path / "rt.rrd"
     status, out, err = _run_cli(["run", "--controller", "idcarc", "--scenario", "timing", "--duration", "0.3",
-                                 "--bus", _bus(), "--record", str(rrd), "--zenoh-port", _zport(),
+                                 "--bus", _bus(), "--out", str(rrd), "--zenoh-port", _zport(),
                                  "--rig", "bench-1", "--timeout", "5"], capsys)
     assert status == 0, err
     assert "telemetry rig bench-1:" in out and "per sample in the loop" in out
@@ -169,7 +169,7 @@ def test_realtime_record_completes_and_shows_the_cost(tmp_path, capsys):
 def test_realtime_record_json_summary(tmp_path, capsys):
     rrd = tmp_path / "rt.rrd"
     status, doc, err = _run_cli(["run", "--controller", "idcarc", "--scenario", "timing", "--duration", "0.3",
-                                 "--bus", _bus(), "--record", str(rrd), "--zenoh-port", _zport(), "--timeout", "5",
+                                 "--bus", _bus(), "--out", str(rrd), "--zenoh-port", _zport(), "--timeout", "5",
                                  "--json"], capsys)
     assert status == 0, err
     n = doc["timing"]["samples"]
@@ -249,10 +249,10 @@ def test_a_dying_controller_stops_the_recorder_too(tmp_path):
 
 @pytest.mark.parametrize("argv, message", [
     (["--zenoh-listen", "tcp/127.0.0.1:7460", "--telemetry"], "--zenoh-listen"),
-    (["--web-port", "8000", "--record", "x.rrd"], "--web-port needs --serve"),
-    (["--rig", "rigA"], "need --record"),
-    (["--record", "/nonexistent-dir/x.rrd"], "does not exist"),
-    (["--record", "x.txt"], ".rrd"),
+    (["--web-port", "8000", "--out", "x.rrd"], "--web-port needs --serve"),
+    (["--rig", "rigA"], "need --out FILE.rrd"),
+    (["--out", "/nonexistent-dir/x.rrd"], "does not exist"),
+    (["--out", "x.txt"], ".rrd"),
     (["--telemetry", "--rig", "bad/rig"], "--rig"),
 ])
 def test_telemetry_usage_errors(argv, message, capsys):

@@ -397,7 +397,7 @@ def test_review_reloads_the_files_the_run_loaded(tmp_path):
 
 def test_demo_takes_the_run_telemetry_options():
     r = _cli("demo", "--help")
-    assert r.returncode == 0 and "--record FILE.rrd" in r.stdout and "--serve" in r.stdout
+    assert r.returncode == 0 and "--out FILE.rrd" in r.stdout and "--serve" in r.stdout
     # checked before any work (no plant report first)
     r = _cli("demo", "--web-port", "8000")
     assert r.returncode == 2 and r.stderr.startswith("hdd-hil: error:") and "--web-port" in r.stderr

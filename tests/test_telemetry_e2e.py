@@ -158,7 +158,7 @@ def test_review_json_keys_are_stable(runs):
 def test_review_vs_side_by_side(runs, tmp_path):
     a, b = runs["idcarc"][0], runs["arc"][0]
     rep = tmp_path / "rep"
-    r = subprocess.run([PY, "-m", "hdd_hil.cli", "review", str(a), "--vs", str(b), "--json", "--out", str(rep)],
+    r = subprocess.run([PY, "-m", "hdd_hil.cli", "review", str(a), "--vs", str(b), "--json", "--out-dir", str(rep)],
                        capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
@@ -178,7 +178,7 @@ def test_review_vs_side_by_side(runs, tmp_path):
 
 
 def test_review_markdown_and_png(runs, tmp_path):
-    r = subprocess.run([PY, "-m", "hdd_hil.cli", "review", str(runs["arc"][0]), "--out", str(tmp_path)],
+    r = subprocess.run([PY, "-m", "hdd_hil.cli", "review", str(runs["arc"][0]), "--out-dir", str(tmp_path)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "# Recording review" in r.stdout and (tmp_path / "report.md").exists()
