@@ -7,6 +7,7 @@ documented in docs/cli.md and kept stable). A user mistake prints one line
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 
@@ -245,17 +246,29 @@ def cmd_demo(args) -> int:
     from .cli_run import telemetry_options
 
     from rt_controller.scenario import load_scenario
-    from rt_controller.simulate import run_closed_loop, summarize
 
-    from .cli_design import checked_setup, margins_line
+    from .cli_design import checked_setup
     from .cli_run import DEMO_CONTROLLER, DEMO_SCENARIO
-    from .launcher import pes_text, verdict_text
 
     telemetry = telemetry_options(args)    # a telemetry usage error before any work
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    scn = load_scenario(DEMO_SCENARIO)
+    scn = load_scenario(DEMO_SCENARIO, duration_s=args.duration)
     st = checked_setup(DEMO_CONTROLLER, scn, args)
+    # with --json the run's document is the only thing on stdout; the report goes to stderr
+    with contextlib.redirect_stdout(sys.stderr if args.json else sys.stdout):
+        _demo_preamble(args, scn, st, out)
+    return run_demo(args, telemetry)
+
+
+def _demo_preamble(args, scn, st, out) -> None:
+    """The plant report, the loop and the offline run of ``demo``."""
+    from rt_controller.simulate import run_closed_loop, summarize
+
+    from .cli_design import margins_line
+    from .cli_run import DEMO_CONTROLLER
+    from .launcher import pes_text, verdict_text
+
     print("== the plant ==")
     cmd_frf(argparse.Namespace(plant=scn.nominal_plant.name, rate=None, freq=None, json=False,
                                plot=str(out / f"bode_{scn.nominal_plant.name}.png")))
@@ -269,8 +282,7 @@ def cmd_demo(args) -> int:
         print(f"  PES       {pes_text(doc['pes'])}")
         stt = doc["settle_time_s"]
         print("  settle    " + (f"{stt * 1e3:.2f} ms from the seek's start" if math.isfinite(stt) else "not settled"))
-    print("\n== realtime two-process run over the servo bus ==")
-    return run_demo(args, telemetry)
+    print(f"\n== {args.mode} two-process run over the servo bus ==")
 
 
 def version_text() -> str:

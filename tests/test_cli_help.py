@@ -88,3 +88,17 @@ def test_the_same_default_plant_everywhere():
     assert ap.parse_args(["design", "--controller", "arc"]).plant == DEFAULT_PLANT
     for name in ("set1", "set2", "set3", "runout", "demo", "large-disturbance", "runout-friction", "workload"):
         assert load_scenario(name).nominal_plant.name == DEFAULT_PLANT, name
+
+
+def test_demo_json_is_one_document_and_takes_mode_and_duration(tmp_path):
+    """``demo --json``: the run's document alone on stdout (the report on stderr), in the
+    mode and for the duration asked."""
+    import json
+
+    r = subprocess.run([sys.executable, "-m", "hdd_hil", "demo", "--mode", "lockstep", "--duration", "0.03",
+                        "--out-dir", str(tmp_path), "--json"], capture_output=True, text=True, timeout=300)
+    assert r.returncode in (0, 4), r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["mode"] == "lockstep" and doc["controller"].lower() == "idcarc" and doc["scenario"] == "demo"
+    assert doc["timing"]["samples"] == round(0.03 * doc["rate_hz"])
+    assert "== the plant ==" in r.stderr and (tmp_path / "demo_run.png").exists()
