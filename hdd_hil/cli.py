@@ -89,7 +89,7 @@ def cmd_simulate(args) -> int:
     if args.json:
         print_json(doc)
         return status
-    from .launcher import pes_text, verdict_text
+    from .launcher import indices_text, pes_text, verdict_text
 
     i, p = doc["indices"], doc["pes"]
     print(f"{doc['controller']} on {scn.name} ({scn.description}); plant {scn.plant.name}, "
@@ -102,8 +102,7 @@ def cmd_simulate(args) -> int:
               f"{timing_doc['held']} held, {timing_doc['safe']} in the safe state")
     print(f"  verdict   {verdict_text(doc)}")
     if doc["stable"]:
-        print(f"  indices   e_M {i['e_M']:.4g} m   e_F {i['e_F']:.4g} m   L2[e] {i['L2_e']:.4g} m   "
-              f"L2[u] {i['L2_u']:.4g} A   L2[du] {i['L2_du']:.4g} A   c_u {i['c_u']:.4g}   clamps {doc['clamps']}")
+        print(f"  indices   {indices_text(i)}   clamps {doc['clamps']}")
         if p.get("samples"):
             print(f"  PES       {pes_text(p)}")
         if scn.trajectory_kind == "seek":

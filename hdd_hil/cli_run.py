@@ -257,15 +257,16 @@ def plot_run(result, path: str | Path) -> Path:
     a.set(xlabel="t [ms]", ylabel="position [tracks]", title=f"{s['controller']} on {scn.name}: the seek")
     a.legend(loc="lower right")
     a = ax[0, 1]
-    pes_um = (rec.target - rec.y_m) * 1e6
-    a.plot(t_ms, pes_um, lw=0.6)
+    pes_nm = (rec.target - rec.y_m) * 1e9
+    a.plot(t_ms, pes_nm, lw=0.6)
     for b in (-0.1, 0.1):
-        a.axhline(b * pitch * 1e6, color="r", lw=0.8, ls="--")
+        a.axhline(b * pitch * 1e9, color="r", lw=0.8, ls="--")
     a.set_xlim(end_ms, t_ms[-1] if len(t_ms) else end_ms + 1)
-    follow = pes_um[t_ms >= end_ms]
-    lim = max(0.2, float(np.nanmax(np.abs(follow[len(follow) // 4:]))) * 1.2) if follow.size > 4 else 1.0
+    follow = pes_nm[t_ms >= end_ms]
+    lim = max(0.2 * pitch * 1e9, float(np.nanmax(np.abs(follow[len(follow) // 4:]))) * 1.2) if follow.size > 4 \
+        else pitch * 1e9
     a.set_ylim(-lim, lim)
-    a.set(xlabel="t [ms]", ylabel="PES [um]", title="PES in track following (+/-10 % track pitch)")
+    a.set(xlabel="t [ms]", ylabel="PES [nm]", title="PES in track following (dashed: ±10 % of the track pitch)")
     a = ax[1, 0]
     a.plot(t_ms, rec.u * 1e3, lw=0.6)
     miss = pc["miss"][:n].astype(bool)
@@ -281,12 +282,19 @@ def plot_run(result, path: str | Path) -> Path:
     period_us = 1e6 / scn.rate_hz
     hi = max(period_us * 1.5, 1.0)
     bins = np.linspace(0, hi, 120)
-    a.hist(np.clip(rtt, 0, hi), bins=bins, alpha=0.7, label="round trip")
-    a.hist(np.clip(late, 0, hi), bins=bins, alpha=0.7, label="tick lateness")
-    a.axvline(period_us, color="k", lw=0.8, ls="--", label=f"period {period_us:.1f} us")
-    a.set_yscale("log")
+    shown = ((rtt, "round trip", "-"), (late, "tick lateness", "--")) if s["mode"] == "realtime" else \
+        ((rtt, "round trip", "-"),)             # lockstep has no clock: no tick lateness
+    for vals, lab, ls in shown:
+        if vals.size:
+            counts = np.histogram(np.clip(vals, 0, hi), bins=bins)[0].astype(float)
+            counts[counts <= 0] = np.nan          # an empty bin is a gap, not a line at zero
+            a.stairs(counts, bins, lw=1.3, ls=ls, label=lab)
+    a.axvline(period_us, color="k", lw=0.8, ls=":", label=f"period {period_us:.1f} µs")
+    a.set_ylim(bottom=0.7)
+    from hdd_core.output import readable_log_axis
+    readable_log_axis(a)
     tm = s["timing"]
-    a.set(xlabel="us (clipped at 1.5 periods)", ylabel="samples",
+    a.set(xlabel="µs (the last bin: 1.5 periods and more)", ylabel="periods",
           title=f"timing: {tm['deadline_misses']} misses of {tm['samples']} "
                 f"({100 * tm['miss_rate']:.2f} %)" if s["mode"] == "realtime" else "timing (lockstep)")
     a.legend()

@@ -108,8 +108,8 @@ def cmd_tolerance(args) -> int:
     if args.json:
         print_json(doc)
         return EXIT_OK
-    unit = {"delay": "T", "jitter": "us", "drop": ""}[kind]
-    print(f"{doc['controller']} on {scn.name}, plant {scn.plant.name}, {scn.rate_hz:.1f} Hz (T = {doc['period_us']:.2f} us), "
+    unit = {"delay": "T", "jitter": "µs", "drop": ""}[kind]
+    print(f"{doc['controller']} on {scn.name}, plant {scn.plant.name}, {scn.rate_hz:.1f} Hz (T = {doc['period_us']:.2f} µs), "
           f"{kind} tolerance, {len(values)} runs in one batch, seed {doc['seed']}")
     print(f"  loop      {margins_line(st.design)} (designed for a delay of {doc['design_delay_fraction']:g} T)")
     if source:
@@ -117,15 +117,18 @@ def cmd_tolerance(args) -> int:
     lim = doc["prediction"]["delay_periods"]
     print(f"  design    margins run out at a delay of {_f(lim['requirements_fail_at'], '.3f')} T, closed loop "
           f"unstable from {_f(lim['unstable_at'], '.3f')} T" + (
-              f" (jitter: {_f(doc['prediction']['jitter_us']['requirements_fail_at'], '.1f')} us / "
-              f"{_f(doc['prediction']['jitter_us']['unstable_at'], '.1f')} us on the worst-case delay, unstable at "
-              f"{_f(doc['prediction']['jitter_us_mean_delay']['unstable_at'], '.1f')} us on the mean delay)"
+              f" (jitter: {_f(doc['prediction']['jitter_us']['requirements_fail_at'], '.1f')} µs / "
+              f"{_f(doc['prediction']['jitter_us']['unstable_at'], '.1f')} µs on the worst-case delay, unstable at "
+              f"{_f(doc['prediction']['jitter_us_mean_delay']['unstable_at'], '.1f')} µs on the mean delay)"
               if kind == "jitter" else ""))
-    head = f"  {kind + (' [' + unit + ']' if unit else ''):>12} {'verdict':>7} {'3σ PES %':>9} {'e_M um':>9} {'settle ms':>9}"
+    head = f"  {kind + (' [' + unit + ']' if unit else ''):>12} {'verdict':>7} {'3σ PES':>9} {'e_M':>9} {'settle':>9}"
     if kind == "delay":
-        head += f" {'GM dB':>7} {'PM deg':>7} {'|S| dB':>7}"
+        head += f" {'GM':>7} {'PM':>7} {'|S|max':>7}"
     head += "  reason"
     print(head)
+    units = f"  {'':>12} {'':>7} {'[% pitch]':>9} {'[µm]':>9} {'[ms]':>9}" + (
+        f" {'[dB]':>7} {'[°]':>7} {'[dB]':>7}" if kind == "delay" else "")
+    print(units)
     for p in doc["points"]:
         line = (f"  {p['value']:12.4g} {p['verdict']:>7} {_f(p['three_sigma_pct_track'], '9.2f'):>9} "
                 f"{_f(None if p['e_M'] is None or not math.isfinite(p['e_M']) else p['e_M'] * 1e6, '9.4f'):>9} "

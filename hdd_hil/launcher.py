@@ -975,19 +975,28 @@ def verdict_text(doc: dict) -> str:
     return "PASS" if doc.get("verdict") == "pass" else f"FAIL: {doc.get('reason') or 'not stable'}"
 
 
+def indices_text(idx: dict) -> str:
+    """The six indices of Sec. IV.A in the field's units: the errors in µm, the currents in mA."""
+    def v(k, scale, unit):
+        x = idx.get(k)
+        return f"{_f(x * scale if x is not None else None, '{:.4g}')} {unit}".rstrip()
+    return (f"L2[e] {v('L2_e', 1e6, 'µm')}   e_M {v('e_M', 1e6, 'µm')}   e_F {v('e_F', 1e6, 'µm')}   "
+            f"L2[u] {v('L2_u', 1e3, 'mA')}   L2[Δu] {v('L2_du', 1e3, 'mA')}   c_u {v('c_u', 1.0, '')}")
+
+
 def pes_text(pes: dict) -> str:
     """3 sigma PES against the 10 % guideline, with the RRO / NRRO split when there is one."""
     if not pes.get("samples"):
         return "no settled track-following samples (see the verdict)"
     pct = pes.get("three_sigma_pct_track")
     met = pes.get("guideline_met")
-    s = (f"3 sigma {_f(1e3 * pes['three_sigma_um'] if pes.get('three_sigma_um') is not None else None, '{:.1f}')} nm "
+    s = (f"3σ {_f(1e3 * pes['three_sigma_um'] if pes.get('three_sigma_um') is not None else None, '{:.1f}')} nm "
          f"= {_f(pct, '{:.2f}')} % of the track pitch ("
          + ("meets" if met else "FAILS" if met is not None else "?") + " the 10 % guideline), "
          f"over {pes.get('samples', 0)} settled samples")
     if pes.get("rro_three_sigma_um") is not None and math.isfinite(pes.get("rro_three_sigma_um") or math.nan):
-        s += (f"; RRO 3 sigma {1e3 * pes['rro_three_sigma_um']:.1f} nm, NRRO {1e3 * pes['nrro_three_sigma_um']:.1f} nm"
-              f" over {pes.get('revolutions', 0)} rev")
+        s += (f"; RRO 3σ {1e3 * pes['rro_three_sigma_um']:.1f} nm, NRRO 3σ {1e3 * pes['nrro_three_sigma_um']:.1f} nm"
+              f" over {pes.get('revolutions', 0)} revolutions")
     elif pes.get("rro_note"):
         s += f"; {pes['rro_note']}"
     return s
@@ -1000,14 +1009,14 @@ def format_table(doc: dict) -> str:
     lines = [
         f"run       {doc['mode']}: {doc['controller']} on {doc['scenario']} at {doc['rate_hz']:g} Hz, "
         f"{t['samples']} of {d['n_steps']} samples: " + verdict_text(doc),
-        "indices   " + "  ".join(f"{k} {_f(idx.get(k), '{:.4g}')}" for k in ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")),
+        "indices   " + indices_text(idx),
     ]
     if pes:
         lines.append("PES       " + pes_text(pes))
     st = doc.get("settle_time_s")
     if st is not None and math.isfinite(st):
         lines.append(f"settle    {st * 1e3:.2f} ms from the seek's start to |PES| within 10 % of the track pitch for 1 ms")
-    lines.append(f"timing    {'[us]':<14}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>10}")
+    lines.append(f"timing    {'[µs]':<14}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>10}")
     for label, key in (("tick lateness", "tick_lateness_us"), ("round trip", "round_trip_us"),
                        ("compute", "compute_us")):
         s = t[key]
@@ -1040,11 +1049,11 @@ def format_table(doc: dict) -> str:
     if d.get("wire"):
         w = d["wire"].get("plant") or d["wire"].get("controller") or {}
         lines.append(f"wire      {w.get('description', w.get('spec'))}: {w.get('frames', 0)} frames on the plant's "
-                     f"model of it, longest queue wait {_f(w.get('max_queue_wait_us'))} us")
+                     f"model of it, longest queue wait {_f(w.get('max_queue_wait_us'))} µs")
     if d.get("inject_delay"):
         ij = d["inject_delay"]
-        lines.append(f"injected  {ij['description']} before each command (p50 {_f(ij['injected_us']['p50'])} us, "
-                     f"max {_f(ij['injected_us']['max'])} us)")
+        lines.append(f"injected  {ij['description']} before each command (p50 {_f(ij['injected_us']['p50'])} µs, "
+                     f"max {_f(ij['injected_us']['max'])} µs)")
     if d.get("bus_log"):
         bl = d["bus_log"]
         lines.append(f"bus log   {bl['frames']} frames written to {bl['path']}"
@@ -1058,14 +1067,14 @@ def _telemetry_lines(tm: dict) -> list[str]:
     def node(name: str) -> str:
         v = per.get(name)
         c = call.get(name) or {}
-        return (f"{name} {_f(v / 1000 if v is not None else None, '{:.2f}')} us"
+        return (f"{name} {_f(v / 1000 if v is not None else None, '{:.2f}')} µs"
                 f" (p99 {_f(c.get('p99'))}, max {_f(c.get('max'))})")
     side = tm.get("sidecar_cpu_s") or {}
     how = ("blocks built and sent inside the loops" if tm.get("offload") == "inline" else
            "blocks built and sent by the sidecars: "
            + ", ".join(f"{k} {_f(v, '{:.2f}')} s CPU" for k, v in side.items()))
     lines = [f"telemetry rig {tm['rig']}: {node('plant')}, {node('controller')} per sample in the loop "
-             f"(target <= {tm['target_ns_per_sample'] / 1000:g} us amortised)",
+             f"(target <= {tm['target_ns_per_sample'] / 1000:g} µs amortised)",
              f"          {tm['blocks']} blocks, {tm['put_errors']} put errors; {how}"]
     if tm.get("recorder") is not None:
         what = tm["recording"] or "(no file)"

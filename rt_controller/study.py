@@ -184,26 +184,39 @@ def _plt():
     return plt
 
 
+#: the estimates in the field's units, one current unit (mA) for the whole family:
+#: (label, scale from the SI value)
+_THETA = (("Ĵ [mA·s²/m]", 1e3), ("B̂ [mA·s/m]", 1e3), ("Â_f [mA]", 1e3), ("d̂_n [mA]", 1e3))
+
+
 def plot_record(scn, rec: Record, path: str, title: str | None = None) -> None:
-    """Four panels of one run: position vs reference, error, current, estimates."""
+    """Five panels of one run: position vs reference [tracks], error [µm], current [mA], the
+    estimates of J and B relative to their design values, the force-like estimates [mA]."""
     plt = _plt()
-    fig, ax = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    fig, ax = plt.subplots(5, 1, figsize=(9, 11.5), sharex=True)
     t = rec.t * 1e3
-    ax[0].plot(t, rec.y_m / scn.plant.track_pitch_m, label="measured y")
+    ax[0].plot(t, rec.y_m / scn.plant.track_pitch_m, label="measured y_m")
     ax[0].plot(t, rec.y_d / scn.plant.track_pitch_m, "--", label="reference y_d")
     ax[0].set_ylabel("position [tracks]")
     ax[0].legend(fontsize=8)
     ax[1].plot(t, rec.e * 1e6)
-    ax[1].axhline(0.1 * scn.plant.track_pitch_m * 1e6, color="gray", lw=0.5)
-    ax[1].axhline(-0.1 * scn.plant.track_pitch_m * 1e6, color="gray", lw=0.5)
-    ax[1].set_ylabel("e = y - y_d [um]")
+    for sgn in (1, -1):
+        ax[1].axhline(sgn * 0.1 * scn.plant.track_pitch_m * 1e6, color="gray", lw=0.6, ls=":",
+                      label="±10 % of the track pitch" if sgn > 0 else None)
+    ax[1].set_ylabel("e = y_m − y_d [µm]")
+    ax[1].legend(fontsize=8)
     ax[2].plot(t, rec.u * 1e3)
     ax[2].set_ylabel("u [mA]")
-    for i, lab in enumerate(("J^ [uA s^2/m]", "B^ [uA s/m]", "A_f^ [uA]", "d_n^ [uA]")):
-        ax[3].plot(t, rec.theta[:, i] * 1e6, label=lab)
-    ax[3].set_ylabel("theta^ (x 1e6)")
-    ax[3].legend(fontsize=7, ncol=4)
-    ax[3].set_xlabel("time [ms]")
+    for i, (lab, ls) in enumerate((("Ĵ / Ĵ(0)", "-"), ("B̂ / B̂(0)", "--"))):
+        ref = float(rec.theta[0, i]) or 1.0          # the initial estimates: the design's values
+        ax[3].plot(t, rec.theta[:, i] / ref, ls=ls, label=lab)
+    ax[3].set_ylabel("relative to the start")
+    ax[3].legend(fontsize=8, ncol=2)
+    for i in (2, 3):
+        ax[4].plot(t, rec.theta[:, i] * 1e3, ls="-" if i == 2 else "--", label=_THETA[i][0].split(" [")[0])
+    ax[4].set_ylabel("force-like estimates [mA]")
+    ax[4].legend(fontsize=8, ncol=2)
+    ax[4].set_xlabel("time [ms]")
     ax[0].set_title(title or f"{rec.meta['controller']} on {scn.name}" + (" (diverged)" if rec.diverged else ""))
     for a in ax:
         a.grid(alpha=0.3)
@@ -212,10 +225,20 @@ def plot_record(scn, rec: Record, path: str, title: str | None = None) -> None:
     plt.close(fig)
 
 
-def _overlay(recs, sname, ctrls, key, ylabel, scale, path, title, tracks=False, window_s=None, band=False):
+_STYLES = [("-", 1.4, 0.9), ("--", 1.0, 1.0), (":", 1.2, 1.0), ("-.", 1.0, 0.9)]
+
+
+def _overlay(recs, sname, ctrls, key, ylabel, scale, path, title, tracks=False, window_s=None, band=False,
+             t_from_s=None, diff=True):
+    """The curves of several controllers on one axis and, below (``diff``), each one's
+    difference from the first: curves that lie on top of each other stay readable."""
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(9, 4.5))
-    styles = [("-", 1.4, 0.9), ("--", 1.0, 1.0), (":", 1.2, 1.0), ("-.", 1.0, 0.9)]   # overlapping curves stay visible
+    have = [c for c in ctrls if (sname, c) in recs]
+    two = diff and len(have) > 1
+    fig, axes = plt.subplots(2 if two else 1, 1, figsize=(9, 6.5 if two else 4.5), sharex=True, squeeze=False,
+                             gridspec_kw={"height_ratios": [2, 1]} if two else None)
+    ax = axes[0, 0]
+    base = None
     for j, c in enumerate(ctrls):
         if (sname, c) not in recs:
             continue
@@ -223,18 +246,66 @@ def _overlay(recs, sname, ctrls, key, ylabel, scale, path, title, tracks=False, 
         v = getattr(rec, key)
         if tracks:
             v = v / scn.plant.track_pitch_m
-        ls, lw, alpha = styles[j % len(styles)]
-        sel = slice(None) if window_s is None else (rec.t >= rec.t[-1] - window_s)
-        ax.plot(rec.t[sel] * 1e3, v[sel] * scale, ls=ls, lw=lw, alpha=alpha,
-                label=rec.meta["controller"] + (" (diverged)" if rec.diverged else ""))
+        ls, lw, alpha = _STYLES[j % len(_STYLES)]
+        sel = np.ones(rec.t.size, dtype=bool) if window_s is None else (rec.t >= rec.t[-1] - window_s)
+        if t_from_s is not None:
+            sel &= rec.t >= t_from_s
+        name = rec.meta["controller"] + (" (diverged)" if rec.diverged else "")
+        ax.plot(rec.t[sel] * 1e3, v[sel] * scale, ls=ls, lw=lw, alpha=alpha, color=f"C{j}", label=name)
+        if two:
+            if base is None:
+                base = (rec.meta["controller"], v * scale)
+            elif base[1].shape == v.shape:
+                axes[1, 0].plot(rec.t[sel] * 1e3, (v * scale - base[1])[sel], ls=ls, lw=lw, color=f"C{j}",
+                                label=f"{name} − {base[0]}")
         if band and j == 0:
             for sgn in (1, -1):
                 ax.axhline(sgn * 0.1 * scn.plant.track_pitch_m * scale, color="gray", lw=0.7, ls=":")
-    ax.set_xlabel("time [ms]")
+    axes[-1, 0].set_xlabel("time [ms]")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    for a in axes[:, 0]:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    if two:
+        axes[1, 0].set_ylabel("difference" + (" [" + ylabel.rsplit("[", 1)[1] if "[" in ylabel else ""))
+        axes[1, 0].axhline(0.0, color="0.6", lw=0.6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _stacked(recs, sname, ctrls, key, ylabel, scale, path, title, window_s=None, band=False):
+    """One panel per controller on the same scale, then their difference (fig. 11: the
+    runout responses of ARC and IDCARC are within a few nm of each other)."""
+    plt = _plt()
+    have = [c for c in ctrls if (sname, c) in recs]
+    fig, axes = plt.subplots(len(have) + 1, 1, figsize=(9, 2.3 * (len(have) + 1) + 0.6), sharex=True)
+    vals = []
+    for j, c in enumerate(have):
+        scn, rec = recs[(sname, c)]
+        sel = slice(None) if window_s is None else (rec.t >= rec.t[-1] - window_s)
+        v = getattr(rec, key) * scale
+        vals.append((rec.meta["controller"], rec.t[sel] * 1e3, v[sel]))
+        axes[j].plot(rec.t[sel] * 1e3, v[sel], lw=0.9, color=f"C{j}", label=rec.meta["controller"])
+        if band:
+            for sgn in (1, -1):
+                axes[j].axhline(sgn * 0.1 * scn.plant.track_pitch_m * scale, color="gray", lw=0.7, ls=":",
+                                label="±10 % of the track pitch" if sgn > 0 else None)
+        axes[j].set_ylabel(ylabel)
+    lim = max(abs(x) for a in axes[:-1] for x in a.get_ylim())
+    for a in axes[:-1]:
+        a.set_ylim(-lim, lim)
+    if len(vals) > 1 and vals[0][2].shape == vals[1][2].shape:
+        d = vals[1][2] - vals[0][2]
+        axes[-1].plot(vals[1][1], d, lw=0.8, color="k", label=f"{vals[1][0]} − {vals[0][0]}")
+        axes[-1].axhline(0.0, color="0.6", lw=0.6)
+    axes[-1].set_ylabel("difference" + (" [" + ylabel.rsplit("[", 1)[1] if "[" in ylabel else ""))
+    axes[-1].set_xlabel("time [ms]")
+    axes[0].set_title(title)
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -245,12 +316,13 @@ def _estimates(recs, sname, c, path, title):
     scn, rec = recs[(sname, c)]
     fig, ax = plt.subplots(4, 1, figsize=(9, 8), sharex=True)
     lo, hi = scn.plant.design.theta_min, scn.plant.design.theta_max
-    for i, lab in enumerate(("theta1 = J [A s^2/m]", "theta2 = B [A s/m]", "theta3 = A_f [A]", "theta4 = d_n [A]")):
-        ax[i].plot(rec.t * 1e3, rec.theta[:, i], lw=1)
-        ax[i].axhline(lo[i], color="gray", ls=":", lw=0.7)
-        ax[i].axhline(hi[i], color="gray", ls=":", lw=0.7)
-        ax[i].set_ylabel(lab, fontsize=8)
+    for i, (lab, sc) in enumerate(_THETA):
+        ax[i].plot(rec.t * 1e3, rec.theta[:, i] * sc, lw=1, label="estimate")
+        ax[i].axhline(lo[i] * sc, color="gray", ls=":", lw=0.7, label="projection bounds")
+        ax[i].axhline(hi[i] * sc, color="gray", ls=":", lw=0.7)
+        ax[i].set_ylabel(lab, fontsize=9)
         ax[i].grid(alpha=0.3)
+    ax[0].legend(fontsize=8, loc="right")
     ax[-1].set_xlabel("time [ms]")
     ax[0].set_title(title)
     fig.tight_layout()
@@ -269,7 +341,7 @@ def study_plots(recs: dict, out: Path) -> list[str]:
         return str(out / name)
 
     if any(("set2", c) in recs for c in adaptive):
-        _overlay(recs, "set2", adaptive, "e", "e = y_m - y_d [µm]", 1e6, add("fig6_tracking_error_set2.png"),
+        _overlay(recs, "set2", adaptive, "e", "e = y_m − y_d [µm]", 1e6, add("fig6_tracking_error_set2.png"),
                  "Tracking error, Set 2 (cf. Fig. 6)")
         _overlay(recs, "set2", adaptive, "u", "u [mA]", 1e3, add("fig7_control_effort_set2.png"),
                  "Control effort, Set 2 (cf. Fig. 7)")
@@ -283,12 +355,13 @@ def study_plots(recs: dict, out: Path) -> list[str]:
                  "2600-track seek and following: IDCARC vs PTOS/MSC (cf. Fig. 10)", tracks=True)
     if ("runout", "arc") in recs:
         scn_r = recs[("runout", "arc")][0]
-        _overlay(recs, "runout", ("arc", "idcarc"), "e", "e = y_m - y_d [µm]", 1e6, add("fig11_runout_arc_vs_idcarc.png"),
-                 "Runout response, ARC vs IDCARC, the last 2 revolutions (cf. Fig. 11; dotted: ±10 % of the pitch)",
+        _stacked(recs, "runout", ("arc", "idcarc"), "e", "e [nm]", 1e9, add("fig11_runout_arc_vs_idcarc.png"),
+                 "Runout response, ARC and IDCARC, the last 2 revolutions (cf. Fig. 11)",
                  window_s=2.0 / scn_r.plant.spindle_hz, band=True)
     if any(("large-disturbance", c) in recs for c in adaptive):
-        _overlay(recs, "large-disturbance", adaptive + ("msc",), "e", "e = y_m - y_d [µm]", 1e6, add("large_disturbance_error.png"),
-                 "Large disturbance (a 5 mA step force at 10 ms)")
+        _overlay(recs, "large-disturbance", adaptive + ("msc",), "e", "e = y_m − y_d [µm]", 1e6, add("large_disturbance_error.png"),
+                 "Large disturbance: the step force at 10 ms (5 mA on the drive), from 9 ms",
+                 t_from_s=9e-3, diff=False)
     return files
 
 

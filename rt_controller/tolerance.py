@@ -199,11 +199,12 @@ def plot(doc: dict, path: str) -> None:
                     for p in doc["points"]], float)
     em = np.array([np.nan if p["e_M"] is None else p["e_M"] * 1e6 for p in doc["points"]], float)
     ok = np.array([p["verdict"] == "pass" for p in doc["points"]])
-    xlabel = {"delay": "command delay [periods T]", "jitter": "arrival jitter J [us] (U(0, J) on the design delay)",
+    xlabel = {"delay": "command delay [periods T]", "jitter": "arrival jitter J [µs] (U(0, J) on the design delay)",
               "drop": "lost commands [fraction]"}[kind]
     import matplotlib.transforms as mtr
 
     rows = 3 if kind == "delay" else 2
+    axes_log = []
     fig, axes = plt.subplots(rows, 1, figsize=(8, 3.2 * rows + 0.6), sharex=True)
     for ax, yv, ylab in ((axes[0], pes, "3σ PES [% of track pitch]"), (axes[1], em, "e_M [µm]")):
         ax.plot(x, yv, "-", color="0.6", lw=1)
@@ -214,20 +215,25 @@ def plot(doc: dict, path: str) -> None:
         ax.set_ylabel(ylab)
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
+        axes_log.append(ax)
     if kind == "delay":
         ax = axes[2]
         gm = np.array([p["predicted"]["gain_margin_db"] if p["predicted"]["closed_loop_stable"] else np.nan
                        for p in doc["points"]], float)
         pm = np.array([p["predicted"]["phase_margin_deg"] if p["predicted"]["closed_loop_stable"] else np.nan
                        for p in doc["points"]], float)
-        ax.plot(x, pm, "s-", color="tab:blue", ms=4, label="design: PM [deg] (30 required)")
-        ax.plot(x, gm * 5, "^-", color="tab:brown", ms=4, label="design: GM x 5 [dB] (6 required)")
+        ax.plot(x, pm, "s-", color="tab:blue", ms=4, label="design: PM (30° required)")
         ax.axhline(30.0, color="tab:blue", ls=":", lw=1)
-        ax.axhline(30.0, color="tab:brown", ls=":", lw=0.5)
         ax.axhline(0.0, color="k", lw=0.5)
-        ax.set_ylabel("predicted margins")
+        ax.set_ylabel("predicted PM [°]", color="tab:blue")
         ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8, loc="upper right")
+        ax2 = ax.twinx()                  # one unit per axis: dB on its own
+        ax2.plot(x, gm, "^-", color="tab:brown", ms=4, label="design: GM (6 dB required)")
+        ax2.axhline(6.0, color="tab:brown", ls=":", lw=1)
+        ax2.set_ylabel("predicted GM [dB]", color="tab:brown")
+        h1, l1 = ax.get_legend_handles_labels()
+        h2, l2 = ax2.get_legend_handles_labels()
+        ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="upper right")
     axes[0].axhline(10.0, color="k", ls=":", lw=1, label="10 % guideline")
     pred = doc["prediction"]
     lim = pred.get("jitter_us") if kind == "jitter" else pred["delay_periods"] if kind == "delay" else {}
@@ -250,6 +256,10 @@ def plot(doc: dict, path: str) -> None:
             ax.axvline(doc["design_delay_fraction"], color="0.3", ls="-.", lw=1,
                        label="design delay" if ax is axes[0] else None)
     axes[0].legend(fontsize=8, loc="upper left")
+    from hdd_core.output import readable_log_axis
+
+    for ax in axes_log:
+        readable_log_axis(ax)
     axes[-1].set_xlabel(xlabel)
     axes[0].set_title(f"{doc['controller'].upper()} on {doc['plant']}, {doc['scenario']} at {doc['rate_hz']:.0f} Hz: "
                       f"{kind} tolerance", fontsize=10)

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from hdd_core.errors import UserError
+from hdd_core.output import readable_log_axis
 
 from . import layout
 
@@ -454,46 +455,63 @@ def _label(doc: dict) -> str:
 
 
 def plot_pes(rds: list, docs: list, path: Path) -> None:
+    """PES (one panel per recording, the same scale: overlaid noise hides one under the
+    other), position against the reference, and the current; nm, µm, mA, ms."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    for rd, doc in zip(rds, docs):
+    n = len(rds)
+    fig, axes = plt.subplots(n + 2, 1, figsize=(10, 2.4 * (n + 2)), sharex=True)
+    colors = ("C0", "C3", "C2", "C1")
+    rd0 = rds[0]
+    pitch = float(_meta(rd0).get("track_pitch_m") or 1e-6)
+    for j, (rd, doc) in enumerate(zip(rds, docs)):
         lab = _label(doc)
         plant = rd.streams.get(("plant", "plant"))
         ctrl = rd.streams.get(("controller", "controller"))
         per = _period(rd, _meta(rd)) or 1.0
+        c = colors[j % len(colors)]
+        ax = axes[j]
         if plant is not None and "pes" in plant.x:
             ok = plant.valid["pes"]
-            axes[0].plot(plant.k[ok] * per, plant.x["pes"][ok] * 1e9, lw=0.7, label=lab)
-            if "reference" in plant.x and "measured_position" in plant.x:
-                axes[1].plot(plant.k * per, plant.x["measured_position"] * 1e6, lw=0.7, label=f"position, {lab}")
+            p3 = (doc.get("pes") or {}).get("three_sigma_um")
+            ax.plot(plant.k[ok] * per * 1e3, plant.x["pes"][ok] * 1e9, lw=0.6, color=c,
+                    label=lab + (f": 3σ {p3 * 1e3:.1f} nm" if p3 is not None and math.isfinite(p3) else ""))
+            if "measured_position" in plant.x:
+                axes[n].plot(plant.k * per * 1e3, plant.x["measured_position"] * 1e6, lw=0.7, color=c,
+                             ls="-" if j == 0 else "--", label=f"position, {lab}")
+        for sgn in (1, -1):
+            ax.axhline(sgn * 0.1 * pitch * 1e9, color="0.5", ls="--", lw=0.8,
+                       label="±10 % of the track pitch" if sgn > 0 else None)
+        ax.set_ylabel("PES [nm]")
         if ctrl is not None and "current" in ctrl.x:
             ok = ctrl.valid["current"]
-            axes[2].plot(ctrl.k[ok] * per, ctrl.x["current"][ok], lw=0.7, label=lab)
-    rd0 = rds[0]
+            axes[n + 1].plot(ctrl.k[ok] * per * 1e3, ctrl.x["current"][ok] * 1e3, lw=0.6, color=c,
+                             alpha=1.0 if j == 0 else 0.7, label=lab)
+    if n > 1:                            # the same PES scale in every panel
+        lim = max(abs(v) for ax in axes[:n] for v in ax.get_ylim())
+        for ax in axes[:n]:
+            ax.set_ylim(-lim, lim)
     plant0 = rd0.streams.get(("plant", "plant"))
-    pitch = float(_meta(rd0).get("track_pitch_m") or 1e-6)
-    axes[0].axhline(0.1 * pitch * 1e9, color="0.5", ls="--", lw=0.8, label="+/-10 % track pitch")
-    axes[0].axhline(-0.1 * pitch * 1e9, color="0.5", ls="--", lw=0.8)
     if plant0 is not None and "reference" in plant0.x:
         per0 = _period(rd0, _meta(rd0)) or 1.0
-        axes[1].plot(plant0.k * per0, plant0.x["reference"] * 1e6, "k--", lw=0.8, label="reference")
-    axes[0].set_ylabel("PES [nm]")
-    axes[1].set_ylabel("position [um]")
-    axes[2].set_ylabel("current [A]")
-    axes[2].set_xlabel("servo time [s]")
+        axes[n].plot(plant0.k * per0 * 1e3, plant0.x["reference"] * 1e6, "k:", lw=1.0, label="reference")
+    axes[n].set_ylabel("position [µm]")
+    axes[n + 1].set_ylabel("current [mA]")
+    axes[n + 1].set_xlabel("servo time [ms]")
     for ax in axes:
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7, loc="upper right")
-    axes[0].set_title("PES, reference vs position, current")
+    axes[0].set_title("Position error (PES), position against the reference, coil current")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def plot_timing(docs: list, path: Path) -> bool:
+    """Histograms of tick lateness, round trip and compute time in 10 µs bins (the last one
+    everything from 500 µs), counts on a log scale; empty bins are not drawn."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -502,52 +520,116 @@ def plot_timing(docs: list, path: Path) -> bool:
     panels = sorted(set(panels))
     if not panels:
         return False
-    fig, axes = plt.subplots(len(panels), 1, figsize=(9, 2.2 * len(panels)), squeeze=False)
+    fig, axes = plt.subplots(len(panels), 1, figsize=(9, 2.4 * len(panels)), squeeze=False)
     for ax, (node, ch) in zip(axes[:, 0], panels):
-        for doc in docs:
+        for j, doc in enumerate(docs):
             d = doc["timing"].get(node, {}).get(ch)
             if not d:
                 continue
             edges = np.array([float(e) for e in d["hist"]["edges_us"][:-1]] + [510.0])
-            ax.stairs(np.maximum(d["hist"]["counts"], 0.8), edges, label=f"{_label(doc)}: p99 {d['p99_us']:.1f} us")
-        ax.set_yscale("log")
-        ax.set_ylabel("count")
-        ax.set_title(f"{node}: {ch} [us] (last bin: >= 500 us)", fontsize=9)
+            counts = np.asarray(d["hist"]["counts"], dtype=float)
+            counts[counts <= 0] = np.nan          # no line at zero: an empty bin is a gap
+            ax.stairs(counts, edges, lw=1.4 if j == 0 else 1.1, ls="-" if j == 0 else "--",
+                      label=f"{_label(doc)}: p50 {d['p50_us']:.1f} µs, p99 {d['p99_us']:.1f} µs, "
+                            f"max {d['max_us']:.0f} µs")
+        ax.set_ylim(bottom=0.7)
+        readable_log_axis(ax)
+        ax.set_xlim(-5, 515)
+        ax.set_ylabel("periods")
+        ax.set_title(f"{node}: {ch.replace('_', ' ')} (last bin: 500 µs and more)", fontsize=9)
         ax.legend(fontsize=7)
         ax.grid(True, alpha=0.3)
-    axes[-1, 0].set_xlabel("microseconds")
+    axes[-1, 0].set_xlabel("µs")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return True
 
 
+def _num(v, scale=1.0, spec=".4g") -> str:
+    try:
+        f = float(v) * scale
+    except (TypeError, ValueError):
+        return "-"
+    return format(f, spec) if math.isfinite(f) else "-"
+
+
+def _settle_text(d: dict) -> str:
+    stt = d.get("settle_time_s")
+    if stt is not None and math.isfinite(float(stt)):
+        return f"{float(stt) * 1e3:.2f} ms from the seek's start"
+    if (d.get("checks") or {}).get("settle_times_s") == []:
+        return "no seek (track following only)"
+    return "not settled"
+
+
+def _verdict_text(d: dict) -> str:
+    return "pass" if d.get("verdict") == "pass" else f"FAIL: {d.get('reason') or 'not stable'}"
+
+
+def _how(d: dict) -> str:
+    a = d.get("analysis") or ""
+    if a.startswith("simulate.summarize"):
+        return f"judged as `hdd-hil simulate` judges scenario {d.get('scenario')!r}" + a.partition("'")[2].partition("'")[2]
+    return a
+
+
+#: (label, unit, key, scale) of the indices (Sec. IV.A) in the report
+_INDEX_ROWS = (("L2[e]", "µm", "L2_e", 1e6), ("e_M", "µm", "e_M", 1e6), ("e_F (last 1 ms)", "µm", "e_F", 1e6),
+               ("L2[u]", "mA", "L2_u", 1e3), ("L2[Δu]", "mA", "L2_du", 1e3), ("c_u = L2[Δu] / L2[u]", "-", "c_u", 1.0))
+
+
 def markdown(docs: list, figures: list) -> str:
     cols = [_label(d) for d in docs]
-    out = ["# Recording review", ""]
-    for d in docs:
-        out.append(f"- `{d['recording']}` rig `{d['rig']}`: controller **{d.get('controller')}**, scenario "
-                   f"**{d.get('scenario')}**, stable {d.get('stable')}, {d.get('samples_analysed')} samples analysed "
-                   f"({d['analysis']}); recording complete: {d.get('complete')}")
-    out += ["", "## Performance indices", "", "| index | unit | " + " | ".join(cols) + " |",
-            "|---|---|" + "---|" * len(cols)]
-    for k in INDEX_KEYS:
-        out.append(f"| {k} | {docs[0]['units'].get(k, '')} | " + " | ".join(_fmt(d["indices"].get(k)) for d in docs) + " |")
-    out += ["", "## PES statistics", "", "| statistic | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
-    for k in PES_KEYS:
-        out.append(f"| {k} | " + " | ".join(_fmt(d["pes"].get(k)) for d in docs) + " |")
-    out.append("| settle_time_s | " + " | ".join(_fmt(d.get("settle_time_s")) for d in docs) + " |")
-    out += ["", "## Timing", "", "| node / signal | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    head = "| | " + " | ".join(cols) + " |"
+    rule = "|---|" + "---|" * len(cols)
+
+    def row(name, cells):
+        return f"| {name} | " + " | ".join(cells) + " |"
+
+    out = ["# Recording review", "", head, rule,
+           row("verdict", [f"**{_verdict_text(d)}**" for d in docs]),
+           row("settle time (\\|PES\\| within 10 % of the pitch for 1 ms)", [_settle_text(d) for d in docs]),
+           row("controller, scenario", [f"{d.get('controller') or '?'}, {d.get('scenario') or '?'}" for d in docs]),
+           row("samples analysed", [f"{d.get('samples_analysed')} ({_how(d)})" for d in docs]),
+           row("recording", [("complete" if d.get("complete") else "NOT complete" if d.get("complete") is False
+                              else "no recorder report") + f", {len(d['gaps'])} gap(s); rig {d['rig']}" for d in docs])]
+    out += ["", "## Performance indices (the paper's Sec. IV.A, over the whole run)", "",
+            "| index | unit | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    for name, unit, k, sc in _INDEX_ROWS:
+        out.append(f"| {name} | {unit} | " + " | ".join(_num(d["indices"].get(k), sc) for d in docs) + " |")
+
+    out += ["", "## Position error in track following (the settled samples)", "",
+            "| | unit | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    p = [d.get("pes") or {} for d in docs]
+    out.append("| 3σ PES | nm | " + " | ".join(_num(x.get("three_sigma_um"), 1e3, ".1f") for x in p) + " |")
+    out.append("| 3σ PES | % of track pitch | " + " | ".join(_num(x.get("three_sigma_pct_track"), 1, ".2f") for x in p) + " |")
+    out.append("| 10 % guideline | | " + " | ".join("met" if x.get("guideline_met") else "not met"
+                                                   if x.get("guideline_met") is not None else "-" for x in p) + " |")
+    out.append("| mean | nm | " + " | ".join(_num(x.get("mean_um"), 1e3, ".2f") for x in p) + " |")
+    for lab, k in (("RRO 3σ", "rro_three_sigma_um"), ("NRRO 3σ", "nrro_three_sigma_um")):
+        cells = []
+        for x in p:
+            v = x.get(k)
+            if v is not None and math.isfinite(float(v)):
+                cells.append(f"{float(v) * 1e3:.1f} (over {x.get('revolutions')} revolutions)")
+            else:
+                cells.append("not split" + (f": {x['rro_note'].removeprefix('RRO/NRRO not split: ')}"
+                                            if x.get("rro_note") else ""))
+        out.append(f"| {lab} | nm | " + " | ".join(cells) + " |")
+    out.append("| settled samples | | " + " | ".join(str(x.get("samples", "-")) for x in p) + " |")
+
+    out += ["", "## Timing (µs; p50 / p99 / max)", "", "| node: signal | " + " | ".join(cols) + " |", rule]
     rows = sorted({(n, c) for d in docs for n, t in d["timing"].items() for c in t if c in TIMING_CHANNELS})
     for n, c in rows:
         cells = []
         for d in docs:
-            s = d["timing"].get(n, {}).get(c)
-            cells.append("-" if not s else f"p50 {s['p50_us']:.1f} / p99 {s['p99_us']:.1f} / max {s['max_us']:.1f} us")
-        out.append(f"| {n} {c} | " + " | ".join(cells) + " |")
-    for n in sorted({n for d in docs for n in d["timing"]}):
-        out.append(f"| {n} deadline misses | " + " | ".join(str(d["timing"].get(n, {}).get("deadline_misses", "-"))
-                                                           for d in docs) + " |")
+            s_ = d["timing"].get(n, {}).get(c)
+            cells.append("-" if not s_ else f"{s_['p50_us']:.1f} / {s_['p99_us']:.1f} / {s_['max_us']:.1f}")
+        out.append(f"| {n}: {c.replace('_', ' ')} | " + " | ".join(cells) + " |")
+    misses = [d["timing"].get("plant", {}).get("deadline_misses") for d in docs]
+    if any(m is not None for m in misses):
+        out.append("| deadline misses (plant clock) | " + " | ".join("-" if m is None else str(m) for m in misses) + " |")
     out += ["", "## Completeness", ""]
     for d in docs:
         tot_rx = sum(v["received"] for v in d["samples"].values())

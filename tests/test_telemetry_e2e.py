@@ -170,7 +170,7 @@ def test_review_vs_side_by_side(runs, tmp_path):
     d = doc["b_minus_a"]["indices"]["L2_e"]
     assert d == pytest.approx(doc["b"]["indices"]["L2_e"] - doc["a"]["indices"]["L2_e"])
     md = (rep / "report.md").read_text()
-    assert "idcarc" in md.lower() and "| arc /" in md.lower() and "| L2_e |" in md
+    assert "idcarc" in md.lower() and "| arc /" in md.lower() and "| L2[e] | µm |" in md and "verdict" in md
     for png in ("pes_vs.png", "timing_vs.png"):
         from matplotlib.image import imread
         img = imread(rep / png)
