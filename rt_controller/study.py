@@ -300,6 +300,9 @@ def _stacked(recs, sname, ctrls, key, ylabel, scale, path, title, window_s=None,
         d = vals[1][2] - vals[0][2]
         axes[-1].plot(vals[1][1], d, lw=0.8, color="k", label=f"{vals[1][0]} − {vals[0][0]}")
         axes[-1].axhline(0.0, color="0.6", lw=0.6)
+        if not np.any(d):
+            axes[-1].text(0.5, 0.5, "identical: the difference is 0 at every sample", ha="center", va="center",
+                          transform=axes[-1].transAxes, fontsize=10)
     axes[-1].set_ylabel("difference" + (" [" + ylabel.rsplit("[", 1)[1] if "[" in ylabel else ""))
     axes[-1].set_xlabel("time [ms]")
     axes[0].set_title(title)
@@ -360,7 +363,7 @@ def study_plots(recs: dict, out: Path) -> list[str]:
                  window_s=2.0 / scn_r.plant.spindle_hz, band=True)
     if any(("large-disturbance", c) in recs for c in adaptive):
         _overlay(recs, "large-disturbance", adaptive + ("msc",), "e", "e = y_m − y_d [µm]", 1e6, add("large_disturbance_error.png"),
-                 "Large disturbance: the step force at 10 ms (5 mA on the drive), from 9 ms",
+                 "Large disturbance: the step force at 10 ms (10x Set 2's), from 9 ms",
                  t_from_s=9e-3, diff=False)
     return files
 
