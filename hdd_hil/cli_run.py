@@ -35,7 +35,8 @@ def register(sub) -> None:
                                                  "INTERFACE:CHANNEL (default auto; on the host-local bus each "
                                                  "run gets a free port of its own unless PORT is named)")
     p.add_argument("--duration", type=_duration, metavar="S", help="run length (default: the scenario's; at most 3600)")
-    p.add_argument("--bus-log", metavar="FILE", help="record every frame (.log candump, .blf, .asc)")
+    p.add_argument("--bus-log", metavar="FILE", help="record every frame, in any format python-can writes and reads: .log (candump), "
+                        ".asc, .blf, .trc, .csv, .db, .mf4 (needs asammdf), .log.gz/.trc.gz/.csv.gz")
     p.add_argument("--seed", type=_seed, help="plant noise seed (default: the scenario's)")
     p.add_argument("--plant", help="plant file or shipped name (default: the scenario's)")
     p.add_argument("--rt", action="store_true", help="ask for SCHED_FIFO for the sleeping phases (warns when refused)")
@@ -61,7 +62,7 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("replay", help="feed a bus log's position stream to a controller offline",
-                       description="Read the PositionSample frames of a bus log (.log/.blf/.asc), step the "
+                       description="Read the PositionSample frames of a bus log (any format python-can reads), step the "
                                    "controller on them offline and compare its commands with the logged ones.")
     p.add_argument("file", help="bus log written by `hdd-hil run --bus-log` (or any tool)")
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")

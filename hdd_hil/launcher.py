@@ -38,7 +38,7 @@ import numpy as np
 
 from bridge import codec
 from bridge.bus import BusChoice, open_bus
-from bridge.buslog import open_bus_log
+from bridge.buslog import channel_name, open_bus_log
 from bridge import rtnode
 from hdd_core.errors import UserError
 from hdd_core.rt import child_env, summarize_us
@@ -529,9 +529,9 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
         report = _finish_recorder(recorder, nodes, tel, quick=interrupted is not None)
     n_logged = None
     if req.bus_log and frames is not None:
-        with open_bus_log(req.bus_log) as w:
+        with open_bus_log(req.bus_log, channel=channel_name(choice.interface, choice.channel)) as w:
             for m in frames:
-                m.channel = None
+                m.channel = None         # the writer's: the bus this run used
                 w(m)
         n_logged = len(frames)
     failures = [f"{n.name} {n.describe_exit()}" for n in nodes.values() if n.proc.returncode != 0]

@@ -32,7 +32,8 @@ from rt_controller import timing as tm
 
 from hdd_core.errors import UserError
 
-BUS_LOG_SUFFIXES = (".log", ".blf", ".asc")
+from bridge.buslog import SUFFIXES as BUS_LOG_SUFFIXES
+from bridge.buslog import is_bus_log
 
 
 def _fit(sch: tm.Schedule, n: int, delay: float) -> tuple[tm.Schedule, int, int]:
@@ -131,7 +132,7 @@ def load_timing(path: str | Path, scn) -> tuple[tm.Schedule, dict]:
         rows = int(meta.get("n_run", len(cols["applied_seq"])))
         sch = tm.from_plant_records(cols, rows, f"{p.name} (plant records)")
         kind = "plant records"
-    elif suffix in BUS_LOG_SUFFIXES:
+    elif is_bus_log(p):
         sch = tm.from_arrivals(arrivals_from_bus_log(p, scn.rate_hz), f"{p.name} (bus log times)")
         kind = "bus log"
     else:
@@ -151,7 +152,7 @@ def load_arrivals(path: str | Path, scn) -> tuple[np.ndarray, str]:
     suffix = p.suffix.lower()
     if suffix == ".rrd":
         a, _safe = arrivals_from_rrd(p, scn.rate_hz)
-    elif suffix in BUS_LOG_SUFFIXES:
+    elif is_bus_log(p):
         a = arrivals_from_bus_log(p, scn.rate_hz)
     elif suffix == ".npz":
         from bridge import rtnode

@@ -75,6 +75,15 @@ DEFAULT_RIG = "rig0"
 
 MAGIC = b"HDDT"
 VERSION = 1
+#: the zenoh Encoding every telemetry payload carries (declared on the publishers: no cost
+#: per put): binary, this module's format and version as the schema
+ENCODING = f"application/octet-stream;hdd-hil/telemetry-v{VERSION}"
+
+
+def zenoh_encoding():
+    """:data:`ENCODING` as a ``zenoh.Encoding`` (zenoh imported here, not at module level)."""
+    import zenoh
+    return zenoh.Encoding(ENCODING)
 HEADER = struct.Struct("<4sBBH16s16sHHIqdII")
 HEADER_SIZE = HEADER.size          # 72
 assert HEADER_SIZE == 72

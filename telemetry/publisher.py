@@ -190,7 +190,8 @@ class GroupWriter:
         if session is not None:
             try:                         # START / END must not be dropped: blocking is fine here
                 import zenoh
-                session.put(self.key, msg, congestion_control=zenoh.CongestionControl.BLOCK)
+                session.put(self.key, msg, congestion_control=zenoh.CongestionControl.BLOCK,
+                            encoding=layout.zenoh_encoding())
             except Exception:
                 self.put_errors += 1
 
@@ -254,14 +255,16 @@ class Publisher:
             if session is not None:
                 import zenoh
                 zp = session.declare_publisher(layout.key_expr(self.rig, self.node, name),
-                                               congestion_control=zenoh.CongestionControl.DROP)
+                                               congestion_control=zenoh.CongestionControl.DROP,
+                                               encoding=layout.zenoh_encoding())
                 self._zpubs.append(zp)
             self._writers[name] = GroupWriter(self, name, chans, units, gid, self.block, self.period, zp, measure)
         self._events = None
         if session is not None:
             import zenoh
             self._events = session.declare_publisher(layout.key_expr(self.rig, self.node, "events"),
-                                                     congestion_control=zenoh.CongestionControl.BLOCK)
+                                                     congestion_control=zenoh.CongestionControl.BLOCK,
+                                                     encoding=layout.zenoh_encoding())
         self.matched = self.wait_for_subscribers(wait_s) if wait_s > 0 else None
         self._closed = False
         for w in self._writers.values():

@@ -1,6 +1,7 @@
 """bridge.bus (spec, choice, host-local multicast) and bridge.buslog."""
 from __future__ import annotations
 
+import importlib.util
 import multiprocessing as mp
 import socket
 from pathlib import Path
@@ -305,10 +306,11 @@ FRAMES = [
 ]
 
 
-@pytest.mark.parametrize("suffix", [".log", ".blf", ".asc"])
+@pytest.mark.parametrize("suffix", [".log", ".blf", ".asc", ".trc", ".csv", ".db", ".log.gz", ".trc.gz", ".csv.gz"])
 def test_bus_log_round_trip(tmp_path: Path, suffix: str) -> None:
+    """Every format python-can writes and reads (``can.Logger`` / ``can.LogReader``)."""
     path = tmp_path / f"bus{suffix}"
-    with open_bus_log(path) as writer:
+    with open_bus_log(path, channel="udp_multicast:239.74.163.2:43113") as writer:
         for frame in FRAMES:
             writer(frame)
     back = list(read_bus_log(path))
@@ -322,8 +324,25 @@ def test_bus_log_round_trip(tmp_path: Path, suffix: str) -> None:
     assert back[0].timestamp == pytest.approx(t0, abs=1e-3 if suffix == ".asc" else 2e-6)
 
 
+def test_bus_log_channel_is_the_bus_in_candump_logs(tmp_path: Path) -> None:
+    from bridge.buslog import channel_name
+
+    assert channel_name("socketcan", "vcan0") == "vcan0"
+    name = channel_name("udp_multicast", "239.74.163.2:43113")
+    assert name == "udp_multicast:239.74.163.2:43113"
+    for suffix in (".log", ".log.gz"):
+        path = tmp_path / f"bus{suffix}"
+        with open_bus_log(path, channel=name) as writer:
+            for frame in FRAMES:
+                writer(frame)
+        assert {m.channel for m in read_bus_log(path)} == {name}
+    if importlib.util.find_spec("asammdf") is None:       # python-can's .mf4 needs it: one line, not a traceback
+        with pytest.raises(UserError, match="mf4"):
+            open_bus_log(tmp_path / "bus.mf4")
+
+
 def test_bus_log_unknown_suffix(tmp_path: Path) -> None:
-    for name in ("bus.csv", "bus"):
+    for name in ("bus.xyz", "bus", "bus.txt", "bus.blf.gz"):
         with pytest.raises(UserError, match="unknown bus log suffix"):
             open_bus_log(tmp_path / name)
         with pytest.raises(UserError, match="unknown bus log suffix"):

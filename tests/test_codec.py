@@ -408,3 +408,22 @@ def test_find_data_id_from_a_few_control_frames() -> None:
     p = X.encode_position_sample(99, 1e-6, 1)
     for d in found[:3] + found[-3:]:        # any of them reads the run's frames alike
         assert c.ServoCodec(d).decode_position_sample(p, 98) == X.decode_position_sample(p, 98)
+
+
+def test_dbc_says_the_bus_type_cycle_times_and_flag_values():
+    """BusType, GenMsgCycleTime (heartbeats: the nodes' period; servo frames: 0, their
+    period is the run's rate, below a millisecond) and a value table for every flag bit."""
+    from bridge.rtnode import HEARTBEAT_PERIOD_S
+
+    assert DB.dbc.attributes["BusType"].value == "CAN"
+    by_name = {m.name: m for m in DB.messages}
+    for hb in ("Heartbeat_plant", "Heartbeat_controller"):
+        assert by_name[hb].cycle_time == round(HEARTBEAT_PERIOD_S * 1000)
+        assert by_name[hb].send_type == "Cyclic"
+    assert by_name["PositionSample"].send_type == "Cyclic" and not by_name["PositionSample"].cycle_time
+    assert by_name["CurrentCommand"].send_type == "OnRequest"
+    assert by_name["RunControl"].send_type == "OnEvent"
+    flags = [(m.name, s) for m in DB.messages for s in m.signals if s.length == 1]
+    assert len(flags) >= 10
+    for name, sig in flags:
+        assert sig.choices is not None and set(sig.choices) == {0, 1}, (name, sig.name)

@@ -193,6 +193,20 @@ def logged_run(tmp_path_factory):
     return path, res
 
 
+def test_bus_log_names_the_bus_the_run_used(logged_run) -> None:
+    """The candump log's channel column is the run's bus (python-can's default says vcan0
+    whatever the bus was)."""
+    from bridge.buslog import channel_name
+
+    path, res = logged_run
+    bus = res.summary["bus"]
+    want = channel_name(bus["interface"], bus["channel"])
+    chans = {m.channel for m in can.LogReader(path)}
+    assert chans == {want}
+    assert bus["interface"] != "socketcan" or want == bus["channel"]
+    assert bus["interface"] == "socketcan" or "vcan0" not in want
+
+
 def test_bus_log_readable_and_equal_to_records(logged_run) -> None:
     path, res = logged_run
     frames = list(can.LogReader(path))

@@ -410,3 +410,31 @@ def test_node_refuses_telemetry_and_a_publisher_together():
                             "--publisher", "telemetry.hooks:node_factory"], capture_output=True, text=True,
                            timeout=60)
         assert r.returncode == 2 and r.stderr.strip().endswith("--telemetry and --publisher: choose one"), r.stderr
+
+
+def test_every_telemetry_payload_carries_the_encoding():
+    """Blocks, START/END and events say what they are: application/octet-stream with the
+    telemetry format's schema (telemetry.layout.ENCODING), declared on the publishers."""
+    port = 17000 + (os.getpid() + 7919) % 20000
+    hub = zs.open_session(role="hub", port=port)
+    node = zs.open_session(role="node", port=port)
+    try:
+        got = []
+        sub = hub.declare_subscriber("hdd/**", lambda s: got.append((str(s.key_expr), str(s.encoding))))
+        pub = Publisher(node, "enc", "controller", {"controller": None}, block=4, period=5e-5, wait_s=5.0)
+        rec = pub.writer("controller").record
+        for k in range(8):
+            rec(k, *([float(k)] * 8))
+        pub.event(3, "hello")
+        pub.close()
+        t0 = time.monotonic()
+        while len(got) < 5 and time.monotonic() - t0 < 5:
+            time.sleep(0.01)
+        kinds = {key.rsplit("/", 1)[1] for key, _ in got}
+        assert {"controller", "events"} <= kinds and len(got) >= 5, got
+        assert {enc for _, enc in got} == {layout.ENCODING}, got
+        assert layout.ENCODING == "application/octet-stream;hdd-hil/telemetry-v1"
+        sub.undeclare()
+    finally:
+        node.close()
+        hub.close()
