@@ -120,12 +120,15 @@ def cmd_design(args) -> int:
             print("  predicted PES: none (the closed loop is unstable)")
         else:
             parts = ", ".join(f"{k} {1e9 * v:.1f} nm" for k, v in pp["sigma_parts_m"].items())
-            print(f"  predicted 3 sigma PES (linear, the plant's disturbances): {1e9 * pp['three_sigma_m']:.1f} nm = "
-                  f"{pp['three_sigma_pct_track']:.2f} % of the track pitch (1 sigma parts: {parts})")
+            print(f"  predicted 3σ PES (linear, the plant's disturbances): {1e9 * pp['three_sigma_m']:.1f} nm = "
+                  f"{pp['three_sigma_pct_track']:.2f} % of the track pitch (1σ parts: {parts})")
         for lim in doc.get("pi_gain_limit", []):
-            print(f"  IDCARC PI ratio k Gamma4 / k_s {'with' if lim['notches'] else 'without'} the notches "
-                  f"(k_s held; this loop: {lim['rho_design']:.3g}): requirements hold up to "
-                  f"{lim['rho_requirements']:.3g}, the closed loop is stable up to {lim['rho_stable']:.3g}")
+            req = lim["rho_requirements"]
+            req_txt = (f"requirements hold up to {req:.3g}" if req is not None and math.isfinite(req)
+                       else f"the requirements fail already at {lim['rho_design']:.3g}")
+            print(f"  IDCARC PI ratio k Γ4 / k_s {'with' if lim['notches'] else 'without'} the notches "
+                  f"(k_s held; this loop: {lim['rho_design']:.3g}): {req_txt}, "
+                  f"the closed loop is stable up to {lim['rho_stable']:.3g}")
         if args.plot:
             print(f"  plot written to {args.plot}")
     return 0 if dsg.meets_requirements else 4
