@@ -109,6 +109,9 @@ def add_telemetry_arguments(p) -> None:
     g.add_argument("--zenoh-auth", metavar="FILE", default=None,
                    help="zenoh user/password authentication for every session of the run (nodes, sidecars, "
                         "recorder): FILE holds user:password lines, mode 600 (default: none; docs/telemetry.md)")
+    g.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="a zenoh configuration file every session of the run starts from (default: $ZENOH_CONFIG "
+                        "if set); multicast scouting stays off; its endpoints count as named (docs/telemetry.md)")
     g.add_argument("--telemetry-wait", type=float, default=2.0, metavar="S",
                    help="each node waits up to S s for the recorder's subscription before READY (default 2)")
     g.add_argument("--telemetry-inline", action="store_true",
@@ -123,7 +126,7 @@ def telemetry_options(args):
     from .launcher import TelemetryOptions
 
     named = bool(args.zenoh_connect or args.zenoh_listen or args.zenoh_port is not None or args.rig
-                 or args.telemetry_inline or args.zenoh_auth)
+                 or args.telemetry_inline or args.zenoh_auth or args.zenoh_config)
     want = bool(args.record or args.serve or args.spawn or args.telemetry)
     if not want:
         if named or args.web_port is not None:
@@ -137,6 +140,7 @@ def telemetry_options(args):
     return TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=args.rig or DEFAULT_RIG,
                             connect=list(args.zenoh_connect or []), listen=list(args.zenoh_listen or []),
                             port=args.zenoh_port, mode=args.zenoh_mode, web_port=args.web_port, auth=args.zenoh_auth,
+                            config=args.zenoh_config,
                             wait_s=args.telemetry_wait, inline=args.telemetry_inline)
 
 

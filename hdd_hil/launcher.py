@@ -89,6 +89,8 @@ class TelemetryOptions:
     mode: str = "peer"
     #: zenoh user/password dictionary file for every session of the run (None: no authentication)
     auth: str | None = None
+    #: zenoh configuration file every session of the run starts from (None: $ZENOH_CONFIG, if set)
+    config: str | None = None
     web_port: int | None = None
     #: each node waits up to this long for the recorder's subscription before READY
     wait_s: float = 2.0
@@ -233,6 +235,10 @@ def _validate_telemetry(t: TelemetryOptions) -> None:
         from telemetry.zenoh_session import read_auth_file
 
         read_auth_file(t.auth)                        # readable, 0600, user:password (UserError otherwise)
+    if t.config:
+        from telemetry.zenoh_session import load_config_file
+
+        load_config_file(t.config, t.mode)            # a mistake in it is one line before anything starts
     check_endpoints(t.connect, True, "connect")       # syntax; named by the user, so remote is allowed
     check_endpoints(t.listen, True, "listen")
     if t.listen and not t.recorder:
@@ -263,6 +269,8 @@ def _zenoh_args(t: TelemetryOptions, who: str) -> list[str]:
         args += ["--zenoh-port", str(t.port)]
     if t.auth:
         args += ["--zenoh-auth", str(Path(t.auth).resolve())]
+    if t.config:
+        args += ["--zenoh-config", str(Path(t.config).resolve())]
     connect = list(t.connect)
     if who == "recorder":
         for ep in t.listen:

@@ -38,6 +38,8 @@ import json
 from hdd_core.errors import UserError
 
 DEFAULT_PORT = 7447 + 3      # 7450: the project's local hub port (zenohd's default 7447 + 3)
+#: zenoh's own variable naming a configuration file (``zenoh.Config.DEFAULT_CONFIG_PATH_ENV``)
+CONFIG_ENV = "ZENOH_CONFIG"
 MODES = ("peer", "router", "client")
 ROLES = ("hub", "node")
 _LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock")
@@ -106,8 +108,35 @@ def read_auth_file(path: str) -> tuple[str, str, str]:
     return user, password, os.path.abspath(path)
 
 
+def _file_endpoints(cfg, key: str, mode: str):
+    """The endpoints a configuration file names for ``key`` (None: it names none, i.e. the
+    value is zenoh's default); a per-mode dictionary gives this mode's list."""
+    import zenoh
+
+    got, default = json.loads(cfg.get_json(key)), json.loads(zenoh.Config().get_json(key))
+    if got == default:
+        return None
+    if isinstance(got, dict):
+        got = got.get(mode, [])
+    return [str(e) for e in got or []]
+
+
+def load_config_file(path: str, mode: str = "peer"):
+    """``(zenoh.Config, listen, connect)`` from a zenoh configuration file (json5, zenoh's
+    own format); the endpoints it names (None where it names none).  :class:`UserError`."""
+    import zenoh
+
+    try:
+        cfg = zenoh.Config.from_file(str(path))
+    except zenoh.ZError as exc:
+        msg = " ".join(str(exc).split(" at /", 1)[0].split())
+        raise UserError(f"zenoh config {path}: {msg}") from None
+    return cfg, _file_endpoints(cfg, "listen/endpoints", mode), _file_endpoints(cfg, "connect/endpoints", mode)
+
+
 def make_config(*, mode: str = "peer", role: str = "node", listen=None, connect=None,
-                allow_remote: bool = False, port: int = DEFAULT_PORT, auth: tuple | None = None):
+                allow_remote: bool = False, port: int = DEFAULT_PORT, auth: tuple | None = None,
+                config_file: str | None = None):
     """The :class:`zenoh.Config` for a session (not opened).
 
     ``listen`` / ``connect``: endpoint lists replacing the defaults (``None``:
@@ -115,8 +144,26 @@ def make_config(*, mode: str = "peer", role: str = "node", listen=None, connect=
     ``tcp/127.0.0.1:port`` (and fails if the port is taken); ``role="node"``
     listens on an ephemeral loopback port and connects to the hub.  A router
     (``mode="router"``) is always a hub.
+
+    ``config_file`` (else the file ``$ZENOH_CONFIG`` names, zenoh's own variable): a zenoh
+    configuration file the session starts from, for whatever it sets (timeouts, queues,
+    TLS, ...).  Endpoints it names count as named by the user (remote allowed) where
+    ``listen`` / ``connect`` are not given (its listen endpoints only for a hub: a node
+    keeps its ephemeral loopback listener); the rules above still win over it: multicast
+    scouting off, shared memory off, admin space off, ``mode`` and ``auth`` as given.
     """
+    import os
+
     import zenoh
+
+    path = config_file or os.environ.get(CONFIG_ENV) or None
+    c = None
+    if path:
+        c, f_listen, f_connect = load_config_file(path, mode)
+        if listen is None and f_listen is not None and (role == "hub" or mode == "router"):
+            listen = check_endpoints(f_listen, True, "listen")     # the hub's: a node keeps its own
+        if connect is None and f_connect is not None:
+            connect = check_endpoints(f_connect, True, "connect")
 
     if mode not in MODES:
         raise UserError(f"zenoh mode {mode!r}: choose one of {', '.join(MODES)}")
@@ -130,10 +177,11 @@ def make_config(*, mode: str = "peer", role: str = "node", listen=None, connect=
         listen = [local] if hub else ([] if mode == "client" else ["tcp/127.0.0.1:0"])
     if connect is None:
         connect = [] if hub else [local]
-    listen = check_endpoints(listen, allow_remote, "listen")
-    connect = check_endpoints(connect, allow_remote, "connect")
+    listen = check_endpoints(listen, allow_remote or bool(path), "listen")
+    connect = check_endpoints(connect, allow_remote or bool(path), "connect")
 
-    c = zenoh.Config()
+    if c is None:
+        c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/multicast/listen", "false")
@@ -159,12 +207,13 @@ def make_config(*, mode: str = "peer", role: str = "node", listen=None, connect=
 
 
 def open_session(*, mode: str = "peer", role: str = "node", listen=None, connect=None,
-                 allow_remote: bool = False, port: int = DEFAULT_PORT, auth: tuple | None = None):
+                 allow_remote: bool = False, port: int = DEFAULT_PORT, auth: tuple | None = None,
+                 config_file: str | None = None):
     """Open a zenoh session with :func:`make_config` (see there)."""
     import zenoh
 
     cfg = make_config(mode=mode, role=role, listen=listen, connect=connect, allow_remote=allow_remote, port=port,
-                      auth=auth)
+                      auth=auth, config_file=config_file)
     try:
         return zenoh.open(cfg)
     except zenoh.ZError as exc:
@@ -199,6 +248,9 @@ def add_cli_options(parser) -> None:
     g.add_argument("--zenoh-auth", metavar="FILE", default=None,
                    help="zenoh user/password authentication: FILE holds user:password lines (mode 600); this "
                         "session presents the first, a hub accepts any (default: none, see docs/telemetry.md)")
+    g.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help=f"a zenoh configuration file to start from (default: ${CONFIG_ENV} if set); scouting "
+                        "stays off, its endpoints count as named (docs/telemetry.md)")
 
 
 def session_kwargs_from_args(args, role: str = "node") -> dict:
@@ -214,7 +266,8 @@ def session_kwargs_from_args(args, role: str = "node") -> dict:
     auth_file = getattr(args, "zenoh_auth", None)
     return dict(mode=getattr(args, "zenoh_mode", "peer") or "peer", role=role, listen=listen, connect=connect,
                 allow_remote=named, port=getattr(args, "zenoh_port", DEFAULT_PORT) or DEFAULT_PORT,
-                auth=read_auth_file(auth_file) if auth_file else None)
+                auth=read_auth_file(auth_file) if auth_file else None,
+                config_file=getattr(args, "zenoh_config", None))
 
 
 def router_main(argv=None) -> int:

@@ -438,3 +438,45 @@ def test_every_telemetry_payload_carries_the_encoding():
     finally:
         node.close()
         hub.close()
+
+
+def test_a_zenoh_config_file_is_honoured_but_scouting_stays_off(tmp_path, monkeypatch):
+    """--zenoh-config FILE (or $ZENOH_CONFIG): the session starts from the file; its
+    endpoints count as named (a node's listener stays its own); multicast scouting, shared
+    memory and the admin space stay off whatever the file says."""
+    f = tmp_path / "zenoh.json5"
+    f.write_text('{ queries_default_timeout: 12345, scouting: { multicast: { enabled: true } },\n'
+                 '  connect: { endpoints: ["tcp/192.0.2.7:7447"] }, listen: { endpoints: ["tcp/127.0.0.1:7999"] } }\n')
+    monkeypatch.delenv(zs.CONFIG_ENV, raising=False)
+    for how in ("option", "env"):
+        if how == "env":
+            monkeypatch.setenv(zs.CONFIG_ENV, str(f))
+        node = zs.make_config(role="node", config_file=str(f) if how == "option" else None)
+        assert json.loads(node.get_json("queries_default_timeout")) == 12345
+        assert json.loads(node.get_json("scouting/multicast/enabled")) is False
+        assert json.loads(node.get_json("transport/shared_memory/enabled")) is False
+        assert json.loads(node.get_json("connect/endpoints")) == ["tcp/192.0.2.7:7447"]   # named in the file
+        assert json.loads(node.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]       # a node's own
+        hub = zs.make_config(role="hub", config_file=str(f) if how == "option" else None)
+        assert json.loads(hub.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+    # the command line's endpoints win over the file's
+    both = zs.make_config(role="node", connect=["tcp/127.0.0.1:7450"], config_file=str(f))
+    assert json.loads(both.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7450"]
+    monkeypatch.delenv(zs.CONFIG_ENV)
+    plain = zs.make_config(role="node")
+    assert json.loads(plain.get_json("connect/endpoints")) == [f"tcp/127.0.0.1:{zs.DEFAULT_PORT}"]
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    for p in (bad, tmp_path / "missing.json5"):
+        with pytest.raises(UserError) as ei:
+            zs.make_config(role="node", config_file=str(p))
+        assert str(p) in str(ei.value) and "\n" not in str(ei.value)
+
+
+def test_run_checks_its_zenoh_config_before_starting(tmp_path, capsys):
+    from hdd_hil import cli
+
+    status = cli.main(["run", "--controller", "idcarc", "--scenario", "set1", "--telemetry",
+                       "--zenoh-config", str(tmp_path / "missing.json5")])
+    err = capsys.readouterr().err
+    assert status == 2 and "missing.json5" in err and len(err.strip().splitlines()) == 1, err
