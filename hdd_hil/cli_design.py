@@ -7,7 +7,14 @@ from __future__ import annotations
 import math
 import sys
 
-from .errors import UserError
+from hdd_core.errors import UserError
+
+
+def scenario_from_args(args):
+    """The scenario of ``--scenario`` with ``--plant``, ``--rate`` and ``--duration`` applied."""
+    from rt_controller.scenario import load_scenario
+    return load_scenario(args.scenario, plant=getattr(args, "plant", None), rate_hz=getattr(args, "rate", None),
+                         duration_s=getattr(args, "duration", None))
 
 
 def add_design_arguments(p, crossover: bool = False) -> None:
@@ -17,7 +24,7 @@ def add_design_arguments(p, crossover: bool = False) -> None:
     p.add_argument("--allow-low-margin", action="store_true",
                    help="run a loop below the required margins (GM 6 dB, PM 30 deg, |S|max 6 dB) anyway")
     if crossover:
-        from .limits import bounded_freq
+        from hdd_core.limits import bounded_freq
         p.add_argument("--crossover", type=bounded_freq, metavar="HZ",
                        help="target crossover (default: the best the margins allow)")
 
@@ -44,14 +51,16 @@ def margins_line(dsg) -> str:
 
 
 def register(sub) -> None:
+    from rt_plant.spec import DEFAULT_PLANT
+
     p = sub.add_parser("design", help="design a controller's loop for a plant and print its margins",
                        description="Design the track-following loop of a controller for a plant file at a rate "
                                    "(gains, notches, roll-off), judged on the ZOH-discretised plant with the "
                                    "command delay: crossover, gain and phase margins, |S|max, |S| at the RRO "
                                    "harmonics (docs/design.md).")
-    p.add_argument("--plant", default="idcarc_drive", help="plant file or shipped name (default idcarc_drive)")
+    p.add_argument("--plant", default=DEFAULT_PLANT, help=f"plant file or shipped name (default {DEFAULT_PLANT})")
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
-    from .limits import bounded_rate
+    from hdd_core.limits import bounded_rate
     p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the plant's)")
     p.add_argument("--delay-fraction", type=float, default=0.2, metavar="X",
                    help="command delay as a fraction of the period (default 0.2, as every scenario)")
@@ -69,7 +78,7 @@ def cmd_design(args) -> int:
     from rt_controller.scenario import load_scenario
     from rt_plant.disturbance import Disturbance
 
-    from .cli import print_json
+    from hdd_core.output import print_json
 
     if not 0.0 <= args.delay_fraction < 1.0:
         raise UserError(f"--delay-fraction {args.delay_fraction:g}: must be within [0, 1)")
@@ -111,12 +120,15 @@ def cmd_design(args) -> int:
             print("  predicted PES: none (the closed loop is unstable)")
         else:
             parts = ", ".join(f"{k} {1e9 * v:.1f} nm" for k, v in pp["sigma_parts_m"].items())
-            print(f"  predicted 3 sigma PES (linear, the plant's disturbances): {1e9 * pp['three_sigma_m']:.1f} nm = "
-                  f"{pp['three_sigma_pct_track']:.2f} % of the track pitch (1 sigma parts: {parts})")
+            print(f"  predicted 3σ PES (linear, the plant's disturbances): {1e9 * pp['three_sigma_m']:.1f} nm = "
+                  f"{pp['three_sigma_pct_track']:.2f} % of the track pitch (1σ parts: {parts})")
         for lim in doc.get("pi_gain_limit", []):
-            print(f"  IDCARC PI ratio k Gamma4 / k_s {'with' if lim['notches'] else 'without'} the notches "
-                  f"(k_s held; this loop: {lim['rho_design']:.3g}): requirements hold up to "
-                  f"{lim['rho_requirements']:.3g}, the closed loop is stable up to {lim['rho_stable']:.3g}")
+            req = lim["rho_requirements"]
+            req_txt = (f"requirements hold up to {req:.3g}" if req is not None and math.isfinite(req)
+                       else f"the requirements fail already at {lim['rho_design']:.3g}")
+            print(f"  IDCARC PI ratio k Γ4 / k_s {'with' if lim['notches'] else 'without'} the notches "
+                  f"(k_s held; this loop: {lim['rho_design']:.3g}): {req_txt}, "
+                  f"the closed loop is stable up to {lim['rho_stable']:.3g}")
         if args.plot:
             print(f"  plot written to {args.plot}")
     return 0 if dsg.meets_requirements else 4

@@ -10,18 +10,20 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .errors import EXIT_RUN_FAILED, EXIT_VERDICT, UserError
-from .limits import bounded_duration as _duration
-from .limits import bounded_rate as _rate
-from .limits import bounded_seconds as _seconds
-from .limits import parse_data_id as _data_id
-from .limits import parse_seed as _seed
-from .limits import parse_watchdog as _watchdog
+from hdd_core.errors import EXIT_RUN_FAILED, EXIT_VERDICT, UserError
+from hdd_core.limits import bounded_duration as _duration
+from hdd_core.limits import bounded_rate as _rate
+from hdd_core.limits import bounded_seconds as _seconds
+from hdd_core.limits import parse_data_id as _data_id
+from hdd_core.limits import parse_seed as _seed
+from hdd_core.limits import parse_watchdog as _watchdog
+from hdd_core.limits import renamed_option
+from hdd_core.limits import renamed_option
 
 
 def register(sub) -> None:
     """Add ``run`` and ``replay`` to the ``hdd-hil`` subparsers."""
-    p = sub.add_parser("run", help="two-process real-time run (plant and controller over the servo bus)",
+    p = sub.add_parser("run", help="the two-process real-time run over the servo bus, verdict",
                        description="Start the plant and the controller as two processes on the servo bus, "
                                    "start them together, wait, and print one summary (docs/realtime.md).")
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
@@ -33,7 +35,8 @@ def register(sub) -> None:
                                                  "INTERFACE:CHANNEL (default auto; on the host-local bus each "
                                                  "run gets a free port of its own unless PORT is named)")
     p.add_argument("--duration", type=_duration, metavar="S", help="run length (default: the scenario's; at most 3600)")
-    p.add_argument("--bus-log", metavar="FILE", help="record every frame (.log candump, .blf, .asc)")
+    p.add_argument("--bus-log", metavar="FILE", help="record every frame, in any format python-can writes and reads: .log (candump), "
+                        ".asc, .blf, .trc, .csv, .db, .mf4 (needs asammdf), .log.gz/.trc.gz/.csv.gz")
     p.add_argument("--seed", type=_seed, help="plant noise seed (default: the scenario's)")
     p.add_argument("--plant", help="plant file or shipped name (default: the scenario's)")
     p.add_argument("--rt", action="store_true", help="ask for SCHED_FIFO for the sleeping phases (warns when refused)")
@@ -59,7 +62,7 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("replay", help="feed a bus log's position stream to a controller offline",
-                       description="Read the PositionSample frames of a bus log (.log/.blf/.asc), step the "
+                       description="Read the PositionSample frames of a bus log (any format python-can reads), step the "
                                    "controller on them offline and compare its commands with the logged ones.")
     p.add_argument("file", help="bus log written by `hdd-hil run --bus-log` (or any tool)")
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
@@ -75,21 +78,23 @@ def register(sub) -> None:
 
 
 def add_telemetry_arguments(p) -> None:
-    """``--record``, ``--serve``, ``--spawn``, ``--telemetry``, ``--rig`` and the zenoh options
-    of ``hdd-hil run`` (docs/telemetry.md)."""
+    """``--out FILE.rrd``, ``--serve``, ``--spawn``, ``--telemetry``, ``--rig`` and the zenoh options
+    of ``hdd-hil run`` and ``demo`` (docs/telemetry.md)."""
+    from telemetry.layout import DEFAULT_RIG
     from telemetry.zenoh_session import MODES
 
     g = p.add_argument_group("telemetry (docs/telemetry.md; without these no zenoh session is opened)")
-    g.add_argument("--record", metavar="FILE.rrd",
+    g.add_argument("--out", dest="record", metavar="FILE.rrd",
                    help="start the recorder before the nodes, publish from both, save the recording here and "
                         "report its completeness")
+    renamed_option(g, "--record", "--out", dest="record", metavar="FILE.rrd")
     g.add_argument("--serve", action="store_true",
                    help="with the recorder: a live web viewer on 127.0.0.1 (its address is printed)")
     g.add_argument("--spawn", action="store_true", help="with the recorder: stream to a native rerun viewer")
     g.add_argument("--web-port", type=int, metavar="PORT", help="port of the --serve web viewer (default: free)")
     g.add_argument("--telemetry", action="store_true",
                    help="publish only (no recorder: run `hdd-hil record` yourself)")
-    g.add_argument("--rig", metavar="NAME", help="rig name in the key expressions hdd/<rig>/... (default rig0)")
+    g.add_argument("--rig", metavar="NAME", help=f"rig name in the key expressions hdd/<rig>/... (default {DEFAULT_RIG})")
     g.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append", default=None,
                    help="every zenoh session (nodes, recorder) connects here (repeatable): a router or peers; "
                         "replaces the loopback default")
@@ -104,6 +109,9 @@ def add_telemetry_arguments(p) -> None:
     g.add_argument("--zenoh-auth", metavar="FILE", default=None,
                    help="zenoh user/password authentication for every session of the run (nodes, sidecars, "
                         "recorder): FILE holds user:password lines, mode 600 (default: none; docs/telemetry.md)")
+    g.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="a zenoh configuration file every session of the run starts from (default: $ZENOH_CONFIG "
+                        "if set); multicast scouting stays off; its endpoints count as named (docs/telemetry.md)")
     g.add_argument("--telemetry-wait", type=float, default=2.0, metavar="S",
                    help="each node waits up to S s for the recorder's subscription before READY (default 2)")
     g.add_argument("--telemetry-inline", action="store_true",
@@ -113,23 +121,26 @@ def add_telemetry_arguments(p) -> None:
 
 def telemetry_options(args):
     """The :class:`~hdd_hil.launcher.TelemetryOptions` of the parsed arguments (None: no telemetry)."""
+    from telemetry.layout import DEFAULT_RIG
+
     from .launcher import TelemetryOptions
 
     named = bool(args.zenoh_connect or args.zenoh_listen or args.zenoh_port is not None or args.rig
-                 or args.telemetry_inline or args.zenoh_auth)
+                 or args.telemetry_inline or args.zenoh_auth or args.zenoh_config)
     want = bool(args.record or args.serve or args.spawn or args.telemetry)
     if not want:
         if named or args.web_port is not None:
-            raise UserError("--rig, --web-port, --telemetry-inline and the --zenoh-* options need --record "
+            raise UserError("--rig, --web-port, --telemetry-inline and the --zenoh-* options need --out FILE.rrd "
                             "(or --serve, --spawn) or --telemetry")
         return None
     if args.web_port is not None and not args.serve:
         raise UserError("--web-port needs --serve")
     if not 0 <= args.telemetry_wait <= 600:
         raise UserError(f"--telemetry-wait {args.telemetry_wait:g}: expected 0 .. 600 s")
-    return TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=args.rig or "rig0",
+    return TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=args.rig or DEFAULT_RIG,
                             connect=list(args.zenoh_connect or []), listen=list(args.zenoh_listen or []),
                             port=args.zenoh_port, mode=args.zenoh_mode, web_port=args.web_port, auth=args.zenoh_auth,
+                            config=args.zenoh_config,
                             wait_s=args.telemetry_wait, inline=args.telemetry_inline)
 
 
@@ -152,7 +163,7 @@ def _request(args):
 
 def _run_and_print(req, as_json: bool):
     """Run, print the bus line, the summary (JSON or table); returns (exit status, result)."""
-    from .cli import print_json
+    from hdd_core.output import print_json
     from .launcher import RunFailed, format_table, run
 
     info = sys.stderr if as_json else sys.stdout
@@ -188,7 +199,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from .cli import print_json
+    from hdd_core.output import print_json
     from .replay import format_report, replay
 
     doc = replay(args.file, controller=args.controller, scenario=args.scenario, rate_hz=args.rate,
@@ -204,24 +215,29 @@ DEMO_CONTROLLER = "idcarc"
 def cmd_demo(args, telemetry=None) -> int:
     """The README's main job: a realtime two-process run of the 2600-track seek followed by
     track following with runout (scenario ``demo``), IDCARC, the default rate, bus ``auto``;
-    prints the summary table and writes ``<out>/demo_run.png``.  ``telemetry``: the
-    :func:`telemetry_options` of ``--record`` etc. (None: no telemetry)."""
+    prints the summary table and writes ``<out_dir>/demo_run.png``.  ``telemetry``: the
+    :func:`telemetry_options` of ``--out FILE.rrd`` etc. (None: no telemetry); ``--mode`` and
+    ``--duration`` as ``run``'s."""
     from .launcher import RunRequest
     from rt_controller.scenario import load_scenario
 
-    out = Path(getattr(args, "out", None) or "out")
+    out = Path(getattr(args, "out_dir", None) or "out")
     gains = getattr(args, "gains", None)
     as_json = bool(getattr(args, "json", False))
     info = sys.stderr if as_json else sys.stdout
-    req = RunRequest(controller=DEMO_CONTROLLER, scenario=DEMO_SCENARIO, mode="realtime",
+    mode = getattr(args, "mode", None) or "realtime"
+    req = RunRequest(controller=DEMO_CONTROLLER, scenario=DEMO_SCENARIO, mode=mode,
+                     duration_s=getattr(args, "duration", None),
                      bus=getattr(args, "bus", None) or "auto", rt=bool(getattr(args, "rt", False)),
                      telemetry=telemetry, controller_args=["--gains", gains] if gains else [])
     period_us = 1e6 / load_scenario(DEMO_SCENARIO).rate_hz
-    floor = machine_floor(period_us)           # the machine's own floor, just before the run
+    floor = machine_floor(period_us) if mode == "realtime" else None   # the machine's own, just before
     status, result = _run_and_print(req, as_json)
     if result is not None and result.record is not None:
         path = plot_run(result, out / "demo_run.png")
         print(f"plot      {path}", file=info)
+    if floor is None:
+        return status
     print(f"floor     a busy loop just before the run lost the CPU for longer than a period "
           f"{floor['gaps_per_s']:.0f} times/s, {100 * floor['lost']:.1f} % of the time (this machine's own "
           "floor: read the misses against it)", file=info)
@@ -240,7 +256,7 @@ FLOOR_BUSY = 0.05
 def machine_floor(period_us: float, duration_s: float = 0.5) -> dict:
     """A busy loop of ``duration_s``: how often per second and for what share of the time the
     process lost the CPU for longer than ``period_us`` (:func:`hdd_hil.floor.measure_busy_loop`)."""
-    from .floor import measure_busy_loop
+    from hdd_core.floor import measure_busy_loop
 
     r = measure_busy_loop(duration_s, thresholds_us=(period_us,), keep_gaps=True)
     lost_ns = sum(g[1] for g in r.get("gap_list_ns", ()) if g[1] > period_us * 1000)
@@ -277,15 +293,16 @@ def plot_run(result, path: str | Path) -> Path:
     a.set(xlabel="t [ms]", ylabel="position [tracks]", title=f"{s['controller']} on {scn.name}: the seek")
     a.legend(loc="lower right")
     a = ax[0, 1]
-    pes_um = (rec.target - rec.y_m) * 1e6
-    a.plot(t_ms, pes_um, lw=0.6)
+    pes_nm = (rec.target - rec.y_m) * 1e9
+    a.plot(t_ms, pes_nm, lw=0.6)
     for b in (-0.1, 0.1):
-        a.axhline(b * pitch * 1e6, color="r", lw=0.8, ls="--")
+        a.axhline(b * pitch * 1e9, color="r", lw=0.8, ls="--")
     a.set_xlim(end_ms, t_ms[-1] if len(t_ms) else end_ms + 1)
-    follow = pes_um[t_ms >= end_ms]
-    lim = max(0.2, float(np.nanmax(np.abs(follow[len(follow) // 4:]))) * 1.2) if follow.size > 4 else 1.0
+    follow = pes_nm[t_ms >= end_ms]
+    lim = max(0.2 * pitch * 1e9, float(np.nanmax(np.abs(follow[len(follow) // 4:]))) * 1.2) if follow.size > 4 \
+        else pitch * 1e9
     a.set_ylim(-lim, lim)
-    a.set(xlabel="t [ms]", ylabel="PES [um]", title="PES in track following (+/-10 % track pitch)")
+    a.set(xlabel="t [ms]", ylabel="PES [nm]", title="PES in track following (dashed: ±10 % of the track pitch)")
     a = ax[1, 0]
     a.plot(t_ms, rec.u * 1e3, lw=0.6)
     miss = pc["miss"][:n].astype(bool)
@@ -301,12 +318,19 @@ def plot_run(result, path: str | Path) -> Path:
     period_us = 1e6 / scn.rate_hz
     hi = max(period_us * 1.5, 1.0)
     bins = np.linspace(0, hi, 120)
-    a.hist(np.clip(rtt, 0, hi), bins=bins, alpha=0.7, label="round trip")
-    a.hist(np.clip(late, 0, hi), bins=bins, alpha=0.7, label="tick lateness")
-    a.axvline(period_us, color="k", lw=0.8, ls="--", label=f"period {period_us:.1f} us")
-    a.set_yscale("log")
+    shown = ((rtt, "round trip", "-"), (late, "tick lateness", "--")) if s["mode"] == "realtime" else \
+        ((rtt, "round trip", "-"),)             # lockstep has no clock: no tick lateness
+    for vals, lab, ls in shown:
+        if vals.size:
+            counts = np.histogram(np.clip(vals, 0, hi), bins=bins)[0].astype(float)
+            counts[counts <= 0] = np.nan          # an empty bin is a gap, not a line at zero
+            a.stairs(counts, bins, lw=1.3, ls=ls, label=lab)
+    a.axvline(period_us, color="k", lw=0.8, ls=":", label=f"period {period_us:.1f} µs")
+    a.set_ylim(bottom=0.7)
+    from hdd_core.output import readable_log_axis
+    readable_log_axis(a)
     tm = s["timing"]
-    a.set(xlabel="us (clipped at 1.5 periods)", ylabel="samples",
+    a.set(xlabel="µs (the last bin: 1.5 periods and more)", ylabel="periods",
           title=f"timing: {tm['deadline_misses']} misses of {tm['samples']} "
                 f"({100 * tm['miss_rate']:.2f} %)" if s["mode"] == "realtime" else "timing (lockstep)")
     a.legend()

@@ -38,12 +38,13 @@ import numpy as np
 
 from bridge import codec
 from bridge.bus import BusChoice, open_bus
-from bridge.buslog import open_bus_log
-from hdd_hil import rtnode
-from hdd_hil.errors import UserError
-from hdd_hil.rt import child_env, summarize_us
+from bridge.buslog import channel_name, open_bus_log
+from bridge import rtnode
+from hdd_core.errors import UserError
+from hdd_core.rt import child_env, summarize_us
 from rt_controller.scenario import Scenario, load_scenario
 from rt_controller.simulate import CONTROLLERS, Record, quantize_position_array, summarize
+from telemetry import layout
 
 MODES = ("realtime", "lockstep")
 #: the recorder's signal streams of one rig: plant/plant, plant/timing, controller/controller, controller/timing
@@ -81,13 +82,15 @@ class TelemetryOptions:
     record: str | None = None
     serve: bool = False
     spawn: bool = False
-    rig: str = "rig0"
+    rig: str = layout.DEFAULT_RIG
     connect: list[str] = field(default_factory=list)
     listen: list[str] = field(default_factory=list)
     port: int | None = None
     mode: str = "peer"
     #: zenoh user/password dictionary file for every session of the run (None: no authentication)
     auth: str | None = None
+    #: zenoh configuration file every session of the run starts from (None: $ZENOH_CONFIG, if set)
+    config: str | None = None
     web_port: int | None = None
     #: each node waits up to this long for the recorder's subscription before READY
     wait_s: float = 2.0
@@ -232,17 +235,21 @@ def _validate_telemetry(t: TelemetryOptions) -> None:
         from telemetry.zenoh_session import read_auth_file
 
         read_auth_file(t.auth)                        # readable, 0600, user:password (UserError otherwise)
+    if t.config:
+        from telemetry.zenoh_session import load_config_file
+
+        load_config_file(t.config, t.mode)            # a mistake in it is one line before anything starts
     check_endpoints(t.connect, True, "connect")       # syntax; named by the user, so remote is allowed
     check_endpoints(t.listen, True, "listen")
     if t.listen and not t.recorder:
-        raise UserError("--zenoh-listen names the recorder's endpoints: it needs --record (or --serve / "
+        raise UserError("--zenoh-listen names the recorder's endpoints: it needs --out FILE.rrd (or --serve / "
                         "--spawn); without a recorder the nodes only connect (--zenoh-connect)")
     if t.record:
         d = Path(t.record).expanduser().resolve().parent
         if not d.is_dir():
-            raise UserError(f"--record {t.record}: directory {d} does not exist")
+            raise UserError(f"--out {t.record}: directory {d} does not exist")
         if Path(t.record).suffix != ".rrd":
-            raise UserError(f"--record {t.record}: expected a .rrd file name")
+            raise UserError(f"--out {t.record}: expected a .rrd file name")
 
 
 def _wildcard_to_loopback(endpoint: str) -> str:
@@ -262,6 +269,8 @@ def _zenoh_args(t: TelemetryOptions, who: str) -> list[str]:
         args += ["--zenoh-port", str(t.port)]
     if t.auth:
         args += ["--zenoh-auth", str(Path(t.auth).resolve())]
+    if t.config:
+        args += ["--zenoh-config", str(Path(t.config).resolve())]
     connect = list(t.connect)
     if who == "recorder":
         for ep in t.listen:
@@ -528,9 +537,9 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
         report = _finish_recorder(recorder, nodes, tel, quick=interrupted is not None)
     n_logged = None
     if req.bus_log and frames is not None:
-        with open_bus_log(req.bus_log) as w:
+        with open_bus_log(req.bus_log, channel=channel_name(choice.interface, choice.channel)) as w:
             for m in frames:
-                m.channel = None
+                m.channel = None         # the writer's: the bus this run used
                 w(m)
         n_logged = len(frames)
     failures = [f"{n.name} {n.describe_exit()}" for n in nodes.values() if n.proc.returncode != 0]
@@ -969,19 +978,28 @@ def verdict_text(doc: dict) -> str:
     return "PASS" if doc.get("verdict") == "pass" else f"FAIL: {doc.get('reason') or 'not stable'}"
 
 
+def indices_text(idx: dict) -> str:
+    """The six indices of Sec. IV.A in the field's units: the errors in µm, the currents in mA."""
+    def v(k, scale, unit):
+        x = idx.get(k)
+        return f"{_f(x * scale if x is not None else None, '{:.4g}')} {unit}".rstrip()
+    return (f"L2[e] {v('L2_e', 1e6, 'µm')}   e_M {v('e_M', 1e6, 'µm')}   e_F {v('e_F', 1e6, 'µm')}   "
+            f"L2[u] {v('L2_u', 1e3, 'mA')}   L2[Δu] {v('L2_du', 1e3, 'mA')}   c_u {v('c_u', 1.0, '')}")
+
+
 def pes_text(pes: dict) -> str:
     """3 sigma PES against the 10 % guideline, with the RRO / NRRO split when there is one."""
     if not pes.get("samples"):
         return "no settled track-following samples (see the verdict)"
     pct = pes.get("three_sigma_pct_track")
     met = pes.get("guideline_met")
-    s = (f"3 sigma {_f(1e3 * pes['three_sigma_um'] if pes.get('three_sigma_um') is not None else None, '{:.1f}')} nm "
+    s = (f"3σ {_f(1e3 * pes['three_sigma_um'] if pes.get('three_sigma_um') is not None else None, '{:.1f}')} nm "
          f"= {_f(pct, '{:.2f}')} % of the track pitch ("
          + ("meets" if met else "FAILS" if met is not None else "?") + " the 10 % guideline), "
          f"over {pes.get('samples', 0)} settled samples")
     if pes.get("rro_three_sigma_um") is not None and math.isfinite(pes.get("rro_three_sigma_um") or math.nan):
-        s += (f"; RRO 3 sigma {1e3 * pes['rro_three_sigma_um']:.1f} nm, NRRO {1e3 * pes['nrro_three_sigma_um']:.1f} nm"
-              f" over {pes.get('revolutions', 0)} rev")
+        s += (f"; RRO 3σ {1e3 * pes['rro_three_sigma_um']:.1f} nm, NRRO 3σ {1e3 * pes['nrro_three_sigma_um']:.1f} nm"
+              f" over {pes.get('revolutions', 0)} revolutions")
     elif pes.get("rro_note"):
         s += f"; {pes['rro_note']}"
     return s
@@ -994,14 +1012,14 @@ def format_table(doc: dict) -> str:
     lines = [
         f"run       {doc['mode']}: {doc['controller']} on {doc['scenario']} at {doc['rate_hz']:g} Hz, "
         f"{t['samples']} of {d['n_steps']} samples: " + verdict_text(doc),
-        "indices   " + "  ".join(f"{k} {_f(idx.get(k), '{:.4g}')}" for k in ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")),
+        "indices   " + indices_text(idx),
     ]
     if pes:
         lines.append("PES       " + pes_text(pes))
     st = doc.get("settle_time_s")
     if st is not None and math.isfinite(st):
         lines.append(f"settle    {st * 1e3:.2f} ms from the seek's start to |PES| within 10 % of the track pitch for 1 ms")
-    lines.append(f"timing    {'[us]':<14}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>10}")
+    lines.append(f"timing    {'[µs]':<14}{'p50':>9}{'p99':>9}{'p99.9':>9}{'max':>10}")
     for label, key in (("tick lateness", "tick_lateness_us"), ("round trip", "round_trip_us"),
                        ("compute", "compute_us")):
         s = t[key]
@@ -1034,11 +1052,11 @@ def format_table(doc: dict) -> str:
     if d.get("wire"):
         w = d["wire"].get("plant") or d["wire"].get("controller") or {}
         lines.append(f"wire      {w.get('description', w.get('spec'))}: {w.get('frames', 0)} frames on the plant's "
-                     f"model of it, longest queue wait {_f(w.get('max_queue_wait_us'))} us")
+                     f"model of it, longest queue wait {_f(w.get('max_queue_wait_us'))} µs")
     if d.get("inject_delay"):
         ij = d["inject_delay"]
-        lines.append(f"injected  {ij['description']} before each command (p50 {_f(ij['injected_us']['p50'])} us, "
-                     f"max {_f(ij['injected_us']['max'])} us)")
+        lines.append(f"injected  {ij['description']} before each command (p50 {_f(ij['injected_us']['p50'])} µs, "
+                     f"max {_f(ij['injected_us']['max'])} µs)")
     if d.get("bus_log"):
         bl = d["bus_log"]
         lines.append(f"bus log   {bl['frames']} frames written to {bl['path']}"
@@ -1052,14 +1070,14 @@ def _telemetry_lines(tm: dict) -> list[str]:
     def node(name: str) -> str:
         v = per.get(name)
         c = call.get(name) or {}
-        return (f"{name} {_f(v / 1000 if v is not None else None, '{:.2f}')} us"
+        return (f"{name} {_f(v / 1000 if v is not None else None, '{:.2f}')} µs"
                 f" (p99 {_f(c.get('p99'))}, max {_f(c.get('max'))})")
     side = tm.get("sidecar_cpu_s") or {}
     how = ("blocks built and sent inside the loops" if tm.get("offload") == "inline" else
            "blocks built and sent by the sidecars: "
            + ", ".join(f"{k} {_f(v, '{:.2f}')} s CPU" for k, v in side.items()))
     lines = [f"telemetry rig {tm['rig']}: {node('plant')}, {node('controller')} per sample in the loop "
-             f"(target <= {tm['target_ns_per_sample'] / 1000:g} us amortised)",
+             f"(target <= {tm['target_ns_per_sample'] / 1000:g} µs amortised)",
              f"          {tm['blocks']} blocks, {tm['put_errors']} put errors; {how}"]
     if tm.get("recorder") is not None:
         what = tm["recording"] or "(no file)"

@@ -30,9 +30,10 @@ import numpy as np
 
 from rt_controller import timing as tm
 
-from .errors import UserError
+from hdd_core.errors import UserError
 
-BUS_LOG_SUFFIXES = (".log", ".blf", ".asc")
+from bridge.buslog import SUFFIXES as BUS_LOG_SUFFIXES
+from bridge.buslog import is_bus_log
 
 
 def _fit(sch: tm.Schedule, n: int, delay: float) -> tuple[tm.Schedule, int, int]:
@@ -124,7 +125,7 @@ def load_timing(path: str | Path, scn) -> tuple[tm.Schedule, dict]:
         cols, rows = _plant_records(path, p, "applied_seq")
         sch = tm.from_plant_records(cols, rows, f"{p.name} (plant records)")
         kind = "plant records"
-    elif suffix in BUS_LOG_SUFFIXES:
+    elif is_bus_log(p):
         sch = tm.from_arrivals(arrivals_from_bus_log(p, scn.rate_hz), f"{p.name} (bus log times)")
         kind = "bus log"
     else:
@@ -137,7 +138,7 @@ def load_timing(path: str | Path, scn) -> tuple[tm.Schedule, dict]:
 
 def _plant_records(path, p: Path, column: str):
     """The plant's records at ``p`` (columns, rows run), or a one-line error naming ``path``."""
-    from . import rtnode
+    from bridge import rtnode
     try:
         cols, meta = rtnode.load_records(p)
     except (OSError, ValueError, KeyError) as exc:
@@ -156,7 +157,7 @@ def load_arrivals(path: str | Path, scn) -> tuple[np.ndarray, str]:
     suffix = p.suffix.lower()
     if suffix == ".rrd":
         a, _safe = arrivals_from_rrd(p, scn.rate_hz)
-    elif suffix in BUS_LOG_SUFFIXES:
+    elif is_bus_log(p):
         a = arrivals_from_bus_log(p, scn.rate_hz)
     elif suffix == ".npz":
         cols, rows = _plant_records(path, p, "arrival_ns")

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hdd_hil.config import Table
+from hdd_core.config import Table
 from rt_controller.arc import ARC, DCARC, IDCARC
 from rt_controller.gains import controller_setup
 from rt_controller.robust import robust_run, run_seeds
@@ -244,7 +244,7 @@ def test_cli_robust_json():
 
 
 def test_cli_compare_writes_report(tmp_path):
-    r = _cli("compare", "--out", str(tmp_path))
+    r = _cli("compare", "--out-dir", str(tmp_path))
     assert r.returncode == 0, r.stderr
     assert "| e_M | set1 |" in r.stdout
     assert (tmp_path / "compare.md").exists()

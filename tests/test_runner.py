@@ -193,6 +193,20 @@ def logged_run(tmp_path_factory):
     return path, res
 
 
+def test_bus_log_names_the_bus_the_run_used(logged_run) -> None:
+    """The candump log's channel column is the run's bus (python-can's default says vcan0
+    whatever the bus was)."""
+    from bridge.buslog import channel_name
+
+    path, res = logged_run
+    bus = res.summary["bus"]
+    want = channel_name(bus["interface"], bus["channel"])
+    chans = {m.channel for m in can.LogReader(path)}
+    assert chans == {want}
+    assert bus["interface"] != "socketcan" or want == bus["channel"]
+    assert bus["interface"] == "socketcan" or "vcan0" not in want
+
+
 def test_bus_log_readable_and_equal_to_records(logged_run) -> None:
     path, res = logged_run
     frames = list(can.LogReader(path))
@@ -397,7 +411,7 @@ def test_controller_steps_a_backlog_but_sends_only_the_newest(monkeypatch) -> No
     periods); 15-19 on time.  Every sample is stepped (the estimator sees each, as
     offline); of the backlog only the newest command, 14's, is sent."""
     import rt_controller.node as node_mod
-    from hdd_hil.rt import Waiter
+    from hdd_core.rt import Waiter
     from rt_controller.simulate import make_controller
 
     T = 100_000   # 10 kHz
@@ -427,6 +441,6 @@ def test_controller_steps_a_backlog_but_sends_only_the_newest(monkeypatch) -> No
 
 
 def rtnode_frame(arbitration_id: int, data: bytes) -> can.Message:
-    from hdd_hil.rtnode import frame
+    from bridge.rtnode import frame
 
     return frame(arbitration_id, data)

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from hdd_hil.errors import UserError
+from hdd_core.errors import UserError
 from telemetry import Publisher, layout
 from telemetry import zenoh_session as zs
 
@@ -397,7 +397,7 @@ def test_review_reloads_the_files_the_run_loaded(tmp_path):
 
 def test_demo_takes_the_run_telemetry_options():
     r = _cli("demo", "--help")
-    assert r.returncode == 0 and "--record FILE.rrd" in r.stdout and "--serve" in r.stdout
+    assert r.returncode == 0 and "--out FILE.rrd" in r.stdout and "--serve" in r.stdout
     # checked before any work (no plant report first)
     r = _cli("demo", "--web-port", "8000")
     assert r.returncode == 2 and r.stderr.startswith("hdd-hil: error:") and "--web-port" in r.stderr
@@ -410,3 +410,73 @@ def test_node_refuses_telemetry_and_a_publisher_together():
                             "--publisher", "telemetry.hooks:node_factory"], capture_output=True, text=True,
                            timeout=60)
         assert r.returncode == 2 and r.stderr.strip().endswith("--telemetry and --publisher: choose one"), r.stderr
+
+
+def test_every_telemetry_payload_carries_the_encoding():
+    """Blocks, START/END and events say what they are: application/octet-stream with the
+    telemetry format's schema (telemetry.layout.ENCODING), declared on the publishers."""
+    port = 17000 + (os.getpid() + 7919) % 20000
+    hub = zs.open_session(role="hub", port=port)
+    node = zs.open_session(role="node", port=port)
+    try:
+        got = []
+        sub = hub.declare_subscriber("hdd/**", lambda s: got.append((str(s.key_expr), str(s.encoding))))
+        pub = Publisher(node, "enc", "controller", {"controller": None}, block=4, period=5e-5, wait_s=5.0)
+        rec = pub.writer("controller").record
+        for k in range(8):
+            rec(k, *([float(k)] * 8))
+        pub.event(3, "hello")
+        pub.close()
+        t0 = time.monotonic()
+        while len(got) < 5 and time.monotonic() - t0 < 5:
+            time.sleep(0.01)
+        kinds = {key.rsplit("/", 1)[1] for key, _ in got}
+        assert {"controller", "events"} <= kinds and len(got) >= 5, got
+        assert {enc for _, enc in got} == {layout.ENCODING}, got
+        assert layout.ENCODING == "application/octet-stream;hdd-hil/telemetry-v1"
+        sub.undeclare()
+    finally:
+        node.close()
+        hub.close()
+
+
+def test_a_zenoh_config_file_is_honoured_but_scouting_stays_off(tmp_path, monkeypatch):
+    """--zenoh-config FILE (or $ZENOH_CONFIG): the session starts from the file; its
+    endpoints count as named (a node's listener stays its own); multicast scouting, shared
+    memory and the admin space stay off whatever the file says."""
+    f = tmp_path / "zenoh.json5"
+    f.write_text('{ queries_default_timeout: 12345, scouting: { multicast: { enabled: true } },\n'
+                 '  connect: { endpoints: ["tcp/192.0.2.7:7447"] }, listen: { endpoints: ["tcp/127.0.0.1:7999"] } }\n')
+    monkeypatch.delenv(zs.CONFIG_ENV, raising=False)
+    for how in ("option", "env"):
+        if how == "env":
+            monkeypatch.setenv(zs.CONFIG_ENV, str(f))
+        node = zs.make_config(role="node", config_file=str(f) if how == "option" else None)
+        assert json.loads(node.get_json("queries_default_timeout")) == 12345
+        assert json.loads(node.get_json("scouting/multicast/enabled")) is False
+        assert json.loads(node.get_json("transport/shared_memory/enabled")) is False
+        assert json.loads(node.get_json("connect/endpoints")) == ["tcp/192.0.2.7:7447"]   # named in the file
+        assert json.loads(node.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]       # a node's own
+        hub = zs.make_config(role="hub", config_file=str(f) if how == "option" else None)
+        assert json.loads(hub.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+    # the command line's endpoints win over the file's
+    both = zs.make_config(role="node", connect=["tcp/127.0.0.1:7450"], config_file=str(f))
+    assert json.loads(both.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7450"]
+    monkeypatch.delenv(zs.CONFIG_ENV)
+    plain = zs.make_config(role="node")
+    assert json.loads(plain.get_json("connect/endpoints")) == [f"tcp/127.0.0.1:{zs.DEFAULT_PORT}"]
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    for p in (bad, tmp_path / "missing.json5"):
+        with pytest.raises(UserError) as ei:
+            zs.make_config(role="node", config_file=str(p))
+        assert str(p) in str(ei.value) and "\n" not in str(ei.value)
+
+
+def test_run_checks_its_zenoh_config_before_starting(tmp_path, capsys):
+    from hdd_hil import cli
+
+    status = cli.main(["run", "--controller", "idcarc", "--scenario", "set1", "--telemetry",
+                       "--zenoh-config", str(tmp_path / "missing.json5")])
+    err = capsys.readouterr().err
+    assert status == 2 and "missing.json5" in err and len(err.strip().splitlines()) == 1, err
