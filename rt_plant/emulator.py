@@ -149,6 +149,7 @@ class PlantEmulator:
                        "stale": 0, "bad": 0, "other": 0, "after_end": 0, "misses": 0, "held": 0,
                        "max_consecutive_held": 0, "safe_entries": 0, "safe_periods": 0, "resent": 0}
         self.rej = rtnode.new_rejected()
+        self._s0 = None                  # the sample at k = 0, once reset before READY (run)
         self.codec = codec.ServoCodec(opts.data_id)
         #: the amplifier limit, with one LSB for the quantization of a command clamped at it
         self.i_lim = float(scn.plant.current_limit) + CURRENT_LSB_A
@@ -176,6 +177,10 @@ class PlantEmulator:
             if o.publisher_factory is not None:
                 self.publisher = o.publisher_factory(self.rec, self.meta)
             self._warm_up()
+            # the seed is known: reset now, before READY (it draws every noise stream and filters
+            # the NRRO for the whole run: hundreds of ms for a long run, which after START would
+            # keep sample 0 from the controller past its timeout)
+            self._s0 = self.plant.reset(self.seed)
             with gc_frozen():
                 rtnode.wait_for_start(self.bus, NODE, NODE_PLANT, cdc=self.codec, rt=self.waiter.rt,
                                       t_boot_ns=self.t_boot, timeout_s=o.ready_timeout_s, counts=self.counts,
@@ -306,8 +311,11 @@ class PlantEmulator:
 
     # ------------------------------------------------------------------ loops
     def _first_sample(self):
+        """The sample at k = 0 of the plant reset before READY (:meth:`run`)."""
         rec = self.rec
-        s = self.plant.reset(self.seed)
+        s, self._s0 = self._s0, None
+        if s is None:                   # a loop run without run() (tests): reset here
+            s = self.plant.reset(self.seed)
         rec.y[0], rec.y_m_raw[0], rec.rro[0], rec.nrro[0], rec.f_d[0] = s[0], s[1], s[2], s[3], s[4]
         diverged = not (abs(quantize_position(s[1]) - rec.y_d[0]) <= DIVERGE_M)
         return s[1], diverged
@@ -585,7 +593,8 @@ class PlantEmulator:
         timeout_ns = int(self.opts.timeout_s * 1e9)
         resend_ns = int(LOCKSTEP_RESEND_S * 1e9)
         rt_max = 0                  # the longest round trip answered without a resend, ns
-        resent = 0
+        resent = answered_again = 0
+        k_resent = -1               # the last sample sent again: a second answer to it is expected
         hb_every_ns = int(rtnode.HEARTBEAT_PERIOD_S * 1e9)
         foreign = rtnode.is_foreign_raw
         rej = self.rej
@@ -625,6 +634,7 @@ class PlantEmulator:
                         resend_at = t_a + (resend_ns if resend_ns > 4 * rt_max else 4 * rt_max)
                         resent += 1
                         resent_k = True
+                        k_resent = k
                     if msg is None:
                         continue
                     aid, data = msg
@@ -643,7 +653,10 @@ class PlantEmulator:
                             s = step(u, None)
                             got = True
                             break
-                        stale += 1
+                        if j == k_resent:
+                            answered_again += 1     # the second answer to a sample sent again
+                        else:
+                            stale += 1
                     elif aid == RUN:
                         cause, cmd, target, _seed, _ctr = readrc(data)
                         if cause:
@@ -718,6 +731,7 @@ class PlantEmulator:
             reason = f"{fault} at sample {k}"
             self.meta["fault"] = fault
         c["resent"] = resent
+        c["answered_again"] = answered_again
         c.update(cmd_received=c["cmd_received"] + cmd_rx, stale=c["stale"] + stale,
                  pos_sent=int(np.count_nonzero(A_sent >= 0)), on_time=k)
         self.meta["n_run"] = k

@@ -553,7 +553,7 @@ def test_a_recorded_run_uses_no_zenoh_shared_memory(tmp_path: Path) -> None:
     pids: list[int] = []
 
     def on_start(nodes, choice):
-        time.sleep(0.3)          # the nodes and the recorder are up (a 1 s lockstep run lasts longer)
+        time.sleep(0.05)         # called once the plant sent its first sample: every session is open
         fam = _family([n.proc.pid for n in nodes.values()] + [os.getpid()])
         pids.extend(fam)
         for pid in fam:
@@ -562,7 +562,7 @@ def test_a_recorded_run_uses_no_zenoh_shared_memory(tmp_path: Path) -> None:
     from hdd_hil.launcher import TelemetryOptions
 
     port = 20000 + os.getpid() % 10000
-    res = run(RunRequest(controller="idcarc", scenario="set1", mode="lockstep", duration_s=1.0,
+    res = run(RunRequest(controller="idcarc", scenario="set1", mode="lockstep", duration_s=0.2,
                          telemetry=TelemetryOptions(record=str(tmp_path / "r.rrd"), port=port)), on_start=on_start)
     assert res.summary["telemetry"]["complete"]
     assert len(pids) >= 4 and maps == []
