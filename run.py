@@ -39,6 +39,8 @@ VENV_TOOLS = ROOT / ".venv-tools"
 STAMP_NAME = ".hdd-hil-installed"
 #: the resolver that writes the lock (a maintainer tool, never used by a normal install)
 UV = "uv==0.13.15"
+#: the optional extras the lock resolves (all of them: .venv and CI have every extra)
+EXTRAS = ("test", "dask")
 #: what a venv holds that is not the project's business (pip itself)
 KEEP = {"pip"}
 
@@ -123,7 +125,7 @@ def ensure_latest() -> None:
     _create(VENV_LATEST)
     _say(f"installing the newest versions pyproject.toml allows into {VENV_LATEST.name}")
     _run(_pip(VENV_LATEST) + ["install", "-q", "--upgrade", "--upgrade-strategy", "eager",
-                              "-r", str(BUILD_IN), "-e", f"{ROOT}[test]"],
+                              "-r", str(BUILD_IN), "-e", f"{ROOT}[{','.join(EXTRAS)}]"],
          "installing the newest versions")
     (VENV_LATEST / STAMP_NAME).unlink(missing_ok=True)
 
@@ -154,7 +156,7 @@ def cmd_lock(rest: list[str]) -> int:
                                                                   text=True).stdout:
         _run(_pip(VENV_TOOLS) + ["install", "-q", UV], f"installing {UV}")
     cmd = [str(VENV_TOOLS / "bin" / "uv"), "pip", "compile", "pyproject.toml", str(BUILD_IN.relative_to(ROOT)),
-           "--extra", "test", "--generate-hashes", "--python-version", "3.11",
+           *[a for x in EXTRAS for a in ("--extra", x)], "--generate-hashes", "--python-version", "3.11",
            "--python-platform", "x86_64-manylinux_2_28", "--custom-compile-command", "python3 run.py lock",
            "-q", "-o", LOCK.name, *rest]
     _say(" ".join(cmd[1:]))
