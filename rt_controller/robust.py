@@ -431,48 +431,150 @@ def worst_cases(per_run: list[dict]) -> dict:
     return out
 
 
-def robust_summary(scn: Scenario, rec: Record, n: int, *, model: Perturbation | None = None, setup=None,
-                   params: PlantParams | None = None, margins: bool | None = None) -> dict:
-    """The ``robust --json`` document (docs/cli.md): a verdict, PES and settle time per run,
-    the margins of each run's plant (``margins``: always / never; None: up to
-    :data:`MARGINS_MAX_RUNS` runs), the worst case, the indices' percentiles."""
+#: the margins' columns of the per-run table (:func:`case_margins`'s keys)
+MARGIN_COLUMNS = ("crossover_hz", "gain_margin_db", "lower_gain_margin_db", "phase_margin_deg",
+                  "sensitivity_peak_db", "closed_loop_stable", "max_pole_radius", "meets_requirements",
+                  "failures", "slack")
+#: the PES columns (null for an unstable run) and the JSON keys they come from
+PES_COLUMNS = {"pes_three_sigma_um": "three_sigma_um", "pes_three_sigma_pct_track": "three_sigma_pct_track",
+               "pes_guideline_met": "guideline_met", "pes_samples": "samples"}
+INDEX_KEYS = ("L2_e", "e_M", "e_F", "L2_u", "L2_du", "c_u")
+
+
+def params_columns(params: PlantParams, nominal: PlantParams | None = None) -> dict:
+    """The plant of every run as columns: per section b ``alpha0_b``, ``alpha1_b``, ``n0_b``,
+    ``n1_b`` (the exact values stepped: ``PlantParams`` of a row rebuilds the plant) and, for
+    a section with a frequency, ``freq_hz_b = sqrt(alpha0_b) / 2 pi`` and
+    ``zeta_b = alpha1_b / (2 sqrt(alpha0_b))``; ``coulomb_a`` the friction level."""
+    n = params.n_runs
+    col = lambda v: np.broadcast_to(np.asarray(v, float), (n,)).copy()  # noqa: E731
+    out = {}
+    for b in range(len(params.alpha0)):
+        a0, a1 = col(params.alpha0[b]), col(params.alpha1[b])
+        out[f"alpha0_{b}"], out[f"alpha1_{b}"] = a0, a1
+        out[f"n0_{b}"], out[f"n1_{b}"] = col(params.n0[b]), col(params.n1[b])
+        if np.all(a0 > 0):
+            out[f"freq_hz_{b}"] = np.sqrt(a0) / (2 * math.pi)
+            out[f"zeta_{b}"] = a1 / (2.0 * np.sqrt(a0))
+    out["coulomb_a"] = col(params.coulomb)
+    return out
+
+
+def run_table(scn: Scenario, rec: Record, params: PlantParams | None = None, *, first_run: int = 0,
+              seeds=None, setup=None, names=None) -> dict:
+    """The per-run table of a batch (runs ``first_run ..``): columns as numpy arrays, one
+    row per run: ``run``, ``seed``, ``case`` (a cases file), the plant (:func:`params_columns`),
+    ``verdict``, ``stable``, ``reason``, ``diverged_at_s``, ``settle_time_s`` (NaN: none), the
+    settled PES (:data:`PES_COLUMNS`, NaN / False / 0 for an unstable run: null in Parquet),
+    the indices (NaN for an unstable run) and, with ``setup``, the margins of each run's
+    plant (:data:`MARGIN_COLUMNS`, ``failures`` joined by "; "). Every figure of a row
+    depends on that run alone (the reductions run along each run's own samples:
+    rt_controller.indices), so a row is the same bit for bit whichever batch it ran in."""
     verdicts = run_verdicts(scn, rec)
-    stable = np.array([v["stable"] for v in verdicts])
-    passed = np.array([v["verdict"] == "pass" for v in verdicts])
-    idx = batch_indices(rec, ~stable)
+    n = len(verdicts)
+    stable = np.array([v["stable"] for v in verdicts], bool)
+    t = {"run": np.arange(first_run, first_run + n, dtype=np.int64)}
+    if seeds is not None:
+        t["seed"] = np.asarray(seeds, np.int64)
+    if names is not None:
+        t["case"] = np.array(list(names), dtype=object)
+    if params is not None:
+        t.update(params_columns(params))
+    t["verdict"] = np.array([v["verdict"] for v in verdicts], dtype=object)
+    t["stable"] = stable
+    t["reason"] = np.array([v["reason"] for v in verdicts], dtype=object)
+    fl = lambda x: math.nan if x is None else float(x)  # noqa: E731
+    t["diverged_at_s"] = np.array([fl(v["diverged_at_s"]) for v in verdicts])
+    t["settle_time_s"] = np.array([fl(v["settle_time_s"]) for v in verdicts])
+    pes = {c: [] for c in PES_COLUMNS}
+    for j, v in enumerate(verdicts):
+        d = pes_statistics_of(scn, rec.target - rec.y_m[:, j], v["settled"]) if v["stable"] else {}
+        for c, k in PES_COLUMNS.items():
+            pes[c].append(d.get(k, math.nan if k.startswith("three") else 0))
+    t["pes_three_sigma_um"] = np.array(pes["pes_three_sigma_um"], float)
+    t["pes_three_sigma_pct_track"] = np.array(pes["pes_three_sigma_pct_track"], float)
+    t["pes_guideline_met"] = np.array(pes["pes_guideline_met"], bool)
+    t["pes_samples"] = np.array(pes["pes_samples"], np.int64)
+    t.update(batch_indices(rec, ~stable))
+    if setup is not None and params is not None:
+        ms = [case_margins(scn, setup, params, j) for j in range(n)]
+        for k in MARGIN_COLUMNS:
+            vals = [("; ".join(m[k]) if k == "failures" else m[k]) for m in ms]
+            t[k] = np.array(vals, dtype=object if k == "failures" else None)
+    return t
+
+
+def concat_tables(tables: list[dict]) -> dict:
+    """Batches' tables as one, rows in run order; every run exactly once (else ValueError)."""
+    if not tables:
+        return {}
+    tables = sorted(tables, key=lambda t: int(t["run"][0]) if len(t["run"]) else -1)
+    out = {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
+    runs = out["run"]
+    if not np.array_equal(runs, np.arange(len(runs))):
+        seen, counts = np.unique(runs, return_counts=True)
+        raise ValueError(f"the batches' runs are not 0 .. {len(runs) - 1} once each "
+                         f"(duplicated: {seen[counts > 1][:5].tolist()}, {len(runs)} rows)")
+    return out
+
+
+def _row(table: dict, j: int, margins: bool) -> dict:
+    g = lambda k: table[k][j].item() if hasattr(table[k][j], "item") else table[k][j]  # noqa: E731
+    row = {"run": g("run"), "verdict": g("verdict"), "stable": g("stable"), "reason": g("reason"),
+           "diverged_at_s": g("diverged_at_s"), "settle_time_s": g("settle_time_s")}
+    if "case" in table:
+        row["case"] = g("case")
+    row["pes"] = {k: g(c) for c, k in PES_COLUMNS.items()} if row["stable"] else None
+    if margins:
+        m = {k: g(k) for k in MARGIN_COLUMNS}
+        m["failures"] = [f for f in m["failures"].split("; ") if f]
+        row["margins"] = m
+    return row
+
+
+def summary_from_table(scn: Scenario, table: dict, *, controller: str, design=None,
+                       model: Perturbation | None = None) -> dict:
+    """The ``robust --json`` document (docs/cli.md) computed from the per-run table
+    (:func:`run_table`): counts, fail reasons, the per-run rows, the worst case, the
+    indices' percentiles over the stable runs."""
+    n = len(table["run"])
+    stable, verdict = table["stable"], table["verdict"]
+    passed = verdict == "pass"
     reasons: dict = {}
-    for v in verdicts:
-        if v["verdict"] != "pass":
-            key = v["reason"].split(":")[0]
-            reasons[key] = reasons.get(key, 0) + 1
+    for j in np.flatnonzero(~passed):
+        key = table["reason"][j].split(":")[0]
+        reasons[key] = reasons.get(key, 0) + 1
     pct = {}
-    for k, v in idx.items():
+    for k in INDEX_KEYS:
+        v = table[k]
         good = v[np.isfinite(v)]
         pct[k] = ({f"p{q}": float(np.percentile(good, q)) for q in (5, 50, 95)} | {"max": float(good.max())}
                   if good.size else {f"p{q}": math.nan for q in (5, 50, 95)} | {"max": math.nan})
-    do_margins = (setup is not None and params is not None
-                  and (margins if margins is not None else n <= MARGINS_MAX_RUNS))
+    margins = "slack" in table
+    per_run = [_row(table, j, margins) for j in range(n)]
+    return {"controller": controller, "scenario": scn.name, "plant": scn.plant.name, "runs": n,
+            "passed_runs": int(passed.sum()), "fail_reasons": reasons, "per_run": per_run,
+            "worst": worst_cases(per_run), "design": design,
+            "fraction_stable": float(stable.mean()) if n else math.nan, "stable_runs": int(stable.sum()),
+            "perturbation": (model or load_perturbation(DEFAULT_PERTURBATION)).as_dict(),
+            "margins_per_run": bool(margins), "indices": pct,
+            "units": {"L2_e": "m", "e_M": "m", "e_F": "m", "L2_u": "A", "L2_du": "A", "c_u": "1",
+                      "pes": "um and % of the track pitch over the settled samples", "settle_time_s": "s"}}
+
+
+def margins_wanted(n: int, margins: bool | None) -> bool:
+    """Margins per run: always (True), never (False), or (None) up to :data:`MARGINS_MAX_RUNS`."""
+    return margins if margins is not None else n <= MARGINS_MAX_RUNS
+
+
+def robust_summary(scn: Scenario, rec: Record, n: int, *, model: Perturbation | None = None, setup=None,
+                   params: PlantParams | None = None, margins: bool | None = None) -> dict:
+    """The ``robust --json`` document of one batch (``rec``): :func:`summary_from_table` of
+    its :func:`run_table`, with the margins of each run's plant (``margins``: always /
+    never; None: up to :data:`MARGINS_MAX_RUNS` runs)."""
+    do_margins = setup is not None and params is not None and margins_wanted(n, margins)
     names = [c[0] for c in model.cases] if model is not None and model.cases else None
-    per_run = []
-    for j, v in enumerate(verdicts):
-        row = {"run": j, "verdict": v["verdict"], "stable": v["stable"], "reason": v["reason"],
-               "diverged_at_s": v["diverged_at_s"], "settle_time_s": v["settle_time_s"]}
-        if names is not None:
-            row["case"] = names[j]
-        if v["stable"]:
-            pes = pes_statistics_of(scn, rec.target - rec.y_m[:, j], v["settled"])
-            row["pes"] = {k: pes[k] for k in ("three_sigma_um", "three_sigma_pct_track", "guideline_met", "samples")}
-        else:
-            row["pes"] = None
-        if do_margins:
-            row["margins"] = case_margins(scn, setup, params, j)
-        per_run.append(row)
-    doc = {"controller": rec.meta["controller"], "scenario": scn.name, "plant": scn.plant.name, "runs": n,
-           "passed_runs": int(passed.sum()), "fail_reasons": reasons, "per_run": per_run,
-           "worst": worst_cases(per_run), "design": rec.meta.get("design"),
-           "fraction_stable": float(stable.mean()), "stable_runs": int(stable.sum()),
-           "perturbation": (model or load_perturbation(DEFAULT_PERTURBATION)).as_dict(),
-           "margins_per_run": bool(do_margins), "indices": pct,
-           "units": {"L2_e": "m", "e_M": "m", "e_F": "m", "L2_u": "A", "L2_du": "A", "c_u": "1",
-                     "pes": "um and % of the track pitch over the settled samples", "settle_time_s": "s"}}
-    return doc
+    table = run_table(scn, rec, params, seeds=run_seeds(scn, rec.y_m.shape[1]), names=names,
+                      setup=setup if do_margins else None)
+    return summary_from_table(scn, table, controller=rec.meta["controller"], design=rec.meta.get("design"),
+                              model=model)

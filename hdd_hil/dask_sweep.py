@@ -1,0 +1,154 @@
+"""The robust sweep on a Dask cluster (``hdd-hil robust --dask SCHEDULER``; docs/robust-dask.md).
+
+``SCHEDULER`` is a scheduler's address (``tcp://127.0.0.1:8786``: a cluster someone else
+started, whose workers have this project installed) or ``local:N``: a
+``distributed.LocalCluster`` of N worker processes (one thread each) that the command
+starts and stops, scheduler, nannies and workers bound to 127.0.0.1, no dashboard.
+
+The :class:`hdd_hil.sweep.Sweep` is scattered once to every worker (a few kB); each batch
+is one task ``run_batch(sweep, lo, hi)`` whose message is the sweep's key and two
+integers; its result is the batch's per-run table. A worker that dies mid-batch is
+Dask's business: the scheduler hands its batches to another worker (up to
+``distributed.scheduler.allowed-failures`` times, default 3), and a batch that raises is
+retried ``retries`` times (``Client.submit(retries=)``). The report says how many batches
+ran again and why, read from the scheduler's own task state before the results are
+released, and how many workers left during the sweep.
+"""
+from __future__ import annotations
+
+import contextlib
+import math
+import re
+import time
+
+from .errors import UserError
+
+#: Client.submit(retries=): re-runs of a batch that raised (a lost worker is counted apart)
+RETRIES = 2
+LOCAL_RE = re.compile(r"^local:(\d+)$")
+ADDR_RE = re.compile(r"^(tcp|tls)://[^\s/:]+:\d+$")
+
+
+def _distributed():
+    try:
+        import distributed
+    except ImportError:
+        raise UserError("--dask needs the optional dask extra: pip install 'hdd-hil[dask]' "
+                        "(python3 run.py installs it from the lock)") from None
+    return distributed
+
+
+def parse_scheduler(text: str) -> tuple[str, object]:
+    """``("local", N)`` or ``("address", ADDRESS)``; a UserError for anything else."""
+    m = LOCAL_RE.match(text)
+    if m:
+        n = int(m.group(1))
+        if not 1 <= n <= 256:
+            raise UserError(f"--dask {text}: local:N takes 1 .. 256 workers")
+        return "local", n
+    if ADDR_RE.match(text):
+        return "address", text
+    raise UserError(f"--dask {text!r}: expected a scheduler address such as tcp://127.0.0.1:8786, "
+                    "or local:N for a LocalCluster of N workers on this machine")
+
+
+def local_cluster(n_workers: int, **kw):
+    """A LocalCluster of ``n_workers`` worker processes (one thread each: the batch is numpy
+    arrays stepped in one thread), everything on 127.0.0.1, no dashboard."""
+    distributed = _distributed()
+    # no multicast, nothing but loopback: the scheduler, nannies and workers listen on
+    # 127.0.0.1 (host=), the dashboards are off
+    return distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                                    host="127.0.0.1", scheduler_port=0, dashboard_address=None,
+                                    worker_dashboard_address=None, protocol="tcp://", **kw)
+
+
+@contextlib.contextmanager
+def client_for(text: str, **kw):
+    """A distributed.Client for ``--dask TEXT`` (a LocalCluster started and stopped here for
+    ``local:N``)."""
+    kind, what = parse_scheduler(text)
+    distributed = _distributed()
+    if kind == "local":
+        cluster = local_cluster(what, **kw)
+        try:
+            with distributed.Client(cluster) as client:
+                yield client
+        finally:
+            cluster.close()
+        return
+    try:
+        client = distributed.Client(what, timeout=10)
+    except OSError as e:
+        raise UserError(f"--dask {what}: no Dask scheduler answers there ({e})") from None
+    try:
+        yield client
+    finally:
+        client.close()
+
+
+def _task_state(keys, dask_scheduler=None):
+    """On the scheduler: (per key: times marked suspicious (on a worker that died), erred
+    retries left), and the workers removed so far."""
+    out = {}
+    for k in keys:
+        ts = dask_scheduler.tasks.get(k)
+        out[k] = (ts.suspicious, ts.retries) if ts is not None else (0, 0)
+    return out, dask_scheduler._workers_removed_total
+
+
+def _removed(dask_scheduler=None):
+    return dask_scheduler._workers_removed_total
+
+
+def memory_per_worker(client) -> int | None:
+    """The smallest worker memory limit of the cluster (bytes), None if unlimited / unknown."""
+    lim = [w.get("memory_limit") or 0 for w in client.scheduler_info()["workers"].values()]
+    lim = [v for v in lim if v > 0]
+    return min(lim) if lim else None
+
+
+def sweep_dask(client, sweep, size: int | None = None, progress=None, on_submitted=None) -> tuple[dict, dict]:
+    """The sweep on ``client``'s cluster: (the table, a report). ``size``: runs per batch
+    (default :func:`hdd_hil.sweep.batch_runs` for the cluster's workers and memory);
+    ``progress(batches done, run-steps done)``; ``on_submitted(futures)``: a hook for tests."""
+    distributed = _distributed()
+    from rt_controller.robust import concat_tables
+
+    from .sweep import batch_runs, batches, run_batch, split_meta
+
+    workers = len(client.scheduler_info()["workers"])
+    if workers == 0:
+        client.wait_for_workers(1, timeout=30)
+        workers = len(client.scheduler_info()["workers"])
+    size = size or batch_runs(sweep, workers, memory_per_worker(client))
+    bl = batches(sweep.runs, size)
+    removed0 = client.run_on_scheduler(_removed)
+    t0 = time.perf_counter()
+    [sweep_f] = client.scatter([sweep], broadcast=True, hash=False)
+    futs = [client.submit(run_batch, sweep_f, lo, hi, retries=RETRIES, pure=False) for lo, hi in bl]
+    if on_submitted is not None:
+        on_submitted(futs)
+    tables, steps = [], 0
+    for fut, table in distributed.as_completed(futs, with_results=True):
+        tables.append(table)
+        steps += (table["_meta"]["hi"] - table["_meta"]["lo"]) * sweep.scn.n_steps
+        if progress is not None:
+            progress(len(tables), steps)
+    wall = time.perf_counter() - t0
+    states, removed1 = client.run_on_scheduler(_task_state, [f.key for f in futs])
+    tables, metas = split_meta(tables)
+    lost = {k: s for k, (s, _) in states.items() if s > 0}
+    erred = {k: RETRIES - r for k, (_, r) in states.items() if RETRIES - r > 0}
+    table = concat_tables(tables)          # every run exactly once, or ValueError
+    busy = sum(m["seconds"] for m in metas)
+    report = {"backend": "dask", "scheduler": client.scheduler.address, "workers": workers,
+              "batches": len(bl), "batch_runs": size, "wall_s": wall, "run_steps": sweep.run_steps,
+              "run_steps_per_s": sweep.run_steps / wall if wall > 0 else math.nan,
+              "worker_busy_s": busy, "overhead_per_task_s": max(0.0, (wall * workers - busy) / len(bl)),
+              "workers_lost": int(removed1 - removed0),
+              "batches_rerun_lost_worker": len(lost), "batches_retried_after_error": len(erred),
+              "worker_pids": sorted({m["pid"] for m in metas}),
+              "design": metas[0]["design"] if metas else None}
+    del futs
+    return table, report
