@@ -11,7 +11,7 @@ import json
 import math
 import sys
 
-from .errors import EXIT_OK, EXIT_VERDICT, UserError
+from .errors import EXIT_OK, EXIT_RUN_FAILED, EXIT_VERDICT, UserError
 from .limits import (OneLineParser, bounded_duration, bounded_freq, bounded_rate, bounded_runs,
                      parse_seed)
 
@@ -190,15 +190,28 @@ def cmd_compare(args) -> int:
 
 
 def cmd_robust(args) -> int:
+    from pathlib import Path
+
     from tqdm import tqdm
 
-    from rt_controller.robust import (DEFAULT_PERTURBATION, load_perturbation, perturbed_params, robust_run,
-                                      robust_summary)
+    from rt_controller.robust import (DEFAULT_PERTURBATION, load_perturbation, margins_wanted, perturbed_params,
+                                      summary_from_table)
 
     from .cli_design import checked_setup, margins_line
+    from .sweep import Sweep, batch_runs, sweep_local, write_parquet
 
     if args.perturb and args.cases:
         raise UserError("give --perturb FILE (random plants) or --cases FILE (explicit plants), not both")
+    if args.out:
+        out = Path(args.out)
+        if out.suffix != ".parquet":
+            raise UserError(f"--out {args.out}: the per-run table is written as Parquet: name a FILE.parquet")
+        if not out.parent.is_dir():
+            raise UserError(f"--out {args.out}: no such directory {str(out.parent)!r}")
+    if args.dask:
+        from .dask_sweep import _distributed, client_for, parse_scheduler, sweep_dask
+        parse_scheduler(args.dask)                  # a bad address: one line, before any work
+        distributed = _distributed()                # not installed: one line
     model = (load_perturbation(args.cases, expect="cases") if args.cases
              else load_perturbation(args.perturb or DEFAULT_PERTURBATION, expect="random"))
     scn = _scenario(args)
@@ -206,25 +219,48 @@ def cmd_robust(args) -> int:
     if args.cases and args.runs:
         raise UserError(f"--runs {args.runs}: a cases file runs each of its {runs} cases once; drop --runs")
     st = checked_setup(args.controller, scn, args)
-    params = perturbed_params(scn, model, runs, args.seed)       # a bad change: one line, before the bar
-    bar = tqdm(total=scn.n_steps, unit="step", desc=f"{args.controller} x {runs} plants",
+    perturbed_params(scn, model, runs, args.seed)       # a bad change: one line, before the bar
+    sweep = Sweep(scn, args.controller, st, model, runs, args.seed,
+                  margins=margins_wanted(runs, True if args.margins else None))
+    bar = tqdm(total=sweep.run_steps, unit="run-step", unit_scale=True, desc=f"{args.controller} x {runs} plants",
                disable=args.json, file=sys.stderr)
-    last = [0]
 
-    def progress(k):
-        bar.update(k - last[0])
-        last[0] = k
+    def progress(done_batches, steps):
+        bar.update(steps - bar.n)
+        bar.set_postfix_str(f"{done_batches} batches done", refresh=False)
 
-    rec, params = robust_run(scn, args.controller, runs, progress=progress, setup=st, model=model, params=params)
-    bar.update(scn.n_steps - last[0])
+    if args.dask:
+        with client_for(args.dask) as client:
+            try:
+                table, report = sweep_dask(client, sweep, args.batch, progress=progress)
+            except (distributed.client.FutureCancelledError, distributed.scheduler.KilledWorker) as e:
+                bar.close()
+                print(f"hdd-hil: error: the sweep failed on the cluster ({type(e).__name__}: {e})", file=sys.stderr)
+                return EXIT_RUN_FAILED
+    else:
+        table, report = sweep_local(sweep, args.batch or batch_runs(sweep), progress=progress)
     bar.close()
-    doc = robust_summary(scn, rec, runs, model=model, setup=st, params=params, margins=True if args.margins else None)
+    if args.out:
+        write_parquet(table, args.out)
+    doc = summary_from_table(scn, table, controller=report["controller"], design=report.pop("design"), model=model)
+    report.pop("controller")
+    doc["sweep"] = report
+    doc["table"] = args.out
     status = EXIT_OK if doc["passed_runs"] == doc["runs"] else EXIT_VERDICT
     if args.json:
         print_json(doc)
         return status
     print(f"{doc['controller']} on {scn.name} (plant {scn.plant.name}), nominal loop: {margins_line(st.design)}")
     print(f"  perturbation {model.name} ({model.path}): {model.description}")
+    sw = doc["sweep"]
+    where = "this process" if sw["backend"] == "local" else f"Dask {sw['scheduler']}, {sw['workers']} workers"
+    print(f"  sweep: {sw['batches']} batches of <= {sw['batch_runs']} runs in {where}: {sw['wall_s']:.2f} s, "
+          f"{sw['run_steps_per_s'] / 1e6:.2f} M run-steps/s"
+          + (f"; {sw['workers_lost']} workers lost, {sw['batches_rerun_lost_worker']} batches run again on "
+             f"another worker, {sw['batches_retried_after_error']} retried after an error"
+             if sw["backend"] == "dask" else ""))
+    if args.out:
+        print(f"  per-run table ({doc['runs']} rows) written to {args.out}")
     print(f"  {doc['passed_runs']}/{doc['runs']} runs pass the verdict, {doc['stable_runs']} stable "
           f"({100 * doc['fraction_stable']:.1f} %)")
     for reason, count in doc["fail_reasons"].items():
@@ -379,6 +415,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="set2", help="scenario (default set2)")
     p.add_argument("--plant", help="plant file or name (default: the scenario's)")
     p.add_argument("--seed", type=parse_seed, default=0, help="seed of the plant sampling (default 0)")
+    p.add_argument("--dask", metavar="SCHEDULER",
+                   help="run the batches on a Dask cluster: a scheduler address (tcp://127.0.0.1:8786) or local:N "
+                        "(a LocalCluster of N workers on 127.0.0.1, started and stopped here); needs the dask extra "
+                        "(docs/robust-dask.md)")
+    p.add_argument("--batch", type=bounded_runs, metavar="N",
+                   help="runs per batch (default: sized for a worker's memory, >= 4 batches per worker)")
+    p.add_argument("--out", metavar="FILE.parquet", help="write the per-run table (case, plant, verdict, indices, "
+                                                         "PES, margins) as Parquet")
     add_design_arguments(p)
     p.add_argument("--json", action="store_true", help="print the JSON document")
     p.set_defaults(func=cmd_robust)

@@ -149,6 +149,7 @@ def sweep_dask(client, sweep, size: int | None = None, progress=None, on_submitt
               "workers_lost": int(removed1 - removed0),
               "batches_rerun_lost_worker": len(lost), "batches_retried_after_error": len(erred),
               "worker_pids": sorted({m["pid"] for m in metas}),
-              "design": metas[0]["design"] if metas else None}
+              "design": metas[0]["design"] if metas else None,
+              "controller": metas[0]["controller"] if metas else sweep.controller}
     del futs
     return table, report

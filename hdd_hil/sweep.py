@@ -110,7 +110,7 @@ def run_batch(sweep: Sweep, lo: int, hi: int, progress=None, params: PlantParams
     table = run_table(scn, rec, p, first_run=lo, seeds=seeds, names=names,
                       setup=sweep.setup if sweep.margins else None)
     table["_meta"] = {"pid": os.getpid(), "seconds": time.perf_counter() - t0, "lo": lo, "hi": hi,
-                      "design": rec.meta.get("design")}
+                      "design": rec.meta.get("design"), "controller": rec.meta["controller"]}
     return table
 
 
@@ -142,7 +142,8 @@ def sweep_local(sweep: Sweep, size: int, progress=None) -> tuple[dict, dict]:
     tables, metas = split_meta(tables)
     report = {"backend": "local", "workers": 1, "batches": len(bl), "batch_runs": size, "wall_s": wall,
               "run_steps": sweep.run_steps, "run_steps_per_s": sweep.run_steps / wall if wall > 0 else math.nan,
-              "design": metas[0]["design"] if metas else None}
+              "design": metas[0]["design"] if metas else None,
+              "controller": metas[0]["controller"] if metas else sweep.controller}
     return concat_tables(tables), report
 
 
