@@ -57,10 +57,12 @@ def local_cluster(n_workers: int, **kw):
     arrays stepped in one thread), everything on 127.0.0.1, no dashboard."""
     distributed = _distributed()
     # no multicast, nothing but loopback: the scheduler, nannies and workers listen on
-    # 127.0.0.1 (host=), the dashboards are off
+    # 127.0.0.1 (host=), the dashboards are off; the scheduler's HTTP server (health and
+    # metrics routes, always started) on a free 127.0.0.1 port rather than 8787
     return distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
                                     host="127.0.0.1", scheduler_port=0, dashboard_address=None,
-                                    worker_dashboard_address=None, protocol="tcp://", **kw)
+                                    worker_dashboard_address=None, protocol="tcp://",
+                                    scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"}, **kw)
 
 
 @contextlib.contextmanager

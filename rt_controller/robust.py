@@ -28,7 +28,7 @@ the settled PES and the settle time; and the worst case.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -458,6 +458,18 @@ def params_columns(params: PlantParams, nominal: PlantParams | None = None) -> d
             out[f"zeta_{b}"] = a1 / (2.0 * np.sqrt(a0))
     out["coulomb_a"] = col(params.coulomb)
     return out
+
+
+def row_params(scn: Scenario, table: dict, j: int) -> PlantParams:
+    """Row ``j``'s plant (:func:`params_columns`) as a single plant of floats: with the row's
+    seed, ``run_closed_loop(scn, c, params=row_params(...), seed=table["seed"][j])`` is that
+    run again (``simulate``'s code path)."""
+    nom = PlantParams.nominal(scn.plant)
+    nb = len(nom.alpha0)
+    col = lambda k: float(table[k][j])  # noqa: E731
+    return replace(nom, alpha0=[col(f"alpha0_{b}") for b in range(nb)], alpha1=[col(f"alpha1_{b}") for b in range(nb)],
+                   n0=[col(f"n0_{b}") for b in range(nb)], n1=[col(f"n1_{b}") for b in range(nb)],
+                   coulomb=col("coulomb_a"))
 
 
 def run_table(scn: Scenario, rec: Record, params: PlantParams | None = None, *, first_run: int = 0,
