@@ -1,0 +1,164 @@
+#!/usr/bin/env python3
+"""The robust sweep on Dask: run-steps per second in one process, on 1 and 2 workers.
+
+    python benchmarks/robust_dask.py [--runs 10000] [--scenario set2] [--duration 0.1]
+                                     [--batch 1000] [--controller idcarc] [--json]
+
+All in one run, side by side, on the same sweep (``--runs`` random plants of the default
+perturbation file, no margins: ``robust`` computes them only up to 200 runs):
+
+* floor: what this machine gives a trivially parallel job *now*: the same small batch in
+  one process, then in two processes at once (no Dask), as a speed-up (2.0 on two idle
+  cores; a shared VM with other work on it gives less). The Dask figures are to be read
+  against it.
+* single: ``hdd_hil.sweep.sweep_local`` (the default ``robust`` path), batches of ``--batch``;
+* dask-1, dask-2: ``sweep_dask`` on a LocalCluster of 1 and 2 worker processes (warmed up
+  first: imports and the numba cache load are paid once per worker, not per sweep);
+* the overhead per task: (wall x workers - the workers' busy time) / batches of the sweep,
+  and the round trip of an empty task (200 of them, one at a time);
+* the tables of the three are compared bit for bit;
+* the extrapolation: a 16-core node and 10 such nodes by the measured per-worker rate and
+  2-worker efficiency, with the scheduler's task rate as the limit.
+
+Run-steps = runs x steps of the scenario; the rate includes the per-run verdict, PES and
+indices (the per-run table), which is per-run Python work (about 1.3 ms a run here) and
+parallelises with the batches like the stepping. ``os.getloadavg()`` before and after says
+whether other work shared the machine.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+
+def _make(scenario, duration, controller, runs):
+    from hdd_hil.sweep import Sweep
+    from rt_controller.gains import controller_setup
+    from rt_controller.robust import load_perturbation
+    from rt_controller.scenario import load_scenario
+
+    scn = load_scenario(scenario, duration_s=duration)
+    return Sweep(scn, controller, controller_setup(controller, scn, None), load_perturbation("default"), runs, 0)
+
+
+def _floor_job(args):
+    """One process's share of the floor job: a small sweep, its wall time."""
+    from hdd_hil.sweep import sweep_local
+    sw = _make(*args)
+    sweep_local(sw, sw.runs)                        # warm (imports, numba cache)
+    t0 = time.perf_counter()
+    sweep_local(sw, sw.runs)
+    return time.perf_counter() - t0
+
+
+def floor(scenario, controller) -> dict:
+    job = (scenario, 0.05, controller, 300)
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as p:
+        one = p.map(_floor_job, [job])[0]
+    with ctx.Pool(2) as p:
+        t0 = time.perf_counter()
+        two = p.map(_floor_job, [job, job])
+        both = max(two)
+    return {"job": "300 runs x 996 steps (set2 0.05 s), run_table included", "one_process_s": one,
+            "two_processes_s": two, "speedup_2": 2 * one / both}
+
+
+def same(a, b) -> bool:
+    return a.keys() == b.keys() and all(
+        (list(a[k]) == list(b[k])) if a[k].dtype == object else np.array_equal(a[k], b[k], equal_nan=True)
+        for k in a)
+
+
+def _noop(x):
+    return x
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=10_000)
+    ap.add_argument("--scenario", default="set2")
+    ap.add_argument("--duration", type=float, default=0.1, help="scenario length, s (default 0.1: 1993 steps)")
+    ap.add_argument("--batch", type=int, default=1000)
+    ap.add_argument("--controller", default="idcarc")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    import distributed
+
+    from hdd_hil.dask_sweep import local_cluster, sweep_dask
+    from hdd_hil.sweep import sweep_local
+
+    say = (lambda *x: None) if a.json else (lambda *x: print(*x, flush=True))
+    out = {"load_before": os.getloadavg(), "cores": os.cpu_count(), "runs": a.runs, "batch": a.batch}
+    sw = _make(a.scenario, a.duration, a.controller, a.runs)
+    out.update(scenario=sw.scn.name, steps=sw.scn.n_steps, run_steps=sw.run_steps)
+    say(f"sweep: {a.runs} plants x {sw.scn.n_steps} steps ({sw.scn.name}, {a.duration} s) = "
+        f"{sw.run_steps / 1e6:.1f} M run-steps, {a.controller}, batches of {a.batch}; load {out['load_before']}")
+    out["floor"] = floor(a.scenario, a.controller)
+    say(f"floor: the same job in 2 processes at once runs {out['floor']['speedup_2']:.2f}x one process "
+        f"({out['floor']['one_process_s']:.2f} s vs {max(out['floor']['two_processes_s']):.2f} s)")
+    sweep_local(_make(a.scenario, a.duration, a.controller, 20), 20)      # warm this process
+    local, rep = sweep_local(sw, a.batch)
+    out["single"] = {k: rep[k] for k in ("wall_s", "run_steps_per_s", "batches")}
+    say(f"single process : {rep['run_steps_per_s'] / 1e6:6.2f} M run-steps/s ({rep['wall_s']:.1f} s)")
+    tables = {}
+    for w in (1, 2):
+        with local_cluster(w) as c, distributed.Client(c) as client:
+            client.wait_for_workers(w)
+            warm = _make(a.scenario, a.duration, a.controller, 4 * w)
+            sweep_dask(client, warm, 4)                                    # imports + numba on every worker
+            t0 = time.perf_counter()
+            for i in range(200):
+                client.submit(_noop, i, pure=False).result()
+            rt = (time.perf_counter() - t0) / 200
+            t0 = time.perf_counter()
+            distributed.wait([client.submit(_noop, i, pure=False) for i in range(2000)])
+            sched_rate = 2000 / (time.perf_counter() - t0)
+            table, rep = sweep_dask(client, sw, a.batch)
+        tables[w] = table
+        out[f"dask_{w}"] = {k: rep[k] for k in ("wall_s", "run_steps_per_s", "batches", "worker_busy_s",
+                                                  "overhead_per_task_s", "workers_lost")}
+        out[f"dask_{w}"].update(empty_task_round_trip_s=rt, scheduler_tasks_per_s=sched_rate)
+        say(f"dask, {w} worker{'s' if w > 1 else ' '}: {rep['run_steps_per_s'] / 1e6:6.2f} M run-steps/s "
+            f"({rep['wall_s']:.1f} s; overhead {rep['overhead_per_task_s'] * 1e3:.0f} ms/task of "
+            f"{rep['worker_busy_s'] / rep['batches']:.2f} s; empty task round trip {rt * 1e3:.1f} ms, "
+            f"{sched_rate:.0f} tasks/s)")
+    out["bit_for_bit"] = bool(same(local, tables[1]) and same(local, tables[2]))
+    s1, d1, d2 = (out["single"]["run_steps_per_s"], out["dask_1"]["run_steps_per_s"],
+                  out["dask_2"]["run_steps_per_s"])
+    eff = d2 / (2 * d1)
+    per_worker = d1 * eff
+    task_s = out["dask_2"]["worker_busy_s"] / out["dask_2"]["batches"]
+    sched = min(out["dask_1"]["scheduler_tasks_per_s"], out["dask_2"]["scheduler_tasks_per_s"])
+    out["scaling"] = {"speedup_2_vs_single": d2 / s1, "speedup_2_vs_dask_1": d2 / d1, "efficiency_2": eff,
+                      "target_1_8_met": d2 / s1 >= 1.8,
+                      "node_16_cores_run_steps_per_s": 16 * per_worker,
+                      "nodes_10_x_16_run_steps_per_s": 160 * per_worker,
+                      "tasks_per_s_needed_160_workers": 160 / task_s, "scheduler_tasks_per_s": sched}
+    out["load_after"] = os.getloadavg()
+    if a.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    sc = out["scaling"]
+    say(f"tables bit for bit (single = dask-1 = dask-2): {out['bit_for_bit']}")
+    say(f"2 workers: {sc['speedup_2_vs_single']:.2f}x the single process (target 1.8x: "
+        f"{'met' if sc['target_1_8_met'] else 'NOT met'}), {sc['speedup_2_vs_dask_1']:.2f}x 1 worker "
+        f"(per-worker efficiency {eff:.2f}); the floor job gave {out['floor']['speedup_2']:.2f}x")
+    say(f"by that scaling: a 16-core node ~{sc['node_16_cores_run_steps_per_s'] / 1e6:.0f} M run-steps/s, "
+        f"10 such nodes ~{sc['nodes_10_x_16_run_steps_per_s'] / 1e6:.0f} M run-steps/s (160 workers need "
+        f"{sc['tasks_per_s_needed_160_workers']:.0f} tasks/s of a scheduler measured at {sched:.0f} tasks/s)")
+    say(f"load average before {out['load_before']}, after {out['load_after']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
