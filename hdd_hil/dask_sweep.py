@@ -90,17 +90,19 @@ def client_for(text: str, **kw):
 
 
 def _task_state(keys, dask_scheduler=None):
-    """On the scheduler: (per key: times marked suspicious (on a worker that died), erred
-    retries left), and the workers removed so far."""
+    """On the scheduler: per key (times marked suspicious: on a worker that died while it
+    held the task; erred retries left), and the workers removed so far. These are the
+    scheduler's own counters (TaskState.suspicious, .retries; Scheduler._workers_removed_total):
+    None where a version of distributed lacks one."""
     out = {}
     for k in keys:
         ts = dask_scheduler.tasks.get(k)
-        out[k] = (ts.suspicious, ts.retries) if ts is not None else (0, 0)
-    return out, dask_scheduler._workers_removed_total
+        out[k] = (getattr(ts, "suspicious", None), getattr(ts, "retries", None)) if ts is not None else (None, None)
+    return out, _removed(dask_scheduler)
 
 
 def _removed(dask_scheduler=None):
-    return dask_scheduler._workers_removed_total
+    return getattr(dask_scheduler, "_workers_removed_total", None)
 
 
 def memory_per_worker(client) -> int | None:
@@ -140,16 +142,18 @@ def sweep_dask(client, sweep, size: int | None = None, progress=None, on_submitt
     wall = time.perf_counter() - t0
     states, removed1 = client.run_on_scheduler(_task_state, [f.key for f in futs])
     tables, metas = split_meta(tables)
-    lost = {k: s for k, (s, _) in states.items() if s > 0}
-    erred = {k: RETRIES - r for k, (_, r) in states.items() if RETRIES - r > 0}
+    known = all(s is not None and r is not None for s, r in states.values())
+    lost = {k: s for k, (s, _) in states.items() if s}
+    erred = {k: RETRIES - r for k, (_, r) in states.items() if r is not None and RETRIES - r > 0}
     table = concat_tables(tables)          # every run exactly once, or ValueError
     busy = sum(m["seconds"] for m in metas)
     report = {"backend": "dask", "scheduler": client.scheduler.address, "workers": workers,
               "batches": len(bl), "batch_runs": size, "wall_s": wall, "run_steps": sweep.run_steps,
               "run_steps_per_s": sweep.run_steps / wall if wall > 0 else math.nan,
               "worker_busy_s": busy, "overhead_per_task_s": max(0.0, (wall * workers - busy) / len(bl)),
-              "workers_lost": int(removed1 - removed0),
-              "batches_rerun_lost_worker": len(lost), "batches_retried_after_error": len(erred),
+              "workers_lost": int(removed1 - removed0) if None not in (removed0, removed1) else None,
+              "batches_rerun_lost_worker": len(lost) if known else None,
+              "batches_retried_after_error": len(erred) if known else None,
               "worker_pids": sorted({m["pid"] for m in metas}),
               "design": metas[0]["design"] if metas else None,
               "controller": metas[0]["controller"] if metas else sweep.controller}
