@@ -16,6 +16,9 @@ perturbation file, no margins: ``robust`` computes them only up to 200 runs):
   first: imports and the numba cache load are paid once per worker, not per sweep);
 * the overhead per task: (wall x workers - the workers' busy time) / batches of the sweep,
   and the round trip of an empty task (200 of them, one at a time);
+* CPU seconds (``time.process_time``) of the single process, of every batch on the workers
+  and of the client with the LocalCluster's scheduler: the speed-up they predict on idle
+  cores, a figure the other work on a shared machine changes much less than wall time;
 * the tables of the three are compared bit for bit;
 * the extrapolation: a 16-core node and 10 such nodes by the measured per-worker rate and
   2-worker efficiency, with the scheduler's task rate as the limit.
@@ -83,6 +86,12 @@ def _noop(x):
     return x
 
 
+def _warm(sweep):
+    """On a worker: imports, the numba cache load, a first small batch."""
+    from hdd_hil.sweep import run_batch
+    run_batch(sweep, 0, sweep.runs)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10_000)
@@ -107,15 +116,18 @@ def main() -> int:
     say(f"floor: the same job in 2 processes at once runs {out['floor']['speedup_2']:.2f}x one process "
         f"({out['floor']['one_process_s']:.2f} s vs {max(out['floor']['two_processes_s']):.2f} s)")
     sweep_local(_make(a.scenario, a.duration, a.controller, 20), 20)      # warm this process
+    c0 = time.process_time()
     local, rep = sweep_local(sw, a.batch)
     out["single"] = {k: rep[k] for k in ("wall_s", "run_steps_per_s", "batches")}
-    say(f"single process : {rep['run_steps_per_s'] / 1e6:6.2f} M run-steps/s ({rep['wall_s']:.1f} s)")
+    out["single"]["cpu_s"] = time.process_time() - c0
+    say(f"single process : {rep['run_steps_per_s'] / 1e6:6.2f} M run-steps/s ({rep['wall_s']:.1f} s wall, "
+        f"{out['single']['cpu_s']:.1f} s CPU: {sw.run_steps / out['single']['cpu_s'] / 1e6:.2f} M run-steps per CPU-s)")
     tables = {}
     for w in (1, 2):
         with local_cluster(w) as c, distributed.Client(c) as client:
             client.wait_for_workers(w)
             warm = _make(a.scenario, a.duration, a.controller, 4 * w)
-            sweep_dask(client, warm, 4)                                    # imports + numba on every worker
+            client.run(_warm, warm)                                        # imports + numba on every worker
             t0 = time.perf_counter()
             for i in range(200):
                 client.submit(_noop, i, pure=False).result()
@@ -123,15 +135,19 @@ def main() -> int:
             t0 = time.perf_counter()
             distributed.wait([client.submit(_noop, i, pure=False) for i in range(2000)])
             sched_rate = 2000 / (time.perf_counter() - t0)
+            c0 = time.process_time()
             table, rep = sweep_dask(client, sw, a.batch)
+            client_cpu = time.process_time() - c0             # the client and (LocalCluster) the scheduler
         tables[w] = table
         out[f"dask_{w}"] = {k: rep[k] for k in ("wall_s", "run_steps_per_s", "batches", "worker_busy_s",
-                                                  "overhead_per_task_s", "workers_lost")}
-        out[f"dask_{w}"].update(empty_task_round_trip_s=rt, scheduler_tasks_per_s=sched_rate)
+                                                  "worker_cpu_s", "overhead_per_task_s", "workers_lost")}
+        out[f"dask_{w}"].update(empty_task_round_trip_s=rt, scheduler_tasks_per_s=sched_rate,
+                                client_scheduler_cpu_s=client_cpu)
         say(f"dask, {w} worker{'s' if w > 1 else ' '}: {rep['run_steps_per_s'] / 1e6:6.2f} M run-steps/s "
             f"({rep['wall_s']:.1f} s; overhead {rep['overhead_per_task_s'] * 1e3:.0f} ms/task of "
             f"{rep['worker_busy_s'] / rep['batches']:.2f} s; empty task round trip {rt * 1e3:.1f} ms, "
-            f"{sched_rate:.0f} tasks/s)")
+            f"{sched_rate:.0f} tasks/s); CPU: workers {rep['worker_cpu_s']:.1f} s, client + scheduler "
+            f"{client_cpu:.1f} s")
     out["bit_for_bit"] = bool(same(local, tables[1]) and same(local, tables[2]))
     s1, d1, d2 = (out["single"]["run_steps_per_s"], out["dask_1"]["run_steps_per_s"],
                   out["dask_2"]["run_steps_per_s"])
@@ -139,7 +155,13 @@ def main() -> int:
     per_worker = d1 * eff
     task_s = out["dask_2"]["worker_busy_s"] / out["dask_2"]["batches"]
     sched = min(out["dask_1"]["scheduler_tasks_per_s"], out["dask_2"]["scheduler_tasks_per_s"])
-    out["scaling"] = {"speedup_2_vs_single": d2 / s1, "speedup_2_vs_dask_1": d2 / d1, "efficiency_2": eff,
+    # on idle cores the wall time would be the CPU time spread over the workers: the 2-worker
+    # speed-up the CPU seconds predict (the work of the workers and of the client/scheduler
+    # shared by 2 cores), a figure the machine's load does not change much
+    cpu_2 = out["dask_2"]["worker_cpu_s"] + out["dask_2"]["client_scheduler_cpu_s"]
+    cpu_pred = out["single"]["cpu_s"] / (cpu_2 / 2)
+    out["scaling"] = {"speedup_2_vs_single": d2 / s1, "speedup_2_predicted_from_cpu": cpu_pred,
+                      "dask_cpu_overhead": cpu_2 / out["single"]["cpu_s"] - 1, "speedup_2_vs_dask_1": d2 / d1, "efficiency_2": eff,
                       "target_1_8_met": d2 / s1 >= 1.8,
                       "node_16_cores_run_steps_per_s": 16 * per_worker,
                       "nodes_10_x_16_run_steps_per_s": 160 * per_worker,
@@ -153,6 +175,8 @@ def main() -> int:
     say(f"2 workers: {sc['speedup_2_vs_single']:.2f}x the single process (target 1.8x: "
         f"{'met' if sc['target_1_8_met'] else 'NOT met'}), {sc['speedup_2_vs_dask_1']:.2f}x 1 worker "
         f"(per-worker efficiency {eff:.2f}); the floor job gave {out['floor']['speedup_2']:.2f}x")
+    say(f"from CPU seconds (load-independent): Dask spends {100 * sc['dask_cpu_overhead']:.1f} % more CPU than "
+        f"one process; on 2 idle cores 2 workers would give {cpu_pred:.2f}x")
     say(f"by that scaling: a 16-core node ~{sc['node_16_cores_run_steps_per_s'] / 1e6:.0f} M run-steps/s, "
         f"10 such nodes ~{sc['nodes_10_x_16_run_steps_per_s'] / 1e6:.0f} M run-steps/s (160 workers need "
         f"{sc['tasks_per_s_needed_160_workers']:.0f} tasks/s of a scheduler measured at {sched:.0f} tasks/s)")

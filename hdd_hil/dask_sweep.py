@@ -147,10 +147,11 @@ def sweep_dask(client, sweep, size: int | None = None, progress=None, on_submitt
     erred = {k: RETRIES - r for k, (_, r) in states.items() if r is not None and RETRIES - r > 0}
     table = concat_tables(tables)          # every run exactly once, or ValueError
     busy = sum(m["seconds"] for m in metas)
+    cpu = sum(m["cpu_s"] for m in metas)
     report = {"backend": "dask", "scheduler": client.scheduler.address, "workers": workers,
               "batches": len(bl), "batch_runs": size, "wall_s": wall, "run_steps": sweep.run_steps,
               "run_steps_per_s": sweep.run_steps / wall if wall > 0 else math.nan,
-              "worker_busy_s": busy, "overhead_per_task_s": max(0.0, (wall * workers - busy) / len(bl)),
+              "worker_busy_s": busy, "worker_cpu_s": cpu, "overhead_per_task_s": max(0.0, (wall * workers - busy) / len(bl)),
               "workers_lost": int(removed1 - removed0) if None not in (removed0, removed1) else None,
               "batches_rerun_lost_worker": len(lost) if known else None,
               "batches_retried_after_error": len(erred) if known else None,

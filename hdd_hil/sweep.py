@@ -96,11 +96,11 @@ def sweep_params(sweep: Sweep) -> PlantParams:
 def run_batch(sweep: Sweep, lo: int, hi: int, progress=None, params: PlantParams | None = None) -> dict:
     """The per-run table of runs ``lo .. hi - 1`` of ``sweep`` (module doc). ``params``: the
     sweep's plants if already drawn (else drawn here: what a cluster task does). The table
-    carries ``_worker`` facts (pid, seconds) under the key ``"_meta"``."""
+    carries the worker's facts (pid, wall and CPU seconds) under the key ``"_meta"``."""
     from rt_controller.robust import run_seeds, run_table
     from rt_controller.simulate import run_closed_loop
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     scn = sweep.scn
     p = params_slice(params if params is not None else sweep_params(sweep), lo, hi)
     seeds = run_seeds(scn, sweep.runs)[lo:hi]
@@ -109,7 +109,8 @@ def run_batch(sweep: Sweep, lo: int, hi: int, progress=None, params: PlantParams
     names = [c[0] for c in sweep.model.cases][lo:hi] if sweep.model.cases else None
     table = run_table(scn, rec, p, first_run=lo, seeds=seeds, names=names,
                       setup=sweep.setup if sweep.margins else None)
-    table["_meta"] = {"pid": os.getpid(), "seconds": time.perf_counter() - t0, "lo": lo, "hi": hi,
+    table["_meta"] = {"pid": os.getpid(), "seconds": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+                      "lo": lo, "hi": hi,
                       "design": rec.meta.get("design"), "controller": rec.meta["controller"]}
     return table
 
