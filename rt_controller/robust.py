@@ -23,7 +23,10 @@ Run j of a batch equals ``simulate`` of ``params.select(j)`` with seed ``seeds[j
 
 The report per run (case): the verdict, the margins of the loop on *that* plant
 (:func:`rt_controller.design.evaluate` on ``DiscretePlant.from_params(params.select(j))``),
-the settled PES and the settle time; and the worst case.
+the settled PES and the settle time; and the worst case. Per run it is a row of the
+per-run table (:func:`run_table`: columns of a batch, every row depending on its own run
+only), and the summary is computed from the table (:func:`summary_from_table`); a sweep in
+batches, in one process or on Dask, is hdd_hil.sweep (docs/robust-dask.md).
 """
 from __future__ import annotations
 
