@@ -18,7 +18,9 @@ perturbation file, no margins: ``robust`` computes them only up to 200 runs):
   and the round trip of an empty task (200 of them, one at a time);
 * CPU seconds (``time.process_time``) of the single process, of every batch on the workers
   and of the client with the LocalCluster's scheduler: the speed-up they predict on idle
-  cores, a figure the other work on a shared machine changes much less than wall time;
+  cores (other work changes CPU seconds less than wall time, but not nothing: measured here,
+  the same 1000-run batch took 0.9 to 1.9 s of its thread's CPU from one run to the next
+  on a loaded machine, in a worker or not);
 * the tables of the three are compared bit for bit;
 * the extrapolation: a 16-core node and 10 such nodes by the measured per-worker rate and
   2-worker efficiency, with the scheduler's task rate as the limit.
@@ -157,7 +159,8 @@ def main() -> int:
     sched = min(out["dask_1"]["scheduler_tasks_per_s"], out["dask_2"]["scheduler_tasks_per_s"])
     # on idle cores the wall time would be the CPU time spread over the workers: the 2-worker
     # speed-up the CPU seconds predict (the work of the workers and of the client/scheduler
-    # shared by 2 cores), a figure the machine's load does not change much
+    # shared by 2 cores); other work changes it less than wall time, but on a shared VM it
+    # also slows each instruction (caches, the other hyperthread), so it is not immune
     cpu_2 = out["dask_2"]["worker_cpu_s"] + out["dask_2"]["client_scheduler_cpu_s"]
     cpu_pred = out["single"]["cpu_s"] / (cpu_2 / 2)
     out["scaling"] = {"speedup_2_vs_single": d2 / s1, "speedup_2_predicted_from_cpu": cpu_pred,
@@ -175,7 +178,7 @@ def main() -> int:
     say(f"2 workers: {sc['speedup_2_vs_single']:.2f}x the single process (target 1.8x: "
         f"{'met' if sc['target_1_8_met'] else 'NOT met'}), {sc['speedup_2_vs_dask_1']:.2f}x 1 worker "
         f"(per-worker efficiency {eff:.2f}); the floor job gave {out['floor']['speedup_2']:.2f}x")
-    say(f"from CPU seconds (load-independent): Dask spends {100 * sc['dask_cpu_overhead']:.1f} % more CPU than "
+    say(f"from CPU seconds (less affected by other work than wall time, not immune to it): Dask spends {100 * sc['dask_cpu_overhead']:.1f} % more CPU than "
         f"one process; on 2 idle cores 2 workers would give {cpu_pred:.2f}x")
     say(f"by that scaling: a 16-core node ~{sc['node_16_cores_run_steps_per_s'] / 1e6:.0f} M run-steps/s, "
         f"10 such nodes ~{sc['nodes_10_x_16_run_steps_per_s'] / 1e6:.0f} M run-steps/s (160 workers need "
