@@ -22,8 +22,11 @@ perturbation file, no margins: ``robust`` computes them only up to 200 runs):
   the same 1000-run batch took 0.9 to 1.9 s of its thread's CPU from one run to the next
   on a loaded machine, in a worker or not);
 * the tables of the three are compared bit for bit;
-* the extrapolation: a 16-core node and 10 such nodes by the measured per-worker rate and
-  2-worker efficiency, with the scheduler's task rate as the limit.
+* the extrapolation: a 16-core node and 10 such nodes by the Dask sweep's run-steps per
+  CPU-second (an upper bound: every core the worker's, memory bandwidth enough), with the
+  scheduler's measured task rate as the limit;
+* the 2-worker speed-up over the floor job's: how much of what the machine gave two
+  processes at that moment the Dask sweep reached.
 
 Run-steps = runs x steps of the scenario; the rate includes the per-run verdict, PES and
 indices (the per-run table), which is per-run Python work (about 1.3 ms a run here) and
@@ -154,7 +157,6 @@ def main() -> int:
     s1, d1, d2 = (out["single"]["run_steps_per_s"], out["dask_1"]["run_steps_per_s"],
                   out["dask_2"]["run_steps_per_s"])
     eff = d2 / (2 * d1)
-    per_worker = d1 * eff
     task_s = out["dask_2"]["worker_busy_s"] / out["dask_2"]["batches"]
     sched = min(out["dask_1"]["scheduler_tasks_per_s"], out["dask_2"]["scheduler_tasks_per_s"])
     # on idle cores the wall time would be the CPU time spread over the workers: the 2-worker
@@ -163,11 +165,15 @@ def main() -> int:
     # also slows each instruction (caches, the other hyperthread), so it is not immune
     cpu_2 = out["dask_2"]["worker_cpu_s"] + out["dask_2"]["client_scheduler_cpu_s"]
     cpu_pred = out["single"]["cpu_s"] / (cpu_2 / 2)
-    out["scaling"] = {"speedup_2_vs_single": d2 / s1, "speedup_2_predicted_from_cpu": cpu_pred,
-                      "dask_cpu_overhead": cpu_2 / out["single"]["cpu_s"] - 1, "speedup_2_vs_dask_1": d2 / d1, "efficiency_2": eff,
+    per_core = sw.run_steps / cpu_2           # run-steps per CPU-second of the Dask sweep
+    out["scaling"] = {"speedup_2_vs_single": d2 / s1, "speedup_2_vs_dask_1": d2 / d1, "efficiency_2": eff,
+                      "speedup_2_over_floor": (d2 / s1) / out["floor"]["speedup_2"],
+                      "speedup_2_predicted_from_cpu": cpu_pred,
+                      "dask_cpu_overhead": cpu_2 / out["single"]["cpu_s"] - 1,
                       "target_1_8_met": d2 / s1 >= 1.8,
-                      "node_16_cores_run_steps_per_s": 16 * per_worker,
-                      "nodes_10_x_16_run_steps_per_s": 160 * per_worker,
+                      "run_steps_per_cpu_s_dask": per_core,
+                      "node_16_cores_run_steps_per_s": 16 * per_core,
+                      "nodes_10_x_16_run_steps_per_s": 160 * per_core,
                       "tasks_per_s_needed_160_workers": 160 / task_s, "scheduler_tasks_per_s": sched}
     out["load_after"] = os.getloadavg()
     if a.json:
@@ -176,13 +182,17 @@ def main() -> int:
     sc = out["scaling"]
     say(f"tables bit for bit (single = dask-1 = dask-2): {out['bit_for_bit']}")
     say(f"2 workers: {sc['speedup_2_vs_single']:.2f}x the single process (target 1.8x: "
-        f"{'met' if sc['target_1_8_met'] else 'NOT met'}), {sc['speedup_2_vs_dask_1']:.2f}x 1 worker "
-        f"(per-worker efficiency {eff:.2f}); the floor job gave {out['floor']['speedup_2']:.2f}x")
-    say(f"from CPU seconds (less affected by other work than wall time, not immune to it): Dask spends {100 * sc['dask_cpu_overhead']:.1f} % more CPU than "
-        f"one process; on 2 idle cores 2 workers would give {cpu_pred:.2f}x")
-    say(f"by that scaling: a 16-core node ~{sc['node_16_cores_run_steps_per_s'] / 1e6:.0f} M run-steps/s, "
-        f"10 such nodes ~{sc['nodes_10_x_16_run_steps_per_s'] / 1e6:.0f} M run-steps/s (160 workers need "
-        f"{sc['tasks_per_s_needed_160_workers']:.0f} tasks/s of a scheduler measured at {sched:.0f} tasks/s)")
+        f"{'met' if sc['target_1_8_met'] else 'NOT met'}), {sc['speedup_2_vs_dask_1']:.2f}x 1 worker; "
+        f"the floor job (2 plain processes) got {out['floor']['speedup_2']:.2f}x at the time: Dask reached "
+        f"{100 * sc['speedup_2_over_floor']:.0f} % of what the machine gave")
+    say(f"from CPU seconds (less affected by other work than wall time, not immune to it): Dask spends "
+        f"{100 * sc['dask_cpu_overhead']:.1f} % more CPU than one process; on 2 idle cores 2 workers would give "
+        f"{cpu_pred:.2f}x")
+    say(f"by that CPU cost ({per_core / 1e6:.2f} M run-steps per CPU-second), if every core is the worker's: a "
+        f"16-core node ~{sc['node_16_cores_run_steps_per_s'] / 1e6:.0f} M run-steps/s, 10 such nodes "
+        f"~{sc['nodes_10_x_16_run_steps_per_s'] / 1e6:.0f} M run-steps/s (160 workers with batches of "
+        f"{a.batch} need {sc['tasks_per_s_needed_160_workers']:.0f} tasks/s of a scheduler measured at {sched:.0f} "
+        f"tasks/s)")
     say(f"load average before {out['load_before']}, after {out['load_after']}")
     return 0
 
