@@ -17,6 +17,7 @@ released, and how many workers left during the sweep.
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import re
 import time
@@ -25,6 +26,9 @@ from .errors import UserError
 
 #: Client.submit(retries=): re-runs of a batch that raised (a lost worker is counted apart)
 RETRIES = 2
+#: the workers' Dask config for a sweep (LocalCluster; a cluster of your own: the same in its
+#: workers' config, e.g. DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False)
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
 LOCAL_RE = re.compile(r"^local:(\d+)$")
 ADDR_RE = re.compile(r"^(tcp|tls)://[^\s/:]+:\d+$")
 
@@ -56,13 +60,23 @@ def local_cluster(n_workers: int, **kw):
     """A LocalCluster of ``n_workers`` worker processes (one thread each: the batch is numpy
     arrays stepped in one thread), everything on 127.0.0.1, no dashboard."""
     distributed = _distributed()
+    import dask
+
     # no multicast, nothing but loopback: the scheduler, nannies and workers listen on
     # 127.0.0.1 (host=), the dashboards are off; the scheduler's HTTP server (health and
-    # metrics routes, always started) on a free 127.0.0.1 port rather than 8787
+    # metrics routes, always started) on a free 127.0.0.1 port rather than 8787. The
+    # workers' statistical profiler (a thread sampling the task's stack every 10 ms, for the
+    # dashboard) is off: it cost the batch about a quarter more CPU here (WORKER_CONFIG).
+    # The nannies hand ``config`` to every worker they start, a restarted one too: a deep copy
+    # of this process's config with WORKER_CONFIG set (a Nanny shallow-merges its config over
+    # the global one, so a ``dask.config.set`` block would be gone by the first restart).
+    with dask.config.set(WORKER_CONFIG):
+        worker_config = {"distributed": copy.deepcopy(dask.config.get("distributed"))}
     return distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
                                     host="127.0.0.1", scheduler_port=0, dashboard_address=None,
                                     worker_dashboard_address=None, protocol="tcp://",
-                                    scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"}, **kw)
+                                    scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
+                                    config=worker_config, **kw)
 
 
 @contextlib.contextmanager

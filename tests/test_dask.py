@@ -208,3 +208,14 @@ def test_write_parquet_nulls_the_pes_of_unstable_runs(tmp_path):
     assert t.column("verdict").to_pylist() == ["pass", "fail", "pass"]
     assert t.column("L2_e").null_count == 0                          # an index: NaN, not null
 
+
+
+def test_local_workers_run_without_the_profiler(cluster):
+    """Every worker, a restarted one too (test_a_worker_killed_mid_sweep ran before), has
+    Dask's statistical profiler off."""
+    import dask
+    _, client = cluster
+    client.wait_for_workers(2, timeout=60)
+    assert set(client.run(lambda: dask.config.get("distributed.worker.profile.enabled")).values()) == {False}
+    cbs = client.run(lambda dask_worker: sorted(k for k in dask_worker.periodic_callbacks if "profile" in k))
+    assert len(cbs) == 2 and all(v == [] for v in cbs.values()), cbs
