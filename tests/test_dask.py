@@ -43,6 +43,17 @@ def same_tables(a: dict, b: dict) -> None:
             assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
 
 
+@pytest.fixture(scope="module", autouse=True)
+def environment_kept():
+    """A nanny sets its workers' pre-spawn variables (MALLOC_TRIM_THRESHOLD_, OMP_NUM_THREADS,
+    PYTHONHASHSEED, ...) in the process that runs it: put this process's back for the tests
+    after these, whose nodes inherit it."""
+    saved = dict(os.environ)
+    yield
+    os.environ.clear()
+    os.environ.update(saved)
+
+
 @pytest.fixture(scope="module")
 def cluster():
     with local_cluster(2) as c, distributed.Client(c) as client:
