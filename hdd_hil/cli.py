@@ -209,9 +209,9 @@ def cmd_robust(args) -> int:
         if not out.parent.is_dir():
             raise UserError(f"--out {args.out}: no such directory {str(out.parent)!r}")
     if args.dask:
-        from .dask_sweep import _distributed, client_for, parse_scheduler, sweep_dask
+        from .dask_sweep import client_for, parse_scheduler, require_distributed, sweep_dask
         parse_scheduler(args.dask)                  # a bad address: one line, before any work
-        distributed = _distributed()                # not installed: one line
+        distributed = require_distributed()         # not installed: one line
     model = (load_perturbation(args.cases, expect="cases") if args.cases
              else load_perturbation(args.perturb or DEFAULT_PERTURBATION, expect="random"))
     scn = _scenario(args)

@@ -33,7 +33,7 @@ LOCAL_RE = re.compile(r"^local:(\d+)$")
 ADDR_RE = re.compile(r"^(tcp|tls)://[^\s/:]+:\d+$")
 
 
-def _distributed():
+def require_distributed():
     try:
         import distributed
     except ImportError:
@@ -59,7 +59,7 @@ def parse_scheduler(text: str) -> tuple[str, object]:
 def local_cluster(n_workers: int, **kw):
     """A LocalCluster of ``n_workers`` worker processes (one thread each: the batch is numpy
     arrays stepped in one thread), everything on 127.0.0.1, no dashboard."""
-    distributed = _distributed()
+    distributed = require_distributed()
     import dask
 
     # no multicast, nothing but loopback: the scheduler, nannies and workers listen on
@@ -84,7 +84,7 @@ def client_for(text: str, **kw):
     """A distributed.Client for ``--dask TEXT`` (a LocalCluster started and stopped here for
     ``local:N``)."""
     kind, what = parse_scheduler(text)
-    distributed = _distributed()
+    distributed = require_distributed()
     if kind == "local":
         cluster = local_cluster(what, **kw)
         try:
@@ -130,7 +130,7 @@ def sweep_dask(client, sweep, size: int | None = None, progress=None, on_submitt
     """The sweep on ``client``'s cluster: (the table, a report). ``size``: runs per batch
     (default :func:`hdd_hil.sweep.batch_runs` for the cluster's workers and memory);
     ``progress(batches done, run-steps done)``; ``on_submitted(futures)``: a hook for tests."""
-    distributed = _distributed()
+    distributed = require_distributed()
     from rt_controller.robust import concat_tables
 
     from .sweep import batch_runs, batches, run_batch, split_meta
