@@ -69,6 +69,14 @@ from .linear import gamma, zoh
 from .spec import PlantSpec, pivot_index
 
 
+def _run_array(x, n: int) -> np.ndarray:
+    """``x`` as the kernel takes a per-run operand: a contiguous float array of n (as it is
+    already, most steps: no copy, no broadcast_to, which cost as much as the kernel itself)."""
+    if type(x) is np.ndarray and x.shape == (n,) and x.dtype == np.float64 and x.flags.c_contiguous:
+        return x
+    return np.ascontiguousarray(np.broadcast_to(x, (n,)), dtype=float)
+
+
 FORCE_NOISE_STREAM = 1000   #: SeedSequence([seed, 1000]): the force-noise stream
 
 
@@ -363,9 +371,9 @@ class Plant:
         else:
             n = self.n_runs
             y, y_r = np.empty(n), np.empty(n)
-            arr = lambda x: np.ascontiguousarray(np.broadcast_to(x, (n,)), dtype=float)  # noqa: E731
-            kernel.step_batch(self._C, self._X, arr(w), arr(du), arr(on), rb,
-                              arr(s_h) if split else y, split, y, y_r)
+            arr = _run_array
+            kernel.step_batch(self._C, self._X, arr(w, n), arr(du, n), arr(on, n), rb,
+                              arr(s_h, n) if split else y, split, y, y_r)
             self._x2r = self._X[1, rb]
         if self._hyst:   # Dahl model, exact over this period's rigid-body displacement dx
             fc = p.hyst_fc
