@@ -126,26 +126,6 @@ def renamed_option(p, old: str, new: str, dest: str, metavar: str | None = None)
     p.add_argument(old, dest=dest, action=_Renamed, new=new, metavar=metavar, default=argparse.SUPPRESS)
 
 
-class _Renamed(argparse.Action):
-    """An option's old spelling: still accepted (into the new option's ``dest``), hidden from
-    ``--help``, and it says the new spelling on stderr once."""
-
-    def __init__(self, option_strings, dest, new: str = "", **kw):
-        kw["help"] = argparse.SUPPRESS
-        super().__init__(option_strings, dest, **kw)
-        self.new = new
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        import sys
-        print(f"{parser.prog}: note: {option_string} is now {self.new}", file=sys.stderr)
-        setattr(namespace, self.dest, values)
-
-
-def renamed_option(p, old: str, new: str, dest: str, metavar: str | None = None) -> None:
-    """Accept ``old`` as a hidden, still working spelling of ``new`` (stored into ``dest``)."""
-    p.add_argument(old, dest=dest, action=_Renamed, new=new, metavar=metavar, default=argparse.SUPPRESS)
-
-
 class OneLineParser(argparse.ArgumentParser):
     """An ``ArgumentParser`` whose usage errors are one line (``PROG: error: ...``) and exit 2,
     like every other mistake of the command line; ``--help`` still prints the usage."""
