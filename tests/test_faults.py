@@ -156,37 +156,49 @@ while time.monotonic() < t_end:
 
 
 def test_lockstep_survives_lost_frames(monkeypatch) -> None:
-    """A receive queue of a few datagrams on every node and bursts of frames on the bus from
-    another process: the kernel drops frames, the run's own among them. Lockstep sends an
+    """A receive queue of a few datagrams on every node, bursts of frames on the bus from
+    another process (the kernel drops thousands of datagrams), and the controller stopped
+    (SIGSTOP) for 150 ms twice, so that samples go unanswered. Lockstep sends an
     unanswered sample again and the controller answers a repeated sample with the command it
-    sent: the run completes, still bit for bit the offline simulation (before: one lost frame
-    ended it after 2 s)."""
+    already sent (it does not step again): the run completes, still bit for bit the offline
+    simulation, every repeat answered. (Before: a sample or command lost on a full queue
+    ended the run after --timeout: the flood test failed CI that way.)"""
     from bridge.bus import RX_BUFFER_ENV
     monkeypatch.setenv(RX_BUFFER_ENV, "2048")           # the kernel's floor: a few datagrams
-    resent = []
-    for _attempt in range(4):           # which frames the kernel drops is chance: until a run lost its own
-        procs = []
+    procs = []
 
-        def on_bus(choice) -> None:
-            group, port = choice.channel.split(":")
-            procs.append(subprocess.Popen([sys.executable, "-c", _FLOOD.replace("BURST", "300"), group, port]))
+    def on_bus(choice) -> None:
+        group, port = choice.channel.split(":")
+        procs.append(subprocess.Popen([sys.executable, "-c", _FLOOD.replace("BURST", "300"), group, port]))
 
-        try:
-            res = run(RunRequest(controller="idcarc", scenario="set1", mode="lockstep", duration_s=0.15),
-                      on_bus=on_bus)
-        finally:
-            for p in procs:
-                p.kill()
-                p.wait()
-        d = res.summary["details"]
-        drops = d["bus_rx_drops"]
-        assert drops["plant"] + drops["controller"] > 0, drops
-        same_as_simulate(res, duration_s=0.15)     # every run completes, exactly
-        resent.append(d["lockstep_resent"]["samples"])
-        if resent[-1]:
-            assert d["lockstep_resent"]["answers"] <= resent[-1]
-            break
-    assert max(resent) > 0, resent
+    def on_start(nodes, choice) -> None:
+        pid = nodes["controller"].proc.pid
+
+        def pauses():
+            for _ in range(2):
+                try:
+                    os.kill(pid, signal.SIGSTOP)
+                    time.sleep(0.15)
+                    os.kill(pid, signal.SIGCONT)
+                except ProcessLookupError:
+                    return
+                time.sleep(0.05)
+        threading.Thread(target=pauses, daemon=True).start()
+
+    try:
+        res = run(RunRequest(controller="idcarc", scenario="set1", mode="lockstep", duration_s=0.5),
+                  on_bus=on_bus, on_start=on_start)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    d, fr = res.summary["details"], res.summary["frames"]
+    drops = d["bus_rx_drops"]
+    assert drops["plant"] + drops["controller"] > 0, drops
+    r = d["lockstep_resent"]
+    assert r["samples"] > 0 and r["answers"] > 0, r      # the stops left samples unanswered
+    assert fr["pos_received"] <= fr["pos_sent"] + r["samples"], fr
+    same_as_simulate(res, duration_s=0.5)
 
 
 # ------------------------------------------------------------------ replays after the seq wrapped

@@ -360,6 +360,16 @@ def test_bus_log_reads_back_and_decodes_with_the_dbc(lockstep_run) -> None:
 
     assert once([d["seq"] for d in pos]) == [k & 0xFFFF for k in range(n)]
     assert sorted(set(d["seq"] for d in cmd)) == sorted(k & 0xFFFF for k in range(n))
+
+    def first(frames):   # each sample's first frame (a repeat carries the same payload)
+        seen, out = set(), []
+        for d in frames:
+            if d["seq"] not in seen:
+                seen.add(d["seq"])
+                out.append(d)
+        return out
+
+    pos, cmd = first(pos), first(cmd)
     # the run's own records: what the controller saw and what the plant applied
     assert [d["position"] for d in pos] == [float(v) for v in result.record.y_m]
     assert [d["current"] for d in cmd] == [codec.quantize_current(float(v)) for v in result.controller["u"][:n]]
