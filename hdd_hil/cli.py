@@ -239,8 +239,8 @@ def cmd_robust(args) -> int:
         print(f"  {count:6d} x {reason}")
     rows = doc["per_run"]
     if model.cases or len(rows) <= 50:
-        print(f"  {'run':>4s} {'case':28s} {'verdict':8s} {'GM dB':>6s} {'PM deg':>6s} {'|S|max':>6s} "
-              f"{'3s PES %':>8s} {'settle ms':>9s}  reason")
+        print(f"  {'run':>4s} {'case':28s} {'verdict':8s} {'GM dB':>6s} {'PM °':>6s} {'|S| dB':>6s} "
+              f"{'3σ PES %':>8s} {'settle ms':>9s}  reason")
         for r in rows:
             m = r.get("margins") or {}
             pes = (r.get("pes") or {}).get("three_sigma_pct_track")
@@ -254,15 +254,26 @@ def cmd_robust(args) -> int:
         m = r.get("margins") or {}
         pes = (r.get("pes") or {}).get("three_sigma_pct_track")
         print(f"  worst case: run {r['run']}{' (' + r['case'] + ')' if 'case' in r else ''}, {r['verdict']}"
-              + (f", GM {m['gain_margin_db']:.2f} dB, PM {m['phase_margin_deg']:.1f} deg, |S|max "
+              + (f", GM {m['gain_margin_db']:.2f} dB, PM {m['phase_margin_deg']:.1f}°, |S|max "
                  f"{m['sensitivity_peak_db']:.2f} dB" if m else "")
-              + (f", 3 sigma PES {pes:.2f} % of the pitch" if pes is not None and math.isfinite(pes) else "")
+              + (f", 3σ PES {pes:.2f} % of the pitch" if pes is not None and math.isfinite(pes) else "")
               + ("" if r["verdict"] == "pass" else f": {r['reason']}"))
-        print("  worst by figure: " + ", ".join(f"{k} run {v}" for k, v in w.items() if k != "overall"))
-    print(f"  {'index':6s} {'p5':>11s} {'p50':>11s} {'p95':>11s} {'max':>11s}")
+        print("  worst by figure: " + ", ".join(f"{_WORST_NAMES.get(k, k)} run {v}" for k, v in w.items()
+                                                 if k != "overall"))
+    print(f"  {'index':6s} {'unit':4s} {'p5':>9s} {'p50':>9s} {'p95':>9s} {'max':>9s}")
     for k, v in doc["indices"].items():
-        print(f"  {k:6s} {v['p5']:11.4g} {v['p50']:11.4g} {v['p95']:11.4g} {v['max']:11.4g}")
+        scale, unit = _INDEX_UNITS.get(k, (1.0, ""))
+        print(f"  {k:6s} {unit:4s} " + " ".join(f"{v[q] * scale:9.4g}" for q in ("p5", "p50", "p95", "max")))
     return status
+
+
+#: the robust report's index table in the field's units (Sec. IV.A: errors in m, currents in A)
+_INDEX_UNITS = {"L2_e": (1e6, "µm"), "e_M": (1e6, "µm"), "e_F": (1e6, "µm"),
+                "L2_u": (1e3, "mA"), "L2_du": (1e3, "mA"), "c_u": (1e3, "mA")}
+#: the worst-case figures as a reader names them
+_WORST_NAMES = {"gain_margin_db": "lowest GM", "phase_margin_deg": "lowest PM",
+                "sensitivity_peak_db": "highest |S|max", "pes_three_sigma_pct": "highest 3σ PES",
+                "settle_time_s": "longest settle"}
 
 
 def _f(v, width: int, digits: int) -> str:
