@@ -628,7 +628,11 @@ class PlantEmulator:
                     msg = recv()
                     t_a = clock()
                     if t_a > give_up:           # checked for every frame: a flood cannot starve it
-                        break
+                        # past it, a command already queued (this process lost the CPU) is still
+                        # read; only a flood of commands that do not check holds it, for one more
+                        # timeout at most
+                        if msg is None or msg[0] != CMD or t_a > give_up + timeout_ns:
+                            break
                     if t_a > resend_at:         # no answer yet: the sample or its command may have been
                         send_raw(POS, payload)  # lost (a full receive buffer); the same frame again
                         resend_at = t_a + (resend_ns if resend_ns > 4 * rt_max else 4 * rt_max)

@@ -214,10 +214,20 @@ def test_bus_log_readable_and_equal_to_records(logged_run) -> None:
     from hdd_hil.replay import log_data_id
 
     cdc = codec.ServoCodec(log_data_id(frames))
-    pos = [cdc.decode_position_sample(bytes(m.data), k - 1) for k, m in
-           enumerate(m for m in frames if m.arbitration_id == codec.ID_POSITION_SAMPLE)]
-    cmd = [cdc.decode_current_command(bytes(m.data), k) for k, m in
-           enumerate(m for m in frames if m.arbitration_id == codec.ID_CURRENT_COMMAND)]
+
+    def first(aid):   # a sample sent again for want of an answer (lockstep) repeats itself and its answer
+        seen, out = set(), []
+        for m in frames:
+            if m.arbitration_id == aid and bytes(m.data[2:4]) not in seen:
+                seen.add(bytes(m.data[2:4]))
+                out.append(m)
+        return out
+
+    again = res.summary["details"]["lockstep_resent"]
+    assert sum(m.arbitration_id == codec.ID_POSITION_SAMPLE for m in frames) == \
+        res.summary["frames"]["pos_sent"] + again["samples"]
+    pos = [cdc.decode_position_sample(bytes(m.data), k - 1) for k, m in enumerate(first(codec.ID_POSITION_SAMPLE))]
+    cmd = [cdc.decode_current_command(bytes(m.data), k) for k, m in enumerate(first(codec.ID_CURRENT_COMMAND))]
     n = res.summary["timing"]["samples"]
     assert [p[0] for p in pos] == list(range(n))
     assert [c[0] for c in cmd] == list(range(n))
