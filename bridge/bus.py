@@ -153,11 +153,12 @@ RUN_PORTS = (20000, 32767)
 
 
 def port_is_free(group: str, port: int) -> bool:
-    """Nobody on this host has a UDP socket on ``port`` (any address): a probe bind to it
-    without SO_REUSEADDR succeeds."""
+    """No bus on this host receives on ``(group, port)``: a probe bind to that multicast
+    address without SO_REUSEADDR succeeds (it conflicts with a bus's receive socket there and
+    with any wildcard socket on the port; it binds no interface, so it listens on nothing)."""
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        s.bind(("0.0.0.0", port))
+        s.bind((group, port))
         return True
     except OSError as exc:
         if exc.errno in (errno.EADDRINUSE, errno.EACCES):
