@@ -328,17 +328,7 @@ class ServoCodec:
             """``(cause, k, y_m, flags)`` of a received PositionSample (class doc)."""
             if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
                 return kind(msg), last_k, 0.0, 0
-            d = msg.data                                   # _position, written out (one call less)
-            if len(d) != 8:
-                return R_LEN, last_k, 0.0, 0
-            crc, b1, seq, raw = unpack(d)
-            k = (seq - last_k) & 0xFFFF
-            k = last_k + k if k < 0x8000 else last_k + k - 0x10000
-            if T[T[T[T[T[T[T[T[st_ps ^ ((k >> 16) & 0xFF)] ^ b1] ^ d[2]] ^ d[3]] ^ d[4]] ^ d[5]] ^ d[6]] ^ d[7]] != crc:
-                return R_CRC, k, 0.0, 0
-            if (b1 ^ seq) & 0xF:
-                return R_CNT, k, 0.0, 0
-            return 0, k, raw * LSB_P, b1 >> 4
+            return _position(msg.data, last_k)
 
         def _command(d, k_now: int):
             if len(d) != 8:
@@ -356,17 +346,7 @@ class ServoCodec:
             """``(cause, j, u_a, mode, status)`` of a received CurrentCommand (class doc)."""
             if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
                 return kind(msg), k_now, 0.0, 0, 0
-            d = msg.data                                   # _command, written out
-            if len(d) != 8:
-                return R_LEN, k_now, 0.0, 0, 0
-            crc, b1, seq, raw = unpack(d)
-            j = (k_now - seq) & 0xFFFF
-            j = k_now - j if j < 0x8000 else k_now - j + 0x10000
-            if T[T[T[T[T[T[T[T[st_cc ^ ((j >> 16) & 0xFF)] ^ b1] ^ d[2]] ^ d[3]] ^ d[4]] ^ d[5]] ^ d[6]] ^ d[7]] != crc:
-                return R_CRC, j, 0.0, 0, 0
-            if (b1 ^ seq) & 0xF:
-                return R_CNT, j, 0.0, 0, 0
-            return 0, j, raw * LSB_C, (b1 >> 4) & 3, b1 >> 6
+            return _command(msg.data, k_now)
 
         self.encode_position_sample = encode_position_sample
         self.encode_current_command = encode_current_command

@@ -46,7 +46,7 @@ import can
 import numpy as np
 
 from bridge import codec
-from bridge.bus import open_bus
+from bridge.bus import FLAG_EFF, FLAG_ERR, FLAG_FD, FLAG_RTR, open_bus
 from hdd_core.errors import UserError
 # the option bounds, re-exported for the node mains and the launcher
 from hdd_core.limits import (MAX_DURATION_S, MAX_TIMEOUT_S, MIN_DURATION_S, RATE_RANGE_HZ,  # noqa: F401
@@ -364,6 +364,57 @@ class PeerBeat:
         return self.faults >= 2
 
 
+#: what :class:`ControlFrames` made of a frame: nothing to do, a frame refused (counted in
+#: ``rej``), RunControl STOP for this node, the peer's FAULT (two heartbeats in a row)
+NOTHING, REJECTED, STOP, PEER_FAULT = 0, 1, 2, 3
+
+
+class ControlFrames:
+    """Every frame of a running loop that is not its own servo frame, read one way for every
+    loop (the plant's two, the controller's): RunControl, the peer's heartbeats, and anything
+    else (a servo-bus frame for someone else is ``counts["other"]``, a frame that is not one
+    counted in ``rej`` by cause). ``frames(aid, data)`` returns :data:`NOTHING`,
+    :data:`REJECTED`, :data:`STOP` or :data:`PEER_FAULT`. Off the servo path: the loops call
+    it only for the frames their own readers did not take."""
+
+    __slots__ = ("cdc", "node_id", "peer_id", "peer", "rej", "counts")
+
+    def __init__(self, cdc: codec.ServoCodec, node_id: int, peer_heartbeat_id: int, rej: list[int],
+                 counts: dict[str, int]):
+        self.cdc, self.node_id, self.peer_id = cdc, node_id, peer_heartbeat_id
+        self.peer = PeerBeat()
+        self.rej, self.counts = rej, counts
+
+    def __call__(self, aid: int, data) -> int:
+        if aid == codec.ID_RUN_CONTROL:
+            cause, cmd, target, _seed, _ctr = self.cdc.read_run_control_data(data)
+            if cause:
+                self.rej[cause] += 1
+                return REJECTED
+            if target != codec.TARGET_ALL and target != self.node_id:
+                self.counts["other"] += 1
+            elif cmd == codec.RUN_STOP:
+                return STOP
+            elif cmd != codec.RUN_START:       # START again (the launcher repeats it): nothing
+                self.counts["other"] += 1
+            return NOTHING
+        if aid == self.peer_id:
+            cause, state, _fl, _mi, _up, ctr = self.cdc.read_heartbeat_data(aid, data)
+            if cause:
+                self.rej[cause] += 1
+                return REJECTED
+            if self.peer.feed(state, ctr):
+                return PEER_FAULT
+            self.counts["other"] += 1
+            return NOTHING
+        cause = is_foreign_raw(aid)
+        if cause:
+            self.rej[cause] += 1
+            return REJECTED
+        self.counts["other"] += 1
+        return NOTHING
+
+
 def run_control_frame(cdc: codec.ServoCodec, command: int, seed: int = 0,
                       target: int = codec.TARGET_ALL) -> can.Message:
     return frame(codec.ID_RUN_CONTROL, cdc.encode_run_control(command, seed & 0xFFFFFFFF, target))
@@ -389,7 +440,6 @@ def is_foreign(msg: can.Message) -> int:
 
 def is_foreign_raw(fid: int) -> int:
     """:func:`is_foreign` of the fast path's flagged id (:func:`bridge.bus.raw_io`)."""
-    from bridge.bus import FLAG_EFF, FLAG_ERR, FLAG_FD, FLAG_RTR
     if fid & FLAG_EFF:
         return codec.REJ_EXTENDED
     if fid & FLAG_RTR:

@@ -39,8 +39,7 @@ import numpy as np
 
 from bridge import codec
 from bridge.codec import (CC_CLAMPED, ID_HEARTBEAT_PLANT, ID_POSITION_SAMPLE, ID_RUN_CONTROL, NODE_CONTROLLER,
-                          REJ_SEQUENCE, RUN_START, RUN_STOP, STATE_RUNNING, STATE_STOPPED,
-                          TARGET_ALL)
+                          REJ_SEQUENCE, STATE_RUNNING, STATE_STOPPED)
 from bridge.bus import flagged_id, raw_io
 from bridge import rtnode
 from hdd_core.rt import clock_ns, gc_frozen
@@ -184,14 +183,11 @@ class ControllerNode:
         scratch = make_controller(self.opts.controller, scn, scn.trajectory(), setup=self.setup)
         at = scn.trajectory().at
         cdc = codec.ServoCodec(self.codec.data_id)
-        m = rtnode.frame(ID_POSITION_SAMPLE, bytes(8))
         for k in range(min(256, self.n)):
             y = at(k * scn.dt)[0]
             u = scratch.step(y, k)
             cdc.encode_current_command(k, u, scratch.mode, 0)
-            m.data = bytearray(cdc.encode_position_sample(k, y, 0))
-            cdc.read_position_sample(m, k - 1)
-            cdc.read_position_sample_data(bytes(m.data), k - 1)
+            cdc.read_position_sample_data(cdc.encode_position_sample(k, y, 0), k - 1)
         recv_raw = raw_io(self.bus)[0]
         for _ in range(200):
             recv_raw()
@@ -214,10 +210,9 @@ class ControllerNode:
         cdc = self.codec
         CMD = codec.ID_CURRENT_COMMAND
         enc, readp = cdc.encode_current_command, cdc.read_position_sample_data
-        readrc, readhb = cdc.read_run_control_data, cdc.read_heartbeat_data
         clock = clock_ns
         pub = self.publisher
-        POS, RUN, HBP, CLAMPED = ID_POSITION_SAMPLE, ID_RUN_CONTROL, ID_HEARTBEAT_PLANT, CC_CLAMPED
+        POS, CLAMPED = ID_POSITION_SAMPLE, CC_CLAMPED
         SAFE = codec.PS_SAFE_STATE
         silence_ns = int(self.opts.timeout_s * 1e9)
         T_ns = int(1e9 / self.scn.rate_hz)
@@ -226,12 +221,12 @@ class ControllerNode:
         may_sleep = T_ns > spin_ns
         hb_every = max(1, int(self.scn.rate_hz * rtnode.HEARTBEAT_PERIOD_S))
         hb_next = hb_every
-        foreign = rtnode.is_foreign_raw
         rej = self.rej
         nrej = sum(rej)
         R_SEQ = REJ_SEQUENCE
         c = self.counts
-        peer = rtnode.PeerBeat()
+        control = rtnode.ControlFrames(cdc, NODE_CONTROLLER, ID_HEARTBEAT_PLANT, rej, c)
+        REJECTED, STOP, PEER_FAULT = rtnode.REJECTED, rtnode.STOP, rtnode.PEER_FAULT
 
         stall_thr = T_ns // 2
         stall = stalls = 0
@@ -362,36 +357,17 @@ class ControllerNode:
                             A_pub[k] = clock() - tp
                         t_p = clock()
                         continue                   # accepted: t_last is fresh
-                elif aid == RUN:
-                    cause, cmd, target, _seed, _ctr = readrc(data)
-                    if cause:
-                        rej[cause] += 1
+                else:                           # not a sample: RunControl, heartbeats, the rest
+                    act = control(aid, data)
+                    if act == REJECTED:
                         nrej += 1
-                    elif target != TARGET_ALL and target != NODE_CONTROLLER:
-                        c["other"] += 1
-                    elif cmd == RUN_STOP:
+                    elif act == STOP:
                         self.meta["end"] = "RunControl STOP"
                         break
-                    elif cmd != RUN_START:
-                        c["other"] += 1
-                elif aid == HBP:
-                    cause, state, _fl, _mi, _up, ctr = readhb(aid, data)
-                    if cause:
-                        rej[cause] += 1
-                        nrej += 1
-                    elif peer.feed(state, ctr):
+                    elif act == PEER_FAULT:
                         self.meta["fault"] = "the plant reported FAULT (its heartbeats)"
                         reason = f"{self.meta['fault']} after sample {last_k}"
                         break
-                    else:
-                        c["other"] += 1
-                else:
-                    cause = foreign(aid)
-                    if cause:
-                        rej[cause] += 1
-                        nrej += 1
-                    else:
-                        c["other"] += 1
                 if t - t_last > silence_ns:        # not after an accepted sample: a flood cannot starve it
                     if last_k == n - 1:
                         self.meta["end"] = "no STOP seen; the last sample was answered"

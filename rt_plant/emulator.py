@@ -37,7 +37,7 @@ import numpy as np
 from bridge import codec
 from bridge.codec import (CURRENT_LSB_A, ID_CURRENT_COMMAND, ID_HEARTBEAT_CONTROLLER, ID_RUN_CONTROL,
                           NODE_CONTROLLER, NODE_PLANT, PS_LATE_COMMAND, PS_REALTIME, PS_SAFE_STATE, REJ_IMPLAUSIBLE,
-                          REJ_SEQUENCE, RUN_STOP, STATE_FAULT, STATE_RUNNING, STATE_STOPPED, TARGET_ALL,
+                          REJ_SEQUENCE, RUN_STOP, STATE_FAULT, STATE_RUNNING, STATE_STOPPED,
                           quantize_position)
 from bridge.bus import message_of, raw_io
 from bridge import rtnode
@@ -296,13 +296,10 @@ class PlantEmulator:
         scratch = Plant(scn.plant, scn.dt, scn.disturbance, delay_fraction=scn.delay_fraction, horizon=64)
         scratch.reset(self.seed)
         cdc = codec.ServoCodec(self.codec.data_id)
-        m = rtnode.frame(ID_CURRENT_COMMAND, bytes(8))
         for i in range(48):
             s = scratch.step(1e-4 * ((i % 5) - 2), None if i % 3 == 0 else 0.1 + 0.01 * (i % 7))
             cdc.encode_position_sample(i, s[1], PS_REALTIME)
-            m.data = bytearray(cdc.encode_current_command(i, 1e-4 * (i % 3), 3, 0))
-            cdc.read_current_command(m, i)
-            cdc.read_current_command_data(bytes(m.data), i)
+            cdc.read_current_command_data(cdc.encode_current_command(i, 1e-4 * (i % 3), 3, 0), i)
             quantize_position(s[1])
         recv_raw = raw_io(self.bus)[0]
         for _ in range(200):
@@ -335,12 +332,11 @@ class PlantEmulator:
         cdc = self.codec
         POS = codec.ID_POSITION_SAMPLE
         enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command_data, quantize_position
-        readrc, readhb = cdc.read_run_control_data, cdc.read_heartbeat_data
         step = self.plant.step
         wait = self.waiter.wait_until
         clock = self.clock
         pub = self.publisher
-        CMD, RUN, HBC = ID_CURRENT_COMMAND, ID_RUN_CONTROL, ID_HEARTBEAT_CONTROLLER
+        CMD = ID_CURRENT_COMMAND
         LIM = DIVERGE_M
         ILIM = self.i_lim
         rate = self.scn.rate_hz
@@ -351,7 +347,6 @@ class PlantEmulator:
         wd = n + max_held + 1 if wd is None else max(1, int(wd))
         hb_every = max(1, int(rate * rtnode.HEARTBEAT_PERIOD_S))
         hb_next = hb_every
-        foreign = rtnode.is_foreign_raw
         rej = self.rej
         nrej = sum(rej)
         c = self.counts
@@ -361,7 +356,8 @@ class PlantEmulator:
         A_slip = rec.slip_ns
         slips = 0
         R_SEQ, R_IMP = REJ_SEQUENCE, REJ_IMPLAUSIBLE
-        peer = rtnode.PeerBeat()
+        control = rtnode.ControlFrames(cdc, NODE_PLANT, ID_HEARTBEAT_CONTROLLER, rej, c)
+        REJECTED, STOP, PEER_FAULT = rtnode.REJECTED, rtnode.STOP, rtnode.PEER_FAULT
 
         ym, div = self._first_sample()
         payload = enc(0, ym, PS_REALTIME)
@@ -449,31 +445,14 @@ class PlantEmulator:
                             pu, ptau, pj = u, (t_a - grid) * inv_T, j
                         else:
                             stale += 1
-                    elif aid == RUN:
-                        cause, cmd, target, _seed, _ctr = readrc(data)
-                        if cause:
-                            rej[cause] += 1
+                    else:                       # not a command: RunControl, heartbeats, the rest
+                        act = control(aid, data)
+                        if act == REJECTED:
                             nrej += 1
-                        elif cmd == RUN_STOP and (target == TARGET_ALL or target == NODE_PLANT):
+                        elif act == STOP:
                             stop = True
-                        else:
-                            c["other"] += 1
-                    elif aid == HBC:
-                        cause, state, _fl, _mi, _up, ctr = readhb(aid, data)
-                        if cause:
-                            rej[cause] += 1
-                            nrej += 1
-                        elif peer.feed(state, ctr):
+                        elif act == PEER_FAULT:
                             fault = "the controller reported FAULT (its heartbeats)"
-                        else:
-                            c["other"] += 1
-                    else:
-                        cause = foreign(aid)
-                        if cause:
-                            rej[cause] += 1
-                            nrej += 1
-                        else:
-                            c["other"] += 1
                 # ---- after the time-critical part: bookkeeping ----
                 if stepped:
                     A_arr[k] = t_a
@@ -583,11 +562,10 @@ class PlantEmulator:
         cdc = self.codec
         POS = codec.ID_POSITION_SAMPLE
         enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command_data, quantize_position
-        readrc, readhb = cdc.read_run_control_data, cdc.read_heartbeat_data
         step = self.plant.step
         clock = self.clock
         pub = self.publisher
-        CMD, RUN, HBC = ID_CURRENT_COMMAND, ID_RUN_CONTROL, ID_HEARTBEAT_CONTROLLER
+        CMD = ID_CURRENT_COMMAND
         LIM = DIVERGE_M
         ILIM = self.i_lim
         timeout_ns = int(self.opts.timeout_s * 1e9)
@@ -596,12 +574,12 @@ class PlantEmulator:
         resent = answered_again = 0
         k_resent = -1               # the last sample sent again: a second answer to it is expected
         hb_every_ns = int(rtnode.HEARTBEAT_PERIOD_S * 1e9)
-        foreign = rtnode.is_foreign_raw
         rej = self.rej
         nrej = sum(rej)
         c = self.counts
         R_SEQ, R_IMP = REJ_SEQUENCE, REJ_IMPLAUSIBLE
-        peer = rtnode.PeerBeat()
+        control = rtnode.ControlFrames(cdc, NODE_PLANT, ID_HEARTBEAT_CONTROLLER, rej, c)
+        REJECTED, STOP, PEER_FAULT = rtnode.REJECTED, rtnode.STOP, rtnode.PEER_FAULT
 
         ym, div = self._first_sample()
         payload = enc(0, ym, 0)
@@ -661,33 +639,16 @@ class PlantEmulator:
                             answered_again += 1     # the second answer to a sample sent again
                         else:
                             stale += 1
-                    elif aid == RUN:
-                        cause, cmd, target, _seed, _ctr = readrc(data)
-                        if cause:
-                            rej[cause] += 1
+                    else:                       # not a command: RunControl, heartbeats, the rest
+                        act = control(aid, data)
+                        if act == REJECTED:
                             nrej += 1
-                        elif cmd == RUN_STOP and (target == TARGET_ALL or target == NODE_PLANT):
+                        elif act == STOP:
                             stop = True
                             break
-                        else:
-                            c["other"] += 1
-                    elif aid == HBC:
-                        cause, state, _fl, _mi, _up, ctr = readhb(aid, data)
-                        if cause:
-                            rej[cause] += 1
-                            nrej += 1
-                        elif peer.feed(state, ctr):
+                        elif act == PEER_FAULT:
                             fault = "the controller reported FAULT (its heartbeats)"
                             break
-                        else:
-                            c["other"] += 1
-                    else:
-                        cause = foreign(aid)
-                        if cause:
-                            rej[cause] += 1
-                            nrej += 1
-                        else:
-                            c["other"] += 1
                 if not got:
                     if not stop and not fault:
                         reason = (f"no command for sample {k} within {self.opts.timeout_s:g} s; "
