@@ -22,13 +22,20 @@ identifier with SocketCAN-style flags; then the data bytes) instead of python-ca
 msgpack dictionary (``wire="msgpack"`` sends those, for a stock python-can listener; both
 are received).
 
-The servo loops use the **fast path** every bus offers through :func:`raw_io`:
-``recv_raw() -> (flagged_id, data) | None`` (no ``can.Message``, no exception on an empty
-poll) and ``send_raw(can_id, data)``; :class:`HostLocalMulticastBus` implements them
-natively, any other python-can bus (socketcan, ...) through its ``recv``/``send``.
-``flagged_id`` is the 11- or 29-bit identifier with :data:`FLAG_EFF`, :data:`FLAG_RTR`,
-:data:`FLAG_ERR` and :data:`FLAG_FD` or-ed in, so a classic data frame's flagged id is
-its identifier and compares equal to the servo ids; anything else never does.
+The servo loops use the **fast path** every bus offers through :func:`fast_io`, a
+:class:`FastIO`: ``recv() -> (flagged_id, data, t_ns) | None`` (never blocks, no
+``can.Message``, no exception on an empty poll), ``send(can_id, data)`` and ``wait(timeout_s)``
+(block until a frame is queued).  ``t_ns`` is the **kernel's receive time** of the frame on
+the project's clock (CLOCK_MONOTONIC ns): SO_TIMESTAMPNS, read with ``recvmsg`` and mapped
+from CLOCK_REALTIME through :class:`hdd_core.rt.RealtimeOffset`, so a loop learns when a
+frame arrived however late it reads it (docs/decisions.md D28).  :class:`HostLocalMulticastBus`
+and python-can's ``socketcan`` bus (its raw CAN socket, read and written directly) have it
+natively; any other python-can bus goes through its ``recv(0)``/``send`` and stamps a frame
+with its read time (``FastIO.kernel_ts`` False).  ``flagged_id`` is the 11- or 29-bit
+identifier with :data:`FLAG_EFF`, :data:`FLAG_RTR`, :data:`FLAG_ERR` and :data:`FLAG_FD`
+or-ed in (SocketCAN's own can_id bits, FD by the frame's size), so a classic data frame's
+flagged id is its identifier and compares equal to the servo ids; anything else never does.
+:func:`raw_io` is the same without the times (``(recv_raw, send_raw)``).
 """
 from __future__ import annotations
 
@@ -104,6 +111,116 @@ def message_of(fid: int, data, timestamp: float = 0.0, channel=None) -> can.Mess
     return can.Message(timestamp=timestamp, arbitration_id=fid & ID_MASK, is_extended_id=bool(fid & FLAG_EFF),
                        is_remote_frame=bool(fid & FLAG_RTR), is_error_frame=bool(fid & FLAG_ERR),
                        is_fd=bool(fid & FLAG_FD), data=bytes(data), dlc=len(data), channel=channel, check=False)
+
+
+class FastIO:
+    """A loop's fast path to a bus (module doc): ``recv`` ``() -> (flagged_id, data, t_ns) |
+    None`` (never blocks; ``t_ns`` the kernel's receive time on CLOCK_MONOTONIC, or the read
+    time where ``kernel_ts`` is False), ``send`` ``(can_id, data)``, ``wait`` ``(timeout_s) ->
+    bool`` (block until a frame is queued; False on timeout), ``offset`` the
+    :class:`~hdd_core.rt.RealtimeOffset` the times go through (refresh it outside the
+    time-critical part), ``how`` one line."""
+
+    __slots__ = ("recv", "send", "wait", "kernel_ts", "offset", "how")
+
+    def __init__(self, recv, send, wait, kernel_ts: bool, offset, how: str):
+        self.recv, self.send, self.wait = recv, send, wait
+        self.kernel_ts, self.offset, self.how = kernel_ts, offset, how
+
+
+def fast_io(bus: can.BusABC, offset=None) -> FastIO:
+    """The :class:`FastIO` of ``bus``: its own (:class:`HostLocalMulticastBus`, or anything with
+    a ``fast_io(offset)`` method), python-can's socketcan bus through its raw socket, else built
+    on ``recv(0)`` / ``send`` with read times."""
+    from hdd_core.rt import RealtimeOffset, clock_ns
+
+    offset = offset if offset is not None else RealtimeOffset()
+    own = getattr(bus, "fast_io", None)
+    if own is not None:
+        return own(offset)
+    sock = getattr(bus, "socket", None)
+    if type(bus).__name__ == "SocketcanBus" and sock is not None:
+        return _socketcan_fast_io(bus, sock, offset)
+    recv_raw, send_raw = raw_io(bus)
+    clock = clock_ns
+    held: list = []             # a frame ``wait`` took off the bus, handed out next
+
+    def recv():
+        if held:
+            m = held.pop()
+            return flagged_id(m), m.data, clock()
+        f = recv_raw()
+        return None if f is None else (f[0], f[1], clock())
+
+    def wait(timeout_s: float) -> bool:
+        if held:
+            return True
+        m = bus.recv(timeout_s)
+        if m is None:
+            return False
+        held.append(m)
+        return True
+
+    return FastIO(recv, send_raw, wait, False, offset, f"{type(bus).__name__}: recv(0)/send, frames stamped when read")
+
+
+#: struct can_frame (16 bytes) and canfd_frame (72): can_id u32, len u8, 3 bytes, data
+_CAN_FRAME = struct.Struct("=IB3x8s")
+_CANFD_FRAME = struct.Struct("=IB3x64s")
+_CAN_MTU, _CANFD_MTU = 16, 72
+
+
+def _socketcan_fast_io(bus, sock, offset) -> FastIO:
+    """python-can's socketcan bus, read and written on its raw CAN socket: one ``recvmsg`` with
+    the kernel's SO_TIMESTAMPNS (python-can switches it on) per frame, one ``send`` per frame."""
+    import select as _select
+
+    p = _select.poll()
+    p.register(sock.fileno(), _select.POLLIN)
+    poll = p.poll
+    recvmsg, send_sock = sock.recvmsg, sock.send
+    unpack_ts = _TIMESPEC.unpack_from
+    unpack16, unpack72 = _CAN_FRAME.unpack_from, _CANFD_FRAME.unpack_from
+    pack16 = _CAN_FRAME.pack
+    SOL, TS = socket.SOL_SOCKET, _SO_TIMESTAMPNS
+    from hdd_core.rt import clock_ns as clock
+
+    def recv():
+        if not poll(0):
+            return None
+        try:
+            frame, anc, _fl, _addr = recvmsg(_CANFD_MTU, 64)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError as exc:
+            raise can.CanOperationError(f"socketcan receive failed: {exc}") from exc
+        t = -1
+        for level, kind, value in anc:
+            if level == SOL and kind == TS:
+                sec, nsec = unpack_ts(value)
+                t = sec * 1_000_000_000 + nsec - offset.value
+        if t < 0:
+            t = clock()
+        if len(frame) == _CAN_MTU:
+            cid, n, data = unpack16(frame)
+            return cid, data[:n], t
+        cid, n, data = unpack72(frame)
+        return cid | FLAG_FD, data[:n], t
+
+    def send(can_id: int, data) -> None:
+        try:
+            send_sock(pack16(can_id, len(data), data))
+        except OSError as exc:
+            raise can.CanOperationError(f"socketcan send failed: {exc}") from exc
+
+    rlist = [sock.fileno()]
+    select_ = _select.select
+
+    def wait(timeout_s: float) -> bool:
+        """Block until a frame is queued or ``timeout_s`` (microsecond resolution: select)."""
+        return bool(select_(rlist, (), (), timeout_s if timeout_s > 0 else 0)[0])
+
+    return FastIO(recv, send, wait, True, offset, f"socketcan {bus.channel}: raw socket, SO_TIMESTAMPNS")
 
 
 def raw_io(bus: can.BusABC):
@@ -439,6 +556,28 @@ def _rx_buffer_bytes() -> int:
     return v
 
 
+_SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
+
+
+def _attach_drop_source_port(sock: socket.socket, port: int) -> bool:
+    """A classic BPF socket filter on a UDP socket that drops every datagram from UDP source
+    port ``port`` (the filter sees the UDP header at offset 0); True when attached."""
+    import ctypes
+
+    prog = struct.pack("=HBBI HBBI HBBI HBBI",
+                       0x28, 0, 0, 0,              # ldh [0]        the source port
+                       0x15, 0, 1, port,           # jeq #port      ? drop : accept
+                       0x06, 0, 0, 0,              # ret #0         drop
+                       0x06, 0, 0, 0xFFFFFFFF)     # ret #-1        accept all of it
+    buf = ctypes.create_string_buffer(prog)
+    fprog = struct.pack("@HL", 4, ctypes.addressof(buf))
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER, fprog)
+    except OSError:
+        return False
+    return True
+
+
 # --- the host-local multicast bus --------------------------------------------------
 class HostLocalMulticastBus(can.BusABC):
     """CAN frames as UDP multicast datagrams, confined to this host.
@@ -511,6 +650,12 @@ class HostLocalMulticastBus(can.BusABC):
             tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, _LOOPBACK)
             tx.bind(("127.0.0.1", 0))
             self._own = tx.getsockname()
+            if not receive_own_messages:
+                # our own frames are dropped by the kernel, not read and thrown away: a socket
+                # filter on the UDP source port (our send socket's; ports are unique per host)
+                self._own_filter = _attach_drop_source_port(rx, self._own[1])
+            else:
+                self._own_filter = False
             self._poll = select.poll()
             self._poll.register(rx.fileno(), select.POLLIN)
         except OSError as exc:
@@ -669,6 +814,64 @@ class HostLocalMulticastBus(can.BusABC):
 
         self.recv_raw = recv_raw if not self._msgpack else recv_raw_msgpack
         self.send_raw = send_raw if not self._msgpack else self._send_raw_msgpack
+
+    def fast_io(self, offset) -> FastIO:
+        """The timestamped fast path (module doc): ``poll(0)``, then one ``recvmsg`` of the raw
+        datagram with its SO_TIMESTAMPNS, mapped through ``offset``; a msgpack datagram (a stock
+        python-can sender's) is read too.  Own frames are skipped as :meth:`recv_raw` does."""
+        from hdd_core.rt import clock_ns as clock
+
+        poll = self._poll.poll
+        recvmsg = self._rx.recvmsg
+        unpack = _RAW_HDR.unpack_from
+        hsize = _RAW_HDR.size
+        port, keep_own, own = self._port, self._keep_own, self._own
+        from_msgpack = self._from_msgpack
+        unpack_ts = _TIMESPEC.unpack_from
+        SOL, TS = socket.SOL_SOCKET, _SO_TIMESTAMPNS
+        msgpack_out = self._msgpack
+        kernel_ts = self._kernel_ts
+
+        def recv():
+            while poll(0):
+                try:
+                    data, anc, _fl, addr = recvmsg(hsize + 64, 64)
+                except (BlockingIOError, InterruptedError):
+                    return None
+                except OSError as exc:
+                    raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
+                t = -1
+                for level, kind, value in anc:
+                    if level == SOL and kind == TS:
+                        sec, nsec = unpack_ts(value)
+                        t = sec * 1_000_000_000 + nsec - offset.value
+                if t < 0:
+                    t = clock()
+                if data[:1] == b"\xc1" and hsize <= len(data):
+                    _, sender, fid = unpack(data)
+                    if msgpack_out:
+                        if addr == own and not keep_own:
+                            continue
+                    elif sender == port and not keep_own:
+                        continue                               # our own frame
+                    return fid, data[hsize:], t
+                if addr == own and not keep_own:
+                    continue
+                m = from_msgpack(data)         # a stock sender's
+                if m is not None:
+                    return m[0], m[1], t
+            return None
+
+        rlist = [self._rx.fileno()]
+        select_ = select.select
+
+        def wait(timeout_s: float) -> bool:
+            """Block until a frame is queued or ``timeout_s`` (microsecond resolution: select)."""
+            return bool(select_(rlist, (), (), timeout_s if timeout_s > 0 else 0)[0])
+
+        return FastIO(recv, self.send_raw, wait, kernel_ts, offset,
+                      "udp_multicast raw datagrams, SO_TIMESTAMPNS" if kernel_ts else
+                      "udp_multicast raw datagrams, stamped when read (no SO_TIMESTAMPNS)")
 
     def _send_raw_msgpack(self, can_id: int, data) -> None:
         self.send(can.Message(arbitration_id=can_id, is_extended_id=False, data=bytes(data), dlc=len(data)))

@@ -52,7 +52,7 @@ from hdd_core.errors import UserError
 from hdd_core.limits import (MAX_DURATION_S, MAX_TIMEOUT_S, MIN_DURATION_S, RATE_RANGE_HZ,  # noqa: F401
                             bounded_duration, bounded_rate, bounded_seconds, bounded_us, parse_data_id,
                             parse_seed, parse_watchdog)
-from hdd_core.rt import Waiter, die_with_parent, lock_memory, pin_to_core
+from hdd_core.rt import Waiter, clock_ns, die_with_parent, pin_to_core
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -153,11 +153,7 @@ def add_common_args(ap: argparse.ArgumentParser, node: str) -> None:
                          f"{codec.DEFAULT_DATA_ID}; the launcher gives each run its own)")
     ap.add_argument("--core", type=parse_core, default=default_core(node),
                     help=f"CPU core to pin to, or 'none' (default {default_core(node)})")
-    ap.add_argument("--rt", action="store_true",
-                    help="SCHED_FIFO for the sleeping phase of each wait (warns when refused)")
-    ap.add_argument("--spin-us", type=bounded_us, default=200.0,
-                    help="spin (do not sleep) this close to a deadline (default 200 us: at servo "
-                         "rates every wait spins)")
+    add_timing_args(ap)
     ap.add_argument("--timeout", type=bounded_seconds, default=2.0, metavar="S",
                     help="give up when the peer is silent this long (default 2 s)")
     ap.add_argument("--ready-timeout", type=bounded_seconds, default=60.0, metavar="S",
@@ -171,6 +167,32 @@ def add_common_args(ap: argparse.ArgumentParser, node: str) -> None:
                          "callable(k) (with an optional close()); see docs/realtime.md")
 
 
+#: how a loop waits (docs/realtime.md, "Waiting"; D28): ``sleep`` (the default: sleep to just
+#: before each expected event, poll for the rest, SCHED_FIFO held), ``spin`` (the old way:
+#: poll the whole period at SCHED_OTHER)
+WAIT_MODES = ("sleep", "spin")
+#: the polling window before each expected event, per wait mode (us); ``spin``: longer than any
+#: servo period, so the loop never sleeps
+DEFAULT_SPIN_US = {"sleep": 20.0, "spin": 200.0}
+
+
+def add_timing_args(ap: argparse.ArgumentParser) -> None:
+    """``--rt`` / ``--no-rt``, ``--wait``, ``--spin-us``: the nodes' and ``hdd-hil run``'s."""
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--rt", dest="rt", action="store_const", const="on", default="auto",
+                   help="ask for SCHED_FIFO for the loops (the default already does where it is permitted: root, "
+                        "CAP_SYS_NICE or RLIMIT_RTPRIO; a warning when refused)")
+    g.add_argument("--no-rt", dest="rt", action="store_const", const="off",
+                   help="keep the loops at SCHED_OTHER (normal priority)")
+    ap.add_argument("--wait", choices=WAIT_MODES, default="sleep",
+                    help="how the loops wait: sleep (default: sleep to just before each expected frame or tick, "
+                         "then poll, under SCHED_FIFO) or spin (poll the whole period at normal priority)")
+    ap.add_argument("--spin-us", type=bounded_us, default=None, metavar="US",
+                    help="poll (do not sleep) this long before each expected event (default "
+                         f"{DEFAULT_SPIN_US['sleep']:g} us with --wait sleep; with --wait spin "
+                         f"{DEFAULT_SPIN_US['spin']:g} us: every wait spins)")
+
+
 @dataclass
 class NodeOptions:
     """What both node processes take (the plant and controller options add their own)."""
@@ -181,8 +203,12 @@ class NodeOptions:
     duration_s: float | None = None
     bus: str = "auto"
     core: int | None = None
-    rt: bool = False
-    spin_us: float = 200.0
+    #: the loops' real-time policy (hdd_core.rt.RT_POLICIES): auto (SCHED_FIFO where permitted), on, off
+    rt: str = "auto"
+    #: how the loops wait (:data:`WAIT_MODES`)
+    wait: str = "sleep"
+    #: the polling window before each expected event, us (None: :data:`DEFAULT_SPIN_US` of the mode)
+    spin_us: float | None = None
     timeout_s: float = 2.0
     ready_timeout_s: float = 60.0
     records: str | None = None
@@ -195,7 +221,8 @@ class NodeOptions:
 def common_options(args: argparse.Namespace) -> dict[str, Any]:
     """The :class:`NodeOptions` fields from the arguments of :func:`add_common_args`."""
     return dict(scenario=args.scenario, plant=args.plant, rate_hz=args.rate, duration_s=args.duration,
-                bus=args.bus, core=args.core, rt=args.rt, spin_us=args.spin_us, timeout_s=args.timeout,
+                bus=args.bus, core=args.core, rt=args.rt, wait=args.wait, spin_us=args.spin_us,
+                timeout_s=args.timeout,
                 ready_timeout_s=args.ready_timeout, records=args.records,
                 publisher_factory=load_publisher(args.publisher),
                 data_id=args.data_id if args.data_id is not None else env_data_id(), wire=args.wire)
@@ -275,21 +302,38 @@ def enlarge_receive_buffer(bus: can.BusABC, nbytes: int = 4 << 20) -> str:
 
 
 # ----------------------------------------------------------------------- frames
-def open_node(node: str, opts: NodeOptions, meta: dict[str, Any], spin_ns: int):
+def spin_ns_of(opts: NodeOptions) -> int:
+    """The polling window of ``opts`` in ns (its ``spin_us``, else the wait mode's default)."""
+    us = opts.spin_us if opts.spin_us is not None else DEFAULT_SPIN_US[opts.wait]
+    return int(us * 1000)
+
+
+def open_node(node: str, opts: NodeOptions, meta: dict[str, Any]):
     """What both processes do before their loop: pin to ``opts.core``, open the bus
     (unfiltered: junk is counted), enlarge its receive buffer, make the
-    :class:`~hdd_core.rt.Waiter` (``--rt``: SCHED_FIFO while sleeping, memory locked; a
-    warning when refused).  Records each step in ``meta``; returns ``(bus, choice, waiter)``."""
+    :class:`~hdd_core.rt.Waiter` of the node's real-time policy (``opts.rt``: SCHED_FIFO
+    where permitted by default, held through the loop with ``--wait sleep``; a warning when
+    asked for and refused).  Records each step in ``meta``; returns ``(bus, choice, waiter)``."""
+    from hdd_core.rt import resolve_rt
+
+    if opts.wait not in WAIT_MODES:
+        raise UserError(f"--wait {opts.wait!r}: expected one of {', '.join(WAIT_MODES)}")
     meta["core"] = pin_to_core(opts.core)
     bus, choice = open_bus(opts.bus, node=node, receive_ids=None)
     meta["bus"] = {"interface": choice.interface, "channel": choice.channel, "reason": choice.reason}
     meta["rcvbuf"] = enlarge_receive_buffer(bus)
-    waiter = Waiter(spin_ns=spin_ns, rt=opts.rt)
-    meta["rt"] = waiter.rt_message
-    if opts.rt:
-        meta["memory"] = lock_memory()
-        if not waiter.rt:
-            say(node, f"warning: --rt refused: {waiter.rt_message}")
+    try_fifo, why = resolve_rt(opts.rt)
+    waiter = Waiter(spin_ns=spin_ns_of(opts), rt=try_fifo, hold_fifo=opts.wait == "sleep")
+    if waiter.rt:
+        meta["rt"] = f"{waiter.rt_message}, {'held through the loop' if waiter.hold_fifo else 'while sleeping'} ({why})"
+    elif try_fifo:
+        meta["rt"] = waiter.rt_message          # permitted, but the system refused it
+    else:
+        meta["rt"] = why
+    meta["rt_policy"] = opts.rt
+    meta["wait"] = {"mode": opts.wait, "spin_us": spin_ns_of(opts) / 1000, "fifo": waiter.rt}
+    if opts.rt == "on" and not waiter.rt:
+        say(node, f"warning: --rt refused: {meta['rt']}")
     return bus, choice, waiter
 
 
@@ -300,18 +344,27 @@ def bus_rx_drops(bus) -> int | None:
 
 
 def fast_io(bus: can.BusABC, opts: NodeOptions, clock, meta: dict[str, Any]):
-    """The loop's ``(recv_raw, send_raw, wired)``: the bus's fast path (:func:`bridge.bus.raw_io`),
-    through a modelled CAN wire when ``opts.wire`` names one (``wired``: the
-    :class:`bridge.wirebus.WiredIO`, else None)."""
-    from bridge.bus import raw_io
-    recv, send = raw_io(bus)
+    """The loop's :class:`bridge.bus.FastIO` (``recv() -> (flagged_id, data, t_ns)``, ``send``,
+    ``wait``), through a modelled CAN wire when ``opts.wire`` names one; and the
+    :class:`bridge.wirebus.WiredIO` (else None).  ``clock`` stamps the frames of a bus with no
+    kernel receive times."""
+    from bridge.bus import FastIO, fast_io as bus_fast_io
+    io = bus_fast_io(bus)
+    meta["receive_times"] = io.how
+    if not io.kernel_ts and clock is not clock_ns:          # a simulated clock (tests): stamp with it
+        recv0 = io.recv
+
+        def recv():
+            f = recv0()
+            return None if f is None else (f[0], f[1], clock())
+        io = FastIO(recv, io.send, io.wait, False, io.offset, io.how)
     if not opts.wire:
-        return recv, send, None
+        return io, None
     from bridge.wire import parse_wire
     from bridge.wirebus import WiredIO
-    wired = WiredIO(recv, send, parse_wire(opts.wire), clock)
+    wired = WiredIO(io, parse_wire(opts.wire), clock)
     meta["wire"] = {"spec": wired.wire.spec, "description": wired.wire.describe()}
-    return wired.recv_raw, wired.send_raw, wired
+    return wired.fast_io(), wired
 
 
 def frame(arbitration_id: int, data: bytes) -> can.Message:

@@ -3,7 +3,7 @@
 The host-local bus and vcan deliver a frame the moment it is sent; a real CAN bus carries
 one frame at a time, each for its own time on the wire (:mod:`bridge.wire`: the frame's
 bits, stuffing from its actual bits, at the wire's bit rates). :class:`WiredIO` wraps a
-node's fast path (:func:`bridge.bus.raw_io`) so that every frame reaches the node's loop
+node's fast path (:func:`bridge.bus.fast_io`) so that every frame reaches the node's loop
 only when the modelled wire has carried it:
 
 * the node keeps the wire's timeline: every frame it sends and every frame it receives
@@ -37,19 +37,29 @@ from .wire import Wire
 
 
 class WiredIO:
-    """``recv_raw`` / ``send_raw`` (the fast path's signatures) through a modelled wire."""
+    """A node's :class:`bridge.bus.FastIO` through a modelled wire (module doc): :meth:`fast_io`
+    is the loop's view (``recv`` returns each frame at the end of its modelled time on the wire,
+    with that end as its arrival time)."""
 
-    def __init__(self, recv_raw, send_raw, wire: Wire, clock, tx_queue: int = 10):
+    def __init__(self, io, wire: Wire, clock, tx_queue: int = 10):
         self.wire = wire
         self.tx_queue = int(tx_queue)
         self._ends: deque = deque()     # end times of the frames waiting for or on the wire
         self.dropped = 0
-        self._recv, self._send, self._clock = recv_raw, send_raw, clock
+        self._io = io
+        self._recv, self._send, self._clock = io.recv, io.send, clock
         self.free_ns = 0            # when the modelled wire is next idle
         self.pending: deque = deque()
         self.frames = 0
         self.busy_ns = 0            # total time frames occupied the wire
         self.max_wait_ns = 0        # longest a frame waited for the wire to be idle
+
+    def fast_io(self):
+        from .bus import FastIO
+
+        io = self._io
+        return FastIO(self.recv, self.send, self.wait, io.kernel_ts, io.offset, f"{io.how}, through a modelled "
+                                                                              f"{self.wire.spec} wire")
 
     def wire_ns(self, fid: int, data) -> int:
         """Time on the wire of the frame, ns (0 for what no CAN wire carries: error frames, an
@@ -83,7 +93,7 @@ class WiredIO:
         self.busy_ns += w
         return self.free_ns
 
-    def send_raw(self, can_id: int, data) -> None:
+    def send(self, can_id: int, data) -> None:
         t = self._clock()
         if self._full(t):                       # the transmit queue is full: not sent
             self.dropped += 1
@@ -91,16 +101,25 @@ class WiredIO:
         self._send(can_id, data)
         self._occupy(t, self.wire_ns(can_id, data))      # after the send: off its path
 
-    def recv_raw(self):
+    def recv(self):
+        """The next frame the wire has carried: ``(flagged_id, data, t_end)``, ``t_end`` the end
+        of its time on the modelled wire (its arrival at this node), or None."""
         recv, pend = self._recv, self.pending
         while True:
             f = recv()
             if f is None:
                 break
-            pend.append((self._occupy(self._clock(), self.wire_ns(f[0], f[1])), f))
+            # it occupies the wire from its arrival on the host bus (the kernel's receive time)
+            pend.append((self._occupy(f[2], self.wire_ns(f[0], f[1])), f))
         if pend and self._clock() >= pend[0][0]:
-            return pend.popleft()[1]
+            end, f = pend.popleft()
+            return f[0], f[1], end
         return None
+
+    def wait(self, timeout_s: float) -> bool:
+        """True at once while frames are on the modelled wire (the loop polls them out), else
+        the bus's own wait."""
+        return bool(self.pending) or self._io.wait(timeout_s)
 
     def stats(self, wall_ns: int | None = None) -> dict:
         return {"wire": self.wire.spec, "frames": self.frames, "dropped": self.dropped, "tx_queue": self.tx_queue,

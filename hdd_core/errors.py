@@ -33,3 +33,6 @@ EXIT_USER_ERROR = 2    #: a mistake in a file or an option (one line on stderr)
 EXIT_RUN_FAILED = 3    #: a node failed, a fault ended the run, or it did not finish
 EXIT_VERDICT = 4       #: the run(s) completed but failed the verdict (unstable, growing, off track)
 EXIT_LOW_MARGIN = 2    #: a design below the required margins is refused as a user error
+#: a real-time run failed its verdict after the rig itself lost real time (a host stall held the
+#: command for many periods): the law was not judged (hdd_hil/misses.py, docs/decisions.md D29)
+EXIT_RIG = 5

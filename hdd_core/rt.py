@@ -12,28 +12,34 @@ read with :data:`clock_ns` (= :func:`time.monotonic_ns`).  On Linux
 ``CLOCK_MONOTONIC``, so figures from both are comparable.  One read costs about
 50 ns from Python on the development machine.
 
-Scheduling policy (see docs/platform-facts.md)
-----------------------------------------------
-``sched_rt_runtime_us`` is 950000 here: a SCHED_FIFO task that spins is
-throttled for 50 ms of every second.  So, when real time is asked for
-(``--rt``), SCHED_FIFO is used **only while sleeping**; the spinning phase
-always runs at SCHED_OTHER.  :class:`Waiter` implements that: it switches to
-SCHED_FIFO, sleeps until ``deadline - spin_ns``, switches back to SCHED_OTHER
-and spins on the clock until the deadline.  The two ``sched_setscheduler``
-calls cost about 0.6 us + 0.8 us (pair: median 1.4 us, p99 1.6-1.9 us,
-p99.9 4-21 us, max up to ~80 us) on the development machine;
-``hdd_core.floor.measure_fifo_switch`` measures it.  The tail is the switch
-back to SCHED_OTHER letting a waiting SCHED_OTHER task run, right before the
-spin phase.  The alternative,
-when that matters more than the throttling risk, is ``spin_ns=0`` with
-``rt=True``: the waiter then sleeps under SCHED_FIFO right to the deadline and
-never spins (cyclictest's mode; lateness is then the kernel's wake-up latency,
-about 20 us median and 140 us p99 here).
+Scheduling policy (docs/realtime.md, "Waiting"; docs/decisions.md D28)
+------------------------------------------------------------------------
+The servo loops run **under SCHED_FIFO by default where the system permits it**
+(root, CAP_SYS_NICE, or an RLIMIT_RTPRIO at least the loop's priority:
+:func:`rt_permission`), and **wait instead of spinning**: each wait sleeps
+(``clock_nanosleep`` to an absolute CLOCK_MONOTONIC deadline, through
+``time.sleep``) until ``spin_ns`` before the expected event, then polls for the
+rest.  Under SCHED_FIFO nothing at normal priority (a CPU hog, the launcher, the
+recorder, the telemetry sidecars) can preempt the loop, and because the loop sleeps
+most of each period it stays far below ``sched_rt_runtime_us`` (950000 here: a
+SCHED_FIFO task that never sleeps is throttled for 50 ms of every second).  Each
+loop measures its own CPU duty (:func:`thread_cpu_ns` over the loop's wall time)
+and reports it.  ``--no-rt`` keeps the loops at SCHED_OTHER.
+
+The old way, ``Waiter(hold_fifo=False)`` (``--wait spin`` on the nodes): sleep
+under SCHED_FIFO, then switch back to SCHED_OTHER and spin on the clock until the
+deadline (two ``sched_setscheduler`` calls per wait, about 1.4 us together here).
+A loop that spins at SCHED_OTHER is preempted by any CPU hog at nice 0 for a whole
+scheduler slice (holds of 70-80 periods at 19.9 kHz, measured 2026-12-18).
 
 Timer slack: a SCHED_OTHER thread's sleeps are rounded up by its timer slack
 (50 us by default on Linux).  :class:`Waiter` sets the calling thread's slack
 to 1 ns by default (``prctl(PR_SET_TIMERSLACK)``; SCHED_FIFO threads have no
 slack anyway).
+
+Kernel receive times are CLOCK_REALTIME (SO_TIMESTAMPNS); :class:`RealtimeOffset`
+maps them onto CLOCK_MONOTONIC with an offset read at start and refreshed by the
+loops outside their time-critical part.
 """
 from __future__ import annotations
 
@@ -126,6 +132,93 @@ def sched_other() -> None:
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
+CAP_SYS_NICE = 23
+
+
+def _cap_sys_nice() -> bool:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("CapEff:"):
+                    return bool(int(line.split()[1], 16) >> CAP_SYS_NICE & 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return False
+
+
+def rt_permission(priority: int = 80) -> tuple[bool, str]:
+    """Whether this process may ask for SCHED_FIFO ``priority``, and why: root,
+    CAP_SYS_NICE, or a soft RLIMIT_RTPRIO of at least ``priority``.  Permission is not
+    a grant (a cgroup with no RT budget still refuses: :func:`try_sched_fifo` says)."""
+    import resource
+
+    if os.geteuid() == 0:
+        return True, "root"
+    if _cap_sys_nice():
+        return True, "CAP_SYS_NICE"
+    try:
+        soft, _hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    except (OSError, ValueError, AttributeError):
+        soft = 0
+    if soft == resource.RLIM_INFINITY or soft >= priority:
+        return True, f"RLIMIT_RTPRIO {'unlimited' if soft == resource.RLIM_INFINITY else soft}"
+    return False, (f"not root, no CAP_SYS_NICE, RLIMIT_RTPRIO {soft} < {priority} "
+                   "(ulimit -r, or setcap cap_sys_nice+ep on the interpreter)")
+
+
+#: the loops' real-time policy: ``auto`` (SCHED_FIFO where permitted, the default),
+#: ``on`` (``--rt``: asked for; a warning when refused), ``off`` (``--no-rt``)
+RT_POLICIES = ("auto", "on", "off")
+
+
+def resolve_rt(policy: str, priority: int = 80) -> tuple[bool, str]:
+    """``(try_fifo, why)`` for a policy of :data:`RT_POLICIES`: whether the loop should ask
+    for SCHED_FIFO, and the reason in words (for the node's status line and the JSON)."""
+    if policy not in RT_POLICIES:
+        raise UserError(f"real-time policy {policy!r}: expected one of {', '.join(RT_POLICIES)}")
+    if policy == "off":
+        return False, "SCHED_OTHER (--no-rt)"
+    ok, why = rt_permission(priority)
+    if not ok:
+        return False, f"SCHED_OTHER: SCHED_FIFO not permitted ({why})"
+    return True, why
+
+
+def thread_cpu_ns() -> int:
+    """CPU time of the calling thread, ns (user + system): a loop's duty is its CPU time
+    over its wall time."""
+    return time.thread_time_ns()
+
+
+class RealtimeOffset:
+    """CLOCK_REALTIME - CLOCK_MONOTONIC in ns, to map kernel receive times (SO_TIMESTAMPNS:
+    CLOCK_REALTIME) onto the project's clock.  ``value`` is read in the loops (one attribute);
+    :meth:`refresh` re-reads it (outside the time-critical part: NTP slews CLOCK_REALTIME by up to
+    500 ppm) and counts a jump of more than ``step_ns`` (the wall clock was set) in ``steps``."""
+
+    __slots__ = ("value", "steps", "step_ns")
+
+    def __init__(self, step_ns: int = 100_000):
+        self.step_ns = int(step_ns)
+        self.steps = 0
+        self.value = self._read()
+
+    @staticmethod
+    def _read() -> int:
+        # the monotonic read between two realtime reads: the offset to within half their gap
+        a = time.clock_gettime_ns(time.CLOCK_REALTIME)
+        m = time.monotonic_ns()
+        b = time.clock_gettime_ns(time.CLOCK_REALTIME)
+        return (a + b) // 2 - m
+
+    def refresh(self) -> int:
+        v = self._read()
+        if abs(v - self.value) > self.step_ns:
+            self.steps += 1
+        self.value = v
+        return v
+
+
 def _rt_runtime_note() -> str:
     try:
         with open("/proc/sys/kernel/sched_rt_runtime_us") as f:
@@ -200,29 +293,41 @@ class Waiter:
     before the deadline and returns the clock value it read last (so
     ``returned - deadline`` is the lateness).  A deadline already within the
     spin window is spun for; one already past returns at once (counted in
-    :attr:`late_on_entry`).
+    :attr:`late_on_entry`).  ``sleep_until(t)`` only sleeps (no spin), when ``t`` is
+    ahead; the loops poll the bus themselves after it.
 
-    ``rt=True`` sleeps under SCHED_FIFO ``priority`` and spins at
-    SCHED_OTHER (two syscalls per wait, about 1.6 us together here).  When
-    the system refuses SCHED_FIFO the waiter runs without it: check
-    :attr:`rt` and :attr:`rt_message`.  With ``spin_ns=0`` it never spins.
+    ``rt=True`` asks for SCHED_FIFO ``priority`` (checked at construction; when the
+    system refuses, the waiter runs without it: :attr:`rt`, :attr:`rt_message`).
+    ``hold_fifo=True`` (the loops' default since D28): the thread holds SCHED_FIFO from
+    :meth:`enter` to :meth:`leave` and sleeps *and* spins under it, so keep ``spin_ns``
+    well below the period (the loop must sleep most of it: RT throttling).
+    ``hold_fifo=False`` (``--wait spin``): sleep under SCHED_FIFO, spin at SCHED_OTHER
+    (two syscalls per wait, about 1.4 us together here).  With ``spin_ns=0`` it never
+    spins.  Both modes enter SCHED_FIFO with SCHED_RESET_ON_FORK: a process forked from
+    the loop does not inherit it.
 
-    Make the waiter in the thread that waits (timer slack is per thread).
+    Make the waiter in the thread that waits (timer slack and policy are per thread).
     The per-call path allocates nothing but ints and one float.
     """
 
-    __slots__ = ("spin_ns", "rt", "rt_message", "priority", "late_on_entry",
-                 "_fifo", "_other")
+    __slots__ = ("spin_ns", "rt", "rt_message", "priority", "late_on_entry", "hold_fifo", "held",
+                 "sleep_share", "_fifo", "_other", "_policy")
 
     def __init__(self, spin_ns: int = 200_000, rt: bool = False, priority: int = 80,
-                 timer_slack_ns: int | None = 1):
+                 timer_slack_ns: int | None = 1, hold_fifo: bool = False, sleep_share: float = 0.25):
         if spin_ns < 0:
             raise UserError(f"spin_ns {spin_ns}: must be >= 0")
+        if not 0.0 <= sleep_share < 1.0:
+            raise UserError(f"sleep share {sleep_share!r}: expected 0 <= share < 1")
         self.spin_ns = int(spin_ns)
+        self.sleep_share = float(sleep_share)
         self.priority = priority
         self.late_on_entry = 0
+        self.hold_fifo = bool(hold_fifo)
+        self.held = False
         self._fifo = os.sched_param(priority)
         self._other = os.sched_param(0)
+        self._policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
         if timer_slack_ns is not None:
             set_timer_slack_ns(timer_slack_ns)
         self.rt = False
@@ -233,6 +338,40 @@ class Waiter:
                 sched_other()
             self.rt, self.rt_message = ok, msg
 
+    def idle_ns(self, period_ns: float) -> int:
+        """How long a loop sleeps in each period of ``period_ns`` (its :attr:`sleep_share`); a loop
+        that spins (``hold_fifo`` False) sleeps only what its spin window leaves."""
+        return int(self.sleep_share * period_ns) if self.hold_fifo else 1 << 62
+
+    def enter(self) -> None:
+        """Hold SCHED_FIFO from now on (``hold_fifo`` and ``rt``; else nothing)."""
+        if self.rt and self.hold_fifo and not self.held:
+            os.sched_setscheduler(0, self._policy, self._fifo)
+            self.held = True
+
+    def leave(self) -> None:
+        """Back to SCHED_OTHER (after the loop: writing the records must not hold the core)."""
+        if self.held:
+            os.sched_setscheduler(0, os.SCHED_OTHER, self._other)
+            self.held = False
+
+    def sleep_until(self, t_ns: int) -> None:
+        """Sleep until ``t_ns`` if it is ahead (under the policy the waiter holds)."""
+        left = t_ns - clock_ns()
+        if left <= 0:
+            return
+        if self.rt and not self.held:
+            os.sched_setscheduler(0, self._policy, self._fifo)
+            try:
+                left = t_ns - clock_ns()
+                if left > 0:
+                    time.sleep(left * 1e-9)
+            finally:
+                os.sched_setscheduler(0, os.SCHED_OTHER, self._other)
+        else:
+            # time.sleep uses clock_nanosleep(CLOCK_MONOTONIC) on an absolute deadline on 3.11+
+            time.sleep(left * 1e-9)
+
     def wait_until(self, deadline_ns: int) -> int:
         clock = clock_ns
         now = clock()
@@ -241,17 +380,7 @@ class Waiter:
             return now
         wake = deadline_ns - self.spin_ns
         if now < wake:
-            if self.rt:
-                os.sched_setscheduler(0, os.SCHED_FIFO, self._fifo)
-                try:
-                    # time.sleep uses clock_nanosleep(CLOCK_MONOTONIC) on 3.11+
-                    left = wake - clock()
-                    if left > 0:
-                        time.sleep(left * 1e-9)
-                finally:
-                    os.sched_setscheduler(0, os.SCHED_OTHER, self._other)
-            else:
-                time.sleep((wake - now) * 1e-9)
+            self.sleep_until(wake)
             now = clock()
         while now < deadline_ns:
             now = clock()

@@ -449,7 +449,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run length (default: the scenario's; at most 3600)")
     add_design_arguments(p)
     p.add_argument("--bus", default="auto", help="bus: auto | socketcan:vcan0 | udp_multicast:GROUP[:PORT] | IF:CH")
-    p.add_argument("--rt", action="store_true", help="ask for SCHED_FIFO while sleeping (warns when refused)")
+    from bridge.rtnode import add_timing_args
+    add_timing_args(p)
     p.add_argument("--json", action="store_true", help="print the run's JSON summary")
     cli_run = __import__("hdd_hil.cli_run", fromlist=["register"])
     cli_run.add_telemetry_arguments(p)         # demo --out FILE.rrd [--serve], as run

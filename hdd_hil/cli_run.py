@@ -10,14 +10,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from hdd_core.errors import EXIT_RUN_FAILED, EXIT_VERDICT, UserError
+from hdd_core.errors import EXIT_RIG, EXIT_RUN_FAILED, EXIT_VERDICT, UserError
 from hdd_core.limits import bounded_duration as _duration
 from hdd_core.limits import bounded_rate as _rate
 from hdd_core.limits import bounded_seconds as _seconds
 from hdd_core.limits import parse_data_id as _data_id
 from hdd_core.limits import parse_seed as _seed
 from hdd_core.limits import parse_watchdog as _watchdog
-from hdd_core.limits import renamed_option
 from hdd_core.limits import renamed_option
 
 
@@ -39,7 +38,8 @@ def register(sub) -> None:
                         ".asc, .blf, .trc, .csv, .db, .mf4 (needs asammdf), .log.gz/.trc.gz/.csv.gz")
     p.add_argument("--seed", type=_seed, help="plant noise seed (default: the scenario's)")
     p.add_argument("--plant", help="plant file or shipped name (default: the scenario's)")
-    p.add_argument("--rt", action="store_true", help="ask for SCHED_FIFO for the sleeping phases (warns when refused)")
+    from bridge.rtnode import add_timing_args
+    add_timing_args(p)
     p.add_argument("--wall-clock", action="store_true",
                    help="a fixed wall-clock grid: stalls of the plant process count as deadline misses too "
                         "(default: the plant's virtual clock pauses while the plant itself lost the CPU)")
@@ -155,7 +155,7 @@ def _request(args):
     checked_setup(args.controller, scn, args)          # the margins, before any process starts
     return RunRequest(controller=args.controller, scenario=args.scenario, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, bus=args.bus, bus_log=args.bus_log, seed=args.seed,
-                      plant=args.plant, rt=args.rt, timeout_s=args.timeout,
+                      plant=args.plant, rt=args.rt, wait=args.wait, spin_us=args.spin_us, timeout_s=args.timeout,
                       wall_clock=args.wall_clock, telemetry=telemetry, data_id=args.data_id,
                       watchdog_periods=args.watchdog_periods, wire=args.wire, inject_delay=args.inject_delay,
                       controller_args=["--gains", args.gains] if args.gains else [])
@@ -190,7 +190,13 @@ def _run_and_print(req, as_json: bool):
         print(f"hdd-hil: run failed: {exc.reason}", file=sys.stderr)
         return EXIT_RUN_FAILED, None
     print_json(result.summary) if as_json else print(format_table(result.summary))
-    return (0 if result.summary.get("verdict") == "pass" else EXIT_VERDICT), result
+    if result.summary.get("verdict") == "pass":
+        return 0, result
+    rig = (result.summary.get("rig") or {}).get("reason")
+    if rig:
+        print(f"hdd-hil: {rig}", file=sys.stderr)
+        return EXIT_RIG, result
+    return EXIT_VERDICT, result
 
 
 def cmd_run(args) -> int:
@@ -228,7 +234,8 @@ def cmd_demo(args, telemetry=None) -> int:
     mode = getattr(args, "mode", None) or "realtime"
     req = RunRequest(controller=DEMO_CONTROLLER, scenario=DEMO_SCENARIO, mode=mode,
                      duration_s=getattr(args, "duration", None),
-                     bus=getattr(args, "bus", None) or "auto", rt=bool(getattr(args, "rt", False)),
+                     bus=getattr(args, "bus", None) or "auto", rt=getattr(args, "rt", "auto"),
+                     wait=getattr(args, "wait", "sleep"), spin_us=getattr(args, "spin_us", None),
                      telemetry=telemetry, controller_args=["--gains", gains] if gains else [])
     period_us = 1e6 / load_scenario(DEMO_SCENARIO).rate_hz
     floor = machine_floor(period_us) if mode == "realtime" else None   # the machine's own, just before

@@ -42,6 +42,8 @@ from bridge.buslog import channel_name, open_bus_log
 from bridge import rtnode
 from hdd_core.errors import UserError
 from hdd_core.rt import child_env, summarize_us
+
+from .misses import describe_hold
 from rt_controller.scenario import Scenario, load_scenario
 from rt_controller.simulate import CONTROLLERS, Record, quantize_position_array, summarize
 from telemetry import layout
@@ -117,9 +119,13 @@ class RunRequest:
     bus_log: str | None = None
     seed: int | None = None
     plant: str | None = None
-    rt: bool = False
+    #: the loops' real-time policy: auto (SCHED_FIFO where permitted, the default), on (--rt), off (--no-rt)
+    rt: str = "auto"
     timeout_s: float = 2.0
-    spin_us: float = 200.0
+    #: how the loops wait: sleep (the default) or spin (bridge.rtnode.WAIT_MODES)
+    wait: str = "sleep"
+    #: the loops' polling window before each expected event, us (None: the wait mode's default)
+    spin_us: float | None = None
     ready_timeout_s: float = 60.0
     #: a fixed wall-clock grid: the plant's own stalls count as misses too (no slip)
     wall_clock: bool = False
@@ -331,16 +337,20 @@ def _start_recorder(t: TelemetryOptions, work: Path, timeout_s: float, servo_cor
 def _node_args(req: RunRequest, spec: str, records: Path, core: int | None) -> list[str]:
     args = ["--scenario", req.scenario, "--bus", spec, "--records", str(records),
             "--core", "none" if core is None else str(core), "--mode", req.mode,
-            "--timeout", repr(req.timeout_s), "--spin-us", repr(req.spin_us),
+            "--timeout", repr(req.timeout_s), "--wait", req.wait,
             "--ready-timeout", repr(req.ready_timeout_s)]
+    if req.spin_us is not None:
+        args += ["--spin-us", repr(req.spin_us)]
     if req.plant:
         args += ["--plant", req.plant]
     if req.rate_hz:
         args += ["--rate", repr(req.rate_hz)]
     if req.duration_s:
         args += ["--duration", repr(req.duration_s)]
-    if req.rt:
+    if req.rt is True or req.rt == "on":
         args.append("--rt")
+    elif req.rt is False or req.rt == "off":
+        args.append("--no-rt")
     if req.wire:
         args += ["--wire", req.wire]
     if req.telemetry is not None:
@@ -858,9 +868,16 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
         "diverged": bool(pm.get("diverged", False)),
         "wire": ({"plant": pm.get("wire"), "controller": cm.get("wire")} if pm.get("wire") or cm.get("wire") else None),
         "inject_delay": _inject_summary(cm, cc, rx_ok),
-        "plant": {k: pm.get(k) for k in ("status", "reason", "fault", "stopped_by", "core", "rt", "rcvbuf")},
-        "controller": {k: cm.get(k) for k in ("status", "reason", "fault", "core", "rt", "rcvbuf", "end")},
+        "plant": {k: pm.get(k) for k in ("status", "reason", "fault", "stopped_by", "core", "rt", "rcvbuf", "wait",
+                                         "cpu_duty", "receive_times", "memory")},
+        "controller": {k: cm.get(k) for k in ("status", "reason", "fault", "core", "rt", "rcvbuf", "end", "wait",
+                                              "cpu_duty", "receive_times", "memory")},
     }
+    if realtime and n:
+        from .misses import attribute, rig_failure
+
+        details["misses"] = attribute(pc, cc, n, scn.rate_hz)
+        details["cpu_duty"] = {"plant": pm.get("cpu_duty"), "controller": cm.get("cpu_duty")}
     doc = {
         "bus": {"interface": choice.interface, "channel": choice.channel, "reason": choice.reason},
         "mode": pm.get("mode", req.mode),
@@ -879,6 +896,11 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
         "frames": frames,
         "details": details,
     }
+    if realtime and n:
+        rig = rig_failure(doc, details["misses"], scn.rate_hz)
+        doc["rig"] = {"held_real_time": rig is None, "reason": rig}
+        if rig:
+            doc["reason"] = rig
     return doc, record
 
 
@@ -1028,6 +1050,15 @@ def format_table(doc: dict) -> str:
         lines.append(f"deadlines {t['deadline_misses']} missed of {t['samples']} ({_f(100 * t['miss_rate'], '{:.3f}')} %) "
                      f"in {d['miss_bursts']} bursts; {d['late_applied']} late commands applied, "
                      f"{d['superseded']} superseded; longest hold {d['longest_hold_periods']} periods")
+        ms = d.get("misses")
+        if ms and t["deadline_misses"]:
+            lines.append("          causes: " + ", ".join(f"{v} {k}" for k, v in ms["counts"].items() if v)
+                         + (f"; longest hold: {describe_hold(ms['longest'], doc['rate_hz'])}" if ms.get("longest") else ""))
+        duty = d.get("cpu_duty") or {}
+        if any(v is not None for v in duty.values()):
+            lines.append("          loop CPU duty " + ", ".join(f"{k} {_f(100 * v, '{:.0f}')} %" for k, v in duty.items()
+                                                         if v is not None)
+                         + f"; {d.get('plant', {}).get('rt') or '?'}")
         if d.get("plant_slips"):
             lines.append(f"          the plant itself lost the CPU {d['plant_slips']} times "
                          f"({_f(d['plant_slipped_ms'], '{:.1f}')} ms): its clock paused (--wall-clock to count "

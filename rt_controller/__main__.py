@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
         from telemetry.node_options import factory_from_args, telemetry_requested
 
         opts = ControllerOptions(**rtnode.common_options(args), controller=args.controller, gains=args.gains,
-                                 inject_delay=args.inject_delay)
+                                 inject_delay=args.inject_delay, mode=args.mode)
         node = ControllerNode(opts)
         if telemetry_requested(args):
             # the controller's name as the node reports it (meta "controller", e.g. IDCARC)

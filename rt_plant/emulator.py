@@ -3,23 +3,28 @@
 Per period k (docs/realtime.md has the full timing model):
 
 * **realtime**: tick k is at ``t_k = t0 + k T`` on a fixed grid (CLOCK_MONOTONIC).
-  The plant waits for it (:class:`hdd_core.rt.Waiter`: sleep, then spin at normal
-  priority), sends PositionSample k, then polls the bus (``recv(0)``) until
-  ``t_{k+1}``.  CurrentCommand k arriving at ``t_a < t_{k+1}`` is applied at once,
-  ``plant.step(u, tau)`` with ``tau = (t_a - t_k) / T`` (the split-period update),
-  and the plant waits for the next tick.  No command k by ``t_{k+1}``: a **deadline
-  miss**; the plant holds the last command, or applies a **late** command (one for an
-  earlier sample, newer than the last applied) from its arrival inside this period
-  (the newest such command wins; older ones are *superseded*).  Commands whose
-  sequence number is not newer than the last one applied, or from the future
-  (compared modulo 2**16) are **stale**: counted, ignored.
+  The plant waits for it (:class:`hdd_core.rt.Waiter`: sleep to ``spin_us`` before it,
+  poll the clock for the rest, under SCHED_FIFO where permitted), sends PositionSample k,
+  and **sleeps** until ``spin_us`` before ``t_{k+1}``.  Then it reads what the bus holds
+  and polls it until the tick.  Every frame carries the kernel's receive time ``t_a``
+  (SO_TIMESTAMPNS, :func:`bridge.bus.fast_io`), so the plant knows when CurrentCommand k
+  arrived however late it reads it: command k with ``t_a < t_{k+1}`` is on time and is
+  applied from its arrival, ``plant.step(u, tau)`` with ``tau = (t_a - t_k) / T`` (the
+  split-period update).  No command k with ``t_a < t_{k+1}``: a **deadline miss**; the
+  plant holds the last command, or applies a **late** command (one for an earlier sample,
+  newer than the last applied) from its arrival inside this period (the newest such
+  command wins; older ones are *superseded*).  Commands whose sequence number is not newer
+  than the last one applied, or from the future (compared modulo 2**16) are **stale**:
+  counted, ignored.  A frame that arrived at or after ``t_{k+1}`` belongs to the next
+  period.  (``--wait spin``: the old loop, polling the whole period at normal priority.)
 * **lockstep**: the plant sends sample k and waits for command k (``--timeout``),
   applying it with the scenario's fixed ``delay_fraction``: bit for bit
   :func:`rt_controller.simulate.run_closed_loop`.
 
-The loop allocates nothing but the frames python-can hands over and the floats of
-the arithmetic; every per-sample figure goes into preallocated numpy arrays
-(:class:`PlantRecords`), statistics are computed after the run.
+The loop allocates nothing but the frames the bus hands over and the floats of the
+arithmetic; every per-sample figure goes into preallocated numpy arrays
+(:class:`PlantRecords`), statistics are computed after the run.  The frame of the process
+(open, start, records, errors) is :class:`bridge.servonode.ServoNode`'s.
 
 Telemetry hook: ``publisher(k)`` (when given) is called once per period after the
 period's command has been applied and the records of sample k written, i.e. after
@@ -31,18 +36,17 @@ import math
 import time
 from dataclasses import dataclass, field
 
-import can
 import numpy as np
 
 from bridge import codec
-from bridge.codec import (CURRENT_LSB_A, ID_CURRENT_COMMAND, ID_HEARTBEAT_CONTROLLER, ID_RUN_CONTROL,
-                          NODE_CONTROLLER, NODE_PLANT, PS_LATE_COMMAND, PS_REALTIME, PS_SAFE_STATE, REJ_IMPLAUSIBLE,
-                          REJ_SEQUENCE, RUN_STOP, STATE_FAULT, STATE_RUNNING, STATE_STOPPED,
+from bridge.codec import (CURRENT_LSB_A, ID_CURRENT_COMMAND, ID_HEARTBEAT_CONTROLLER, ID_HEARTBEAT_PLANT,
+                          ID_RUN_CONTROL, NODE_CONTROLLER, NODE_PLANT, PS_LATE_COMMAND, PS_REALTIME, PS_SAFE_STATE,
+                          REJ_IMPLAUSIBLE, REJ_SEQUENCE, RUN_STOP, STATE_FAULT, STATE_RUNNING, STATE_STOPPED,
                           quantize_position)
-from bridge.bus import message_of, raw_io
 from bridge import rtnode
-from hdd_core.rt import clock_ns, gc_frozen
-from bridge.rtnode import NodeFailure, filled, say
+from bridge.rtnode import NodeFailure
+from bridge.servonode import Records, ServoNode
+from hdd_core.rt import clock_ns
 from rt_controller.scenario import Scenario, load_scenario
 from rt_controller.simulate import DIVERGE_M
 from rt_plant.plant import Plant
@@ -61,15 +65,15 @@ class PlantOptions(rtnode.NodeOptions):
     mode: str = "realtime"
     seed: int | None = None
     autostart: bool = False
-    #: a gap longer than this in the plant's own loop (it lost the CPU) pauses the
-    #: virtual clock (the grid slips); None: half a period; math.inf: never (wall clock)
+    #: a tick the plant itself reaches later than this (it lost the CPU) pauses the virtual
+    #: clock (the grid slips); None: half a period; math.inf: never (wall clock)
     slip_us: float | None = None
     #: consecutive periods without a command applied before the safe state (0 A); None: never
     watchdog_periods: int | None = 100
     extra: dict = field(default_factory=dict)
 
 
-class PlantRecords:
+class PlantRecords(Records):
     """Per-sample (= per-period) columns of the plant, preallocated, index k.
 
     Times are CLOCK_MONOTONIC ns (``-1``: never happened).
@@ -77,14 +81,16 @@ class PlantRecords:
     ``grid_ns``      nominal tick t_k (realtime; lockstep: the send time)
     ``tick_ns``      when the wait for tick k returned (tick lateness = tick - grid)
     ``sent_ns``      when ``send`` of PositionSample k returned
-    ``arrival_ns``   first arrival of CurrentCommand k (round trip = arrival - tick), -1 never
+    ``arrival_ns``   first arrival of CurrentCommand k: the kernel's receive time (round trip =
+                     arrival - tick), -1 never
+    ``read_ns``      when the plant read that frame (read - arrival: how late the plant looked)
     ``arrival_period`` period in which command k first arrived (k: on time), -1 never
     ``applied_seq``  sample whose command was applied in period k (k on time, < k late, -1 held)
     ``tau``          arrival fraction of the switch applied in period k (NaN: held / lockstep)
-    ``miss``         1 when command k was not there by tick k+1 (deadline miss)
+    ``miss``         1 when command k had not arrived by tick k+1 (deadline miss)
     ``done_ns``      when period k's plant step was done
     ``pub_ns``       cost of the telemetry publisher call after period k (0: none)
-    ``slip_ns``      how far the grid slipped in period k because the plant itself lost the
+    ``slip_ns``      how far the grid slipped at tick k because the plant itself lost the
                      CPU (virtual time paused; 0 normally)
     ``u``            current in force in period k after its switch [A], as applied (decoded,
                      quantized; 0 in the safe state)
@@ -95,43 +101,24 @@ class PlantRecords:
     ``y_d`` ``target`` reference and target at sample k [m] (precomputed)
     """
 
-    INT_COLUMNS = ("grid_ns", "tick_ns", "sent_ns", "arrival_ns", "arrival_period", "applied_seq", "done_ns",
-                   "pub_ns", "slip_ns", "rejected")
+    INT_COLUMNS = ("grid_ns", "tick_ns", "sent_ns", "arrival_ns", "read_ns", "arrival_period", "applied_seq",
+                   "done_ns", "pub_ns", "slip_ns", "rejected")
     FLOAT_COLUMNS = ("tau", "u", "y", "y_m_raw", "rro", "nrro", "f_d", "y_d", "target")
-
-    ZERO_COLUMNS = ("pub_ns", "slip_ns", "rejected", "miss", "safe")
-
-    @classmethod
-    def fill_values(cls) -> dict:
-        """What a row the plant never reached holds, per column."""
-        return {**{c: 0 if c in cls.ZERO_COLUMNS else -1 for c in cls.INT_COLUMNS},
-                **{c: math.nan for c in cls.FLOAT_COLUMNS}, "miss": 0, "safe": 0}
-
-    def __init__(self, n: int):
-        self.n = n
-        for name in self.INT_COLUMNS:
-            setattr(self, name, filled(n, np.int64, 0 if name in self.ZERO_COLUMNS else -1))
-        for name in self.FLOAT_COLUMNS:
-            setattr(self, name, filled(n, np.float64, math.nan))
-        self.miss = filled(n, np.uint8, 0)
-        self.safe = filled(n, np.uint8, 0)
-
-    @property
-    def columns(self) -> dict[str, np.ndarray]:
-        cols = {name: getattr(self, name) for name in self.INT_COLUMNS + self.FLOAT_COLUMNS}
-        cols["miss"] = self.miss
-        cols["safe"] = self.safe
-        return cols
+    FLAG_COLUMNS = ("miss", "safe")
+    ZERO_COLUMNS = ("pub_ns", "slip_ns", "rejected")
 
 
-class PlantEmulator:
+class PlantEmulator(ServoNode):
     """Build with :class:`PlantOptions`, then :meth:`run` (returns the exit status)."""
+
+    NODE = NODE
+    NODE_ID = NODE_PLANT
+    CONSUMES = CONSUMES
 
     def __init__(self, opts: PlantOptions):
         if opts.mode not in MODES:
             raise NodeFailure(f"mode {opts.mode!r}: choose one of {', '.join(MODES)}")
-        self.opts = opts
-        self.t_boot = clock_ns()
+        super().__init__(opts)
         scn = load_scenario(opts.scenario, plant=opts.plant, rate_hz=opts.rate_hz, duration_s=opts.duration_s)
         self.scn: Scenario = scn
         self.seed = scn.seed if opts.seed is None else opts.seed
@@ -148,132 +135,99 @@ class PlantEmulator:
         self.counts = {"pos_sent": 0, "cmd_received": 0, "on_time": 0, "late_applied": 0, "superseded": 0,
                        "stale": 0, "bad": 0, "other": 0, "after_end": 0, "misses": 0, "held": 0,
                        "max_consecutive_held": 0, "safe_entries": 0, "safe_periods": 0, "resent": 0}
-        self.rej = rtnode.new_rejected()
         self._s0 = None                  # the sample at k = 0, once reset before READY (run)
-        self.codec = codec.ServoCodec(opts.data_id)
         #: the amplifier limit, with one LSB for the quantization of a command clamped at it
         self.i_lim = float(scn.plant.current_limit) + CURRENT_LSB_A
-        self.meta: dict = {"node": NODE, "mode": opts.mode, "scenario": scn.name, "seed": self.seed,
-                           "rate_hz": scn.rate_hz, "n_steps": self.n, "delay_fraction": scn.delay_fraction,
-                           "status": "booting", "reason": "", "n_run": 0, "n_valid": 0, "diverged": False,
-                           "stopped_by": "", "fault": "",
-                           "watchdog_periods": opts.watchdog_periods if opts.mode == "realtime" else None,
-                           "current_limit_a": float(scn.plant.current_limit)}
-        self.bus = None
-        self.publisher = None
+        self.meta = {"node": NODE, "mode": opts.mode, "scenario": scn.name, "seed": self.seed,
+                     "rate_hz": scn.rate_hz, "n_steps": self.n, "delay_fraction": scn.delay_fraction,
+                     "status": "booting", "reason": "", "n_run": 0, "n_valid": 0, "diverged": False,
+                     "stopped_by": "", "fault": "",
+                     "watchdog_periods": opts.watchdog_periods if opts.mode == "realtime" else None,
+                     "current_limit_a": float(scn.plant.current_limit)}
         self._carry = None
         #: the loops' clock (CLOCK_MONOTONIC ns); replaceable, with ``bus`` and ``waiter``,
         #: to drive a loop in simulated time (tests/test_runner.py)
         self.clock = clock_ns
 
-    # ------------------------------------------------------------------ process
-    def run(self) -> int:
-        o = self.opts
-        status = rtnode.EXIT_FAILED
-        try:
-            self.bus, choice, self.waiter = rtnode.open_node(NODE, o, self.meta, spin_ns=int(o.spin_us * 1000))
-            say(NODE, f"{choice.spec}; {self.meta['core']}; {self.waiter.rt_message}; {self.n} samples "
-                      f"at {self.scn.rate_hz:g} Hz, {o.mode}")
-            if o.publisher_factory is not None:
-                self.publisher = o.publisher_factory(self.rec, self.meta)
-            self._warm_up()
-            # the seed is known: reset now, before READY (it draws every noise stream and filters
-            # the NRRO for the whole run: hundreds of ms for a long run, which after START would
-            # keep sample 0 from the controller past its timeout)
-            self._s0 = self.plant.reset(self.seed)
-            with gc_frozen():
-                rtnode.wait_for_start(self.bus, NODE, NODE_PLANT, cdc=self.codec, rt=self.waiter.rt,
-                                      t_boot_ns=self.t_boot, timeout_s=o.ready_timeout_s, counts=self.counts,
-                                      rej=self.rej, consumes=CONSUMES,
-                                      autostart_peer=NODE_CONTROLLER if o.autostart else None,
-                                      seed=self.seed)
-                self.meta["status"] = "running"
-                self.t_start = clock_ns()
-                loop = self._loop_realtime if o.mode == "realtime" else self._loop_lockstep
-                reason = loop()
-                self._finish(reason)
-            if reason:
-                raise NodeFailure(reason)
-            self.meta["status"] = "done"
-            status = rtnode.EXIT_OK
-        except (NodeFailure, rtnode.Interrupted) as exc:
-            self.meta["status"] = "failed"
-            self.meta["reason"] = str(exc)
-        finally:
-            rtnode.quiet_signals()           # a signal now would cut the records short
-            try:
-                if self.publisher is not None:
-                    rtnode.close_publisher(self.publisher, {"rejected": rtnode.rejected_dict(self.rej),
-                                          "safe_entries": self.counts["safe_entries"],
-                                          "status": self.meta["status"], "reason": self.meta["reason"]})
-            finally:
-                self.counts["bus_rx_drops"] = rtnode.bus_rx_drops(self.bus)
-                self._save()
-                if self.bus is not None:
-                    if status != rtnode.EXIT_OK:
-                        rtnode.send_fault(self.bus, self.codec, NODE_PLANT, False, self.counts["misses"], self.t_boot)
-                    self.bus.shutdown()
+    # ------------------------------------------------------------------ the node's part of the frame
+    def _start_line(self) -> str:
+        return f"{self.n} samples at {self.scn.rate_hz:g} Hz, {self.opts.mode}"
+
+    def _before_start(self) -> None:
+        # the seed is known: reset now, before READY (it draws every noise stream and filters
+        # the NRRO for the whole run: hundreds of ms for a long run, which after START would
+        # keep sample 0 from the controller past its timeout)
+        self._s0 = self.plant.reset(self.seed)
+
+    def _autostart_peer(self) -> int | None:
+        return NODE_CONTROLLER if self.opts.autostart else None
+
+    def _seed(self) -> int:
+        return self.seed
+
+    def _misses(self) -> int:
+        return self.counts["misses"]
+
+    def _rows(self) -> int:
+        return self.meta["n_run"]
+
+    def _holds_fifo(self) -> bool:
+        return self.opts.mode == "realtime"      # lockstep polls for each command: never under FIFO
+
+    def _loop(self, first):
+        self.t_start = clock_ns()
+        return self._loop_realtime() if self.opts.mode == "realtime" else self._loop_lockstep()
+
+    def _end_meta(self) -> dict:
+        return {"safe_entries": self.counts["safe_entries"]}
+
+    def _done_line(self) -> str:
         c = self.counts
-        if status == rtnode.EXIT_OK:
-            say(NODE, f"done: {self.meta['n_run']} samples, {c['misses']} deadline misses, "
-                      f"{c['stale']} stale, {c['bad']} bad frames, {c['safe_entries']} safe-state entries"
-                      + (", diverged" if self.meta["diverged"] else ""))
-        else:
-            say(NODE, f"error: {self.meta['reason']}")
-        return status
+        return (f"done: {self.meta['n_run']} samples, {c['misses']} deadline misses, {c['stale']} stale, "
+                f"{c['bad']} bad frames, {c['safe_entries']} safe-state entries"
+                + (", diverged" if self.meta["diverged"] else "")
+                + (f"; loop CPU duty {100 * self.meta['cpu_duty']:.0f} %" if self.meta.get("cpu_duty") else ""))
 
-    def _send_quietly(self, msg: can.Message) -> None:
-        try:
-            self.bus.send(msg)
-        except can.CanError:
-            pass
-
-    def _save(self) -> None:
+    def _before_save(self) -> None:
         wired = getattr(self, "_wired", None)
         if wired is not None:
             self.meta["wire"].update(wired.stats(self.meta.get("t_end_ns", 0) - self.meta.get("t0_ns", 0)))
-        self.counts["bad"] = rtnode.bad_count(self.rej)
-        self.counts["rejected"] = rtnode.rejected_dict(self.rej)
-        if not self.opts.records:
-            return
-        self.meta["counts"] = dict(self.counts)
-        rtnode.save_records(self.opts.records, self.rec.columns, self.meta, rows=self.meta["n_run"])
 
-    def _finish(self, reason: str | None) -> None:
+    def _after_loop(self, reason: str | None) -> None:
         """Tell the controller to stop, drain what is still on its way, STOPPED heartbeat."""
         bus = self.bus
         c = self.counts
         cdc = self.codec
         self.meta["t_end_ns"] = clock_ns()
-        self._send_quietly(rtnode.run_control_frame(cdc, RUN_STOP))
+        io = getattr(self, "_fio", None) or rtnode.fast_io(bus, self.opts, clock_ns, {})[0]
+        recv, send = io.recv, io.send
+        try:
+            send(ID_RUN_CONTROL, rtnode.run_control_frame(cdc, RUN_STOP).data)
+        except Exception:           # noqa: BLE001 - the bus may be gone; the drain still ends
+            pass
         deadline = time.monotonic() + (0.5 if reason else 1.0)
         arr, n = self.rec.arrival_ns, self.n
         last = self.meta["n_run"] - 1
         carry, self._carry = self._carry, None
-        if carry is not None:           # a raw frame of the fast path, kept from the loop
-            carry = message_of(*carry)
         rej = self.rej
         while time.monotonic() < deadline:
-            msg, carry = (carry, None) if carry is not None else (bus.recv(0.02), None)
-            if msg is None:
+            f, carry = (carry, None) if carry is not None else (recv(), None)
+            if f is None:
+                io.wait(0.02)
                 continue
-            cause = rtnode.is_foreign(msg)
-            if cause:
-                rej[cause] += 1
-                continue
-            aid = msg.arbitration_id
+            aid, data, t_a = f
             if aid == ID_CURRENT_COMMAND:
-                cause, j, u, _mode, _st = cdc.read_current_command(msg, last)
+                cause, j, _u, _mode, _st = cdc.read_current_command_data(data, last)
                 if cause:
                     rej[cause] += 1
                     continue
                 c["cmd_received"] += 1
                 c["after_end"] += 1
                 if 0 <= j < n and arr[j] < 0:
-                    arr[j] = clock_ns()
+                    arr[j] = t_a
                     self.rec.arrival_period[j] = self.meta["n_run"]
             elif aid == ID_HEARTBEAT_CONTROLLER:
-                cause, state, *_ = cdc.read_heartbeat(msg)      # STOPPED or FAULT: the drain may end
+                cause, state, *_ = cdc.read_heartbeat_data(aid, data)   # STOPPED or FAULT: the drain may end
                 if cause:
                     rej[cause] += 1
                 elif state in (STATE_STOPPED, STATE_FAULT):
@@ -281,13 +235,19 @@ class PlantEmulator:
                 else:
                     c["other"] += 1
             else:
-                c["other"] += 1
+                cause = rtnode.is_foreign_raw(aid)
+                if cause:
+                    rej[cause] += 1
+                else:
+                    c["other"] += 1
+        safe = bool(self.meta.get("safe_at_end"))
         if reason:
-            rtnode.send_fault(bus, cdc, NODE_PLANT, self.waiter.rt, c["misses"], self.t_boot,
-                              bool(self.meta.get("safe_at_end")))
+            rtnode.send_fault(bus, cdc, NODE_PLANT, self.waiter.rt, c["misses"], self.t_boot, safe)
         else:
-            self._send_quietly(rtnode.heartbeat_frame(cdc, NODE_PLANT, STATE_STOPPED, self.waiter.rt, c["misses"],
-                                                      self.t_boot, safe_state=bool(self.meta.get("safe_at_end"))))
+            try:
+                send(ID_HEARTBEAT_PLANT, self.beat(STATE_STOPPED, c["misses"], safe))
+            except Exception:       # noqa: BLE001
+                pass
 
     def _warm_up(self) -> None:
         """Run every path of the loop once before the start (first calls are slow:
@@ -301,10 +261,11 @@ class PlantEmulator:
             cdc.encode_position_sample(i, s[1], PS_REALTIME)
             cdc.read_current_command_data(cdc.encode_current_command(i, 1e-4 * (i % 3), 3, 0), i)
             quantize_position(s[1])
-        recv_raw = raw_io(self.bus)[0]
+        io = rtnode.fast_io(self.bus, self.opts, clock_ns, {})[0]
         for _ in range(200):
-            recv_raw()
+            io.recv()
             clock_ns()
+        self.waiter.sleep_until(clock_ns() + 20_000)
 
     # ------------------------------------------------------------------ loops
     def _first_sample(self):
@@ -317,26 +278,34 @@ class PlantEmulator:
         diverged = not (abs(quantize_position(s[1]) - rec.y_d[0]) <= DIVERGE_M)
         return s[1], diverged
 
+    def _open_io(self):
+        """The loop's fast path (:func:`bridge.rtnode.fast_io`), kept for the drain after it."""
+        io, self._wired = rtnode.fast_io(self.bus, self.opts, self.clock, self.meta)
+        self._fio = io
+        return io
+
     def _loop_realtime(self) -> str | None:
         """The realtime loop; returns None when the run completed, else the reason it failed."""
         n = self.n
         rec = self.rec
-        A_grid, A_tick, A_sent, A_arr, A_arrp = rec.grid_ns, rec.tick_ns, rec.sent_ns, rec.arrival_ns, rec.arrival_period
-        A_app, A_tau, A_miss, A_done, A_pub, A_u = rec.applied_seq, rec.tau, rec.miss, rec.done_ns, rec.pub_ns, rec.u
+        A_grid, A_tick, A_sent, A_arr, A_read = rec.grid_ns, rec.tick_ns, rec.sent_ns, rec.arrival_ns, rec.read_ns
+        A_arrp, A_app, A_tau, A_miss = rec.arrival_period, rec.applied_seq, rec.tau, rec.miss
+        A_done, A_pub, A_u = rec.done_ns, rec.pub_ns, rec.u
         A_y, A_ym, A_rro, A_nrro, A_fd, A_yd = rec.y, rec.y_m_raw, rec.rro, rec.nrro, rec.f_d, rec.y_d
-        A_safe, A_rej = rec.safe, rec.rejected
-        bus = self.bus
-        # the fast path: (flagged id, data), no can.Message; through the modelled wire with --wire
-        recv, send_raw, wired = rtnode.fast_io(bus, self.opts, self.clock, self.meta)
-        self._wired = wired
+        A_safe, A_rej, A_slip = rec.safe, rec.rejected, rec.slip_ns
+        # the fast path: (flagged id, data, kernel receive time); through the modelled wire with --wire
+        io = self._open_io()
+        recv, send = io.recv, io.send
+        offset = io.offset
         cdc = self.codec
-        POS = codec.ID_POSITION_SAMPLE
+        POS, CMD, HB = codec.ID_POSITION_SAMPLE, ID_CURRENT_COMMAND, ID_HEARTBEAT_PLANT
         enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command_data, quantize_position
         step = self.plant.step
-        wait = self.waiter.wait_until
+        wait, sleep_until = self.waiter.wait_until, self.waiter.sleep_until
+        spin = self.waiter.spin_ns
+        idle = self.waiter.idle_ns(1e9 / self.scn.rate_hz)
         clock = self.clock
         pub = self.publisher
-        CMD = ID_CURRENT_COMMAND
         LIM = DIVERGE_M
         ILIM = self.i_lim
         rate = self.scn.rate_hz
@@ -353,7 +322,6 @@ class PlantEmulator:
         slip_us = self.opts.slip_us
         slip_ns = (1 << 62) if slip_us == math.inf else int((slip_us if slip_us is not None else 0.5e6 / rate) * 1000)
         self.meta["slip_us"] = None if slip_ns == (1 << 62) else slip_ns / 1000
-        A_slip = rec.slip_ns
         slips = 0
         R_SEQ, R_IMP = REJ_SEQUENCE, REJ_IMPLAUSIBLE
         control = rtnode.ControlFrames(cdc, NODE_PLANT, ID_HEARTBEAT_CONTROLLER, rej, c)
@@ -364,7 +332,6 @@ class PlantEmulator:
         t0 = clock() + rtnode.START_LEAD_NS
         self.meta["t0_ns"] = t0
         carry = None
-        t_c = 0
         pj = -1
         last_applied = -1
         u_hold = 0.0
@@ -379,44 +346,74 @@ class PlantEmulator:
         try:
             while k < n:
                 grid = t0 + int(k * Tf)
-                nxt = t0 + int((k + 1) * Tf)
                 now = wait(grid)
-                send_raw(POS, payload)
+                send(POS, payload)
                 t_sent = clock()
                 A_grid[k] = grid
+                # Slip: whenever the plant itself loses the CPU for more than slip_ns (late for its tick,
+                # its send, its wake, between two polls) its virtual clock pauses for that gap: the grid
+                # moves on by it.  A frame that arrived during such a gap arrived, in virtual time, when
+                # the gap began; one before it, that much earlier (min(t_a + sh_g, sh_end) below).
+                sh_g = sh_end = 0
                 g = now - grid
-                if g > slip_ns:      # the plant itself lost the CPU: its virtual clock pauses
+                if g > slip_ns:      # late for its tick
+                    t0 += g
+                    grid += g
+                    A_slip[k] = g
+                    slips += 1
+                nxt = t0 + int((k + 1) * Tf)
+                g = t_sent - now
+                if g > slip_ns:      # its send took that long
                     t0 += g
                     grid += g
                     nxt += g
-                    t_c += g
-                    A_slip[k] = g
+                    A_slip[k] += g
                     slips += 1
-                t_p = now
-                # ---- poll until the command for sample k, or the next tick ----
+                    sh_g, sh_end = g, t_sent
+                # ---- sleep a share of the period (SCHED_FIFO must leave the core now and then),
+                # never closer to the tick than the spin window; then read what came, poll to the tick ----
+                t_w = t_sent + idle
+                if t_w > nxt - spin:
+                    t_w = nxt - spin
+                if t_w > t_sent:
+                    sleep_until(t_w)
+                else:
+                    t_w = t_sent
+                t_p = clock()
+                g = t_p - t_w
+                if g > slip_ns:      # woke that late
+                    t0 += g
+                    grid += g
+                    nxt += g
+                    A_slip[k] += g
+                    slips += 1
+                    sh_g, sh_end = sh_g + g, t_p
                 stepped = pend = False
                 while True:
                     if carry is None:
-                        msg = recv()
-                        t_a = clock()
-                        g = t_a - t_p
-                        t_p = t_a
-                        if g > slip_ns:
-                            t0 += g
-                            grid += g
-                            nxt += g
-                            A_slip[k] += g
-                            slips += 1
-                        if msg is None:
-                            if t_a >= nxt:
+                        f = recv()
+                        if f is None:
+                            t = clock()
+                            g = t - t_p
+                            t_p = t
+                            if g > slip_ns:      # lost the CPU between two polls
+                                t0 += g
+                                grid += g
+                                nxt += g
+                                A_slip[k] += g
+                                slips += 1
+                                sh_g, sh_end = sh_g + g, t
+                            if t >= nxt:     # the tick, and nothing more that arrived before it
                                 break
                             continue
                     else:
-                        msg, t_a, carry = carry, t_c, None
-                    if t_a >= nxt:              # arrived after this period: the next one's
-                        carry, t_c = msg, t_a
+                        f, carry = carry, None
+                    aid, data, t_a = f
+                    if t_a < sh_end:            # arrived before or while the plant lost the CPU (above)
+                        t_a = t_a + sh_g if t_a + sh_g < sh_end else sh_end
+                    if t_a >= nxt:              # arrived after this period (kernel time): the next one's
+                        carry = f
                         break
-                    aid, data = msg
                     if aid == CMD:
                         cause, j, u, _mode, _status = readc(data, k)
                         if cause or not -ILIM <= u <= ILIM:
@@ -438,6 +435,7 @@ class PlantEmulator:
                         if j > last_applied and (not pend or j > pj) and (not safe or j == k - 1):
                             if A_arr[j] < 0:           # late, and newer
                                 A_arr[j] = t_a
+                                A_read[j] = clock()
                                 A_arrp[j] = k
                             if pend:
                                 superseded += 1
@@ -456,6 +454,7 @@ class PlantEmulator:
                 # ---- after the time-critical part: bookkeeping ----
                 if stepped:
                     A_arr[k] = t_a
+                    A_read[k] = t_d
                     A_arrp[k] = k
                     A_app[k] = k
                     A_tau[k] = tau
@@ -511,8 +510,8 @@ class PlantEmulator:
                                   | (PS_SAFE_STATE if safe else 0))
                 if k1 >= hb_next:
                     hb_next += hb_every
-                    hb = rtnode.heartbeat_frame(cdc, NODE_PLANT, STATE_RUNNING, self.waiter.rt, misses, self.t_boot, safe)
-                    send_raw(hb.arbitration_id, bytes(hb.data))
+                    send(HB, self.beat(STATE_RUNNING, misses, safe))
+                    offset.refresh()            # kernel receive times: CLOCK_REALTIME, which NTP slews
                 # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
                 if pub is not None:
                     tp = clock()
@@ -526,11 +525,8 @@ class PlantEmulator:
                     break
                 if k < n:
                     div = not (abs(quant(ym) - A_yd[k]) <= LIM)
-        except ValueError as exc:      # a non-finite position cannot be encoded
-            reason = f"sample {k}: {exc}"
-        except rtnode.Interrupted as exc:
-            reason = f"{exc} at sample {k}"
-            self.meta["stopped_by"] = str(exc).split()[-1]
+        except (ValueError, rtnode.Interrupted) as exc:      # a non-finite position cannot be encoded
+            reason = self.loop_failed(exc, k)
         if fault and reason is None:
             reason = f"{fault} at sample {k}"
             self.meta["fault"] = fault
@@ -538,7 +534,8 @@ class PlantEmulator:
                  superseded=superseded, stale=c["stale"] + stale, held=int(np.count_nonzero(A_app[:k] < 0)),
                  max_consecutive_held=max_run, pos_sent=int(np.count_nonzero(A_sent >= 0)),
                  on_time=int(np.count_nonzero(A_app[:k] == np.arange(k))), slips=slips,
-                 slipped_us=float(A_slip[:k].sum()) / 1000, safe_entries=safe_entries, safe_periods=safe_periods)
+                 slipped_us=float(A_slip[:k].sum()) / 1000, safe_entries=safe_entries, safe_periods=safe_periods,
+                 clock_steps=offset.steps)
         self.meta["safe_at_end"] = safe
         self.meta["n_run"] = k
         self.meta["n_valid"] = k
@@ -555,12 +552,11 @@ class PlantEmulator:
         A_grid, A_tick, A_sent, A_arr, A_arrp = rec.grid_ns, rec.tick_ns, rec.sent_ns, rec.arrival_ns, rec.arrival_period
         A_app, A_done, A_pub, A_u, A_rej = rec.applied_seq, rec.done_ns, rec.pub_ns, rec.u, rec.rejected
         A_y, A_ym, A_rro, A_nrro, A_fd, A_yd = rec.y, rec.y_m_raw, rec.rro, rec.nrro, rec.f_d, rec.y_d
-        bus = self.bus
-        # the fast path: (flagged id, data), no can.Message; through the modelled wire with --wire
-        recv, send_raw, wired = rtnode.fast_io(bus, self.opts, self.clock, self.meta)
-        self._wired = wired
+        # the fast path: (flagged id, data, receive time); through the modelled wire with --wire
+        io = self._open_io()
+        recv, send_raw = io.recv, io.send
         cdc = self.codec
-        POS = codec.ID_POSITION_SAMPLE
+        POS, HB = codec.ID_POSITION_SAMPLE, ID_HEARTBEAT_PLANT
         enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command_data, quantize_position
         step = self.plant.step
         clock = self.clock
@@ -619,7 +615,7 @@ class PlantEmulator:
                         k_resent = k
                     if msg is None:
                         continue
-                    aid, data = msg
+                    aid, data, _t = msg
                     if aid == CMD:
                         cause, j, u, _mode, _status = readc(data, k)
                         if cause or not -ILIM <= u <= ILIM:
@@ -674,8 +670,7 @@ class PlantEmulator:
                     payload = enc(k1, ym, 0)
                 if t_d >= hb_next:
                     hb_next += hb_every_ns
-                    hb = rtnode.heartbeat_frame(cdc, NODE_PLANT, STATE_RUNNING, self.waiter.rt, 0, self.t_boot)
-                    send_raw(hb.arbitration_id, bytes(hb.data))
+                    send_raw(HB, self.beat(STATE_RUNNING))
                 # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
                 if pub is not None:
                     tp = clock()
@@ -687,11 +682,8 @@ class PlantEmulator:
                     break
                 if k < n:
                     div = not (abs(quant(ym) - A_yd[k]) <= LIM)
-        except ValueError as exc:
-            reason = f"sample {k}: {exc}"
-        except rtnode.Interrupted as exc:
-            reason = f"{exc} at sample {k}"
-            self.meta["stopped_by"] = str(exc).split()[-1]
+        except (ValueError, rtnode.Interrupted) as exc:
+            reason = self.loop_failed(exc, k)
         if fault and reason is None:
             reason = f"{fault} at sample {k}"
             self.meta["fault"] = fault

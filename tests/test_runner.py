@@ -282,6 +282,7 @@ class SimWorld:
         self.queue: list = []
         self.order = 0
         self.rt, self.rt_message, self.late_on_entry = False, "simulated", 0
+        self.spin_ns, self.hold_fifo = 20_000, True
         self.last_k = -1
 
     def clock(self) -> int:
@@ -293,10 +294,32 @@ class SimWorld:
         self.now = max(self.now, deadline)
         return self.now
 
+    def sleep_until(self, t: int) -> None:
+        self.now = max(self.now, t)
+
+    def idle_ns(self, period_ns: float) -> int:
+        return int(0.25 * period_ns)
+
     def recv(self, timeout=None):
         if self.queue and self.queue[0][0] <= self.now:
             return self.heapq.heappop(self.queue)[2]
         return None
+
+    def fast_io(self, offset):
+        """The bus's fast path with receive times: each frame when its time has come, with that
+        time (what the kernel's receive timestamp gives the real loop)."""
+        from bridge.bus import FastIO
+
+        def recv():
+            if self.queue and self.queue[0][0] <= self.now:
+                t, _, m = self.heapq.heappop(self.queue)
+                return m.arbitration_id, bytes(m.data), t
+            return None
+
+        def send(can_id, data):
+            self.send(can.Message(arbitration_id=can_id, is_extended_id=False, data=bytes(data)))
+
+        return FastIO(recv, send, lambda timeout_s: bool(self.queue), True, offset, "simulated")
 
     def send(self, msg) -> None:
         if msg.arbitration_id != codec.ID_POSITION_SAMPLE:
@@ -348,16 +371,18 @@ def test_plant_timing_model_in_simulated_time() -> None:
     r = k % 10
     app, miss, arrp, tau = rec.applied_seq, rec.miss, rec.arrival_period, rec.tau
     normal = np.isin(r, (0, 1, 2, 4, 6, 7))
-    # on time: applied at once, in its own period, at its arrival fraction (20 us + the loop's 1-us reads)
+    # on time: applied in its own period at its arrival fraction: the arrival time the bus gives (the
+    # kernel's receive time: 20 us after the send), not when the sleeping plant read it
     assert np.all(app[normal] == k[normal]) and np.all(miss[normal] == 0)
-    assert np.all((tau[normal] > 0.2) & (tau[normal] < 0.3))
+    assert np.all((tau[normal] >= 0.2) & (tau[normal] < 0.22))
+    assert np.all(rec.read_ns[k[normal]] - rec.arrival_ns[k[normal]] >= 0)
     # never answered: held
     assert np.all(app[r == 3] == -1) and np.all(miss[r == 3] == 1)
     # 5: late, arrives in period 6 before 6's answer, superseded by it
     assert np.all(app[r == 5] == -1) and np.all(miss[r == 5] == 1) and np.all(arrp[r == 5] == k[r == 5] + 1)
     # 8: late, applied in period 9 from its arrival (50 us into it), 9 itself never answered
     assert np.all(app[r == 9] == k[r == 9] - 1) and np.all(miss[r == 9] == 1)
-    assert np.all((tau[r == 9] > 0.5) & (tau[r == 9] < 0.6)) and np.all(arrp[r == 8] == k[r == 8] + 1)
+    assert np.all((tau[r == 9] >= 0.5) & (tau[r == 9] < 0.52)) and np.all(arrp[r == 8] == k[r == 8] + 1)
     # the current in force follows what was applied (the script sends 1e-6 * (seq % 7) A)
     held_from = {int(j): (emu.rec.u[j - 1] if j else 0.0) for j in k[app == -1]}
     for j in k:
@@ -400,6 +425,7 @@ class BacklogBus:
         self.now = 0
         self.frames = sorted(frames, key=lambda tf: tf[0])
         self.sent: list[tuple[int, int]] = []
+        self.arrived: dict[int, int] = {}      # id(frame) -> its arrival (kernel) time, when not its read time
 
     def clock(self) -> int:
         self.now += 1000
@@ -413,6 +439,21 @@ class BacklogBus:
     def send(self, msg) -> None:
         if msg.arbitration_id == codec.ID_CURRENT_COMMAND:
             self.sent.append((self.now, C.decode_current_command(bytes(msg.data), len(self.sent))[0]))
+
+    def fast_io(self, offset):
+        """Frames with their arrival times (what the kernel's receive timestamp gives the loop)."""
+        from bridge.bus import FastIO
+
+        def recv():
+            if self.frames and self.frames[0][0] <= self.now:
+                t, m = self.frames.pop(0)
+                return m.arbitration_id, bytes(m.data), self.arrived.get(id(m), t)
+            return None
+
+        def send(can_id, data):
+            self.send(can.Message(arbitration_id=can_id, is_extended_id=False, data=bytes(data)))
+
+        return FastIO(recv, send, lambda timeout_s: bool(self.frames), True, offset, "simulated")
 
 
 def test_controller_steps_a_backlog_but_sends_only_the_newest(monkeypatch) -> None:
@@ -432,6 +473,8 @@ def test_controller_steps_a_backlog_but_sends_only_the_newest(monkeypatch) -> No
               for k, t in enumerate(at)]
     frames.append((21 * T, rtnode_frame(codec.ID_RUN_CONTROL, C.encode_run_control(codec.RUN_STOP))))
     bus = BacklogBus(frames)
+    for k in range(5, 15):           # they arrived on time; the controller was away until 14.25 T
+        bus.arrived[id(frames[k][1])] = k * T
     monkeypatch.setattr(node_mod, "clock_ns", bus.clock)
     node = node_mod.ControllerNode(node_mod.ControllerOptions(scenario="timing", rate_hz=10_000, duration_s=0.01,
                                                               controller="idcarc"))

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from bridge import codec
-from bridge.bus import FLAG_EFF, FLAG_FD, FLAG_RTR, HostLocalMulticastBus, flagged_id, message_of, raw_io
+from bridge.bus import FLAG_EFF, FLAG_FD, FLAG_RTR, FastIO, HostLocalMulticastBus, fast_io, flagged_id, message_of, raw_io
 from bridge.wire import parse_wire
 from bridge.wirebus import WiredIO
 from hdd_core.errors import UserError
@@ -39,41 +39,43 @@ def test_wire_releases_each_frame_after_its_time_and_queues_fifo():
     inbox: list = []
     sent: list = []
     w = parse_wire("can:1000000")
-    io = WiredIO(lambda: inbox.pop(0) if inbox else None, lambda i, d: sent.append((i, d)), w, clock, tx_queue=3)
+    io = WiredIO(FastIO(lambda: inbox.pop(0) if inbox else None, lambda i, d: sent.append((i, d)),
+                        lambda t: False, True, None, "test"), w, clock, tx_queue=3)
     p0, p1 = C.encode_position_sample(0, 1e-7), C.encode_position_sample(1, 2e-7)
     t0 = int(round(w.time_s(w.frame(codec.ID_POSITION_SAMPLE, p0)) * 1e9))
     t1 = int(round(w.time_s(w.frame(codec.ID_POSITION_SAMPLE, p1)) * 1e9))
     assert 100_000 < t0 < 140_000                 # 118..127 bits at 1 Mbit/s
-    inbox += [(codec.ID_POSITION_SAMPLE, p0), (codec.ID_POSITION_SAMPLE, p1)]
-    assert io.recv_raw() is None                  # both on the wire now, neither carried yet
+    inbox += [(codec.ID_POSITION_SAMPLE, p0, 0), (codec.ID_POSITION_SAMPLE, p1, 0)]   # both arrived at 0
+    assert io.recv() is None                      # both on the wire now, neither carried yet
     clock.t = t0 - 1
-    assert io.recv_raw() is None
+    assert io.recv() is None
     clock.t = t0
-    assert io.recv_raw() == (codec.ID_POSITION_SAMPLE, p0)
-    assert io.recv_raw() is None                  # the second waited for the first: FIFO
+    assert io.recv() == (codec.ID_POSITION_SAMPLE, p0, t0)    # with the end of its wire time as arrival
+    assert io.recv() is None                      # the second waited for the first: FIFO
     clock.t = t0 + t1
-    assert io.recv_raw() == (codec.ID_POSITION_SAMPLE, p1)
+    assert io.recv() == (codec.ID_POSITION_SAMPLE, p1, t0 + t1)
     # own frames occupy the wire too: a frame received while ours is on it waits for it
     clock.t = 10_000_000
     cmd = C.encode_current_command(1, 0.01)
-    io.send_raw(codec.ID_CURRENT_COMMAND, cmd)
+    io.send(codec.ID_CURRENT_COMMAND, cmd)
     assert sent == [(codec.ID_CURRENT_COMMAND, cmd)]
     tc = int(round(w.time_s(w.frame(codec.ID_CURRENT_COMMAND, cmd)) * 1e9))
-    inbox.append((codec.ID_POSITION_SAMPLE, p0))
+    inbox.append((codec.ID_POSITION_SAMPLE, p0, 10_001_000))
     clock.t += 1000
-    assert io.recv_raw() is None
+    assert io.recv() is None
     clock.t = 10_000_000 + tc + t0 - 1
-    assert io.recv_raw() is None
+    assert io.recv() is None
     clock.t += 1
-    assert io.recv_raw() == (codec.ID_POSITION_SAMPLE, p0)
+    assert io.recv() == (codec.ID_POSITION_SAMPLE, p0, 10_000_000 + tc + t0)
     # a full transmit queue drops what is sent (only the sender drops)
     clock.t = 20_000_000
     for _ in range(5):
-        io.send_raw(codec.ID_CURRENT_COMMAND, cmd)
+        io.send(codec.ID_CURRENT_COMMAND, cmd)
     assert len(sent) == 1 + 3 and io.dropped == 2
     assert io.stats()["frames"] == 2 + 1 + 1 + 3
     # CAN FD at 1/8 Mbit/s is faster, an RTR or error frame takes no modelled time
-    fd = WiredIO(lambda: None, lambda i, d: None, parse_wire("canfd:1000000:8000000"), clock)
+    fd = WiredIO(FastIO(lambda: None, lambda i, d: None, lambda t: False, True, None, "test"),
+                 parse_wire("canfd:1000000:8000000"), clock)
     assert 30_000 < fd.wire_ns(codec.ID_POSITION_SAMPLE, p0) < t0 / 2
     assert io.wire_ns(codec.ID_POSITION_SAMPLE | FLAG_RTR, b"") == 0
 
@@ -177,3 +179,34 @@ def test_realtime_with_injected_delay_records_it():
         run(RunRequest(controller="idcarc", scenario="timing", bus=_bus(), inject_delay="uniform:3"))
     with pytest.raises(UserError):
         run(RunRequest(controller="idcarc", scenario="timing", bus=_bus(), wire="can:3000000"))
+
+
+def test_fast_io_gives_the_kernel_receive_time_not_the_read_time():
+    """bridge.bus.fast_io on the host-local bus: every frame comes with the kernel's receive time
+    (SO_TIMESTAMPNS, on CLOCK_MONOTONIC): a frame read 30 ms after it arrived still says when it
+    arrived. Own frames are dropped by the kernel (a socket filter), not read."""
+    import time
+
+    from hdd_core.rt import clock_ns
+
+    port = _port()
+    a = HostLocalMulticastBus("239.74.163.2", port)
+    b = HostLocalMulticastBus("239.74.163.2", port)
+    try:
+        fa, fb = fast_io(a), fast_io(b)
+        assert fb.kernel_ts and "SO_TIMESTAMPNS" in fb.how
+        assert a._own_filter and b._own_filter
+        assert fb.recv() is None and not fb.wait(0.001)
+        t_send = clock_ns()
+        fa.send(0x110, b"\x07" * 8)
+        time.sleep(0.03)
+        t_read = clock_ns()
+        assert fb.wait(0.5)
+        f = fb.recv()
+        assert f is not None and f[:2] == (0x110, b"\x07" * 8)
+        assert t_send <= f[2] < t_read - 20_000_000     # it arrived at once, was read 30 ms later
+        assert fa.recv() is None                        # its own frame never reached its socket
+        assert b.rx_drops() == 0
+    finally:
+        a.shutdown()
+        b.shutdown()

@@ -1,0 +1,136 @@
+"""Every deadline miss of a real-time run attributed to the part of the rig (or the law) that
+lost the time, from the two nodes' per-sample records (docs/realtime.md, "Misses and their
+causes"; docs/decisions.md D29).
+
+The exchange of period k, on one clock (CLOCK_MONOTONIC, both processes on one host)::
+
+    grid_k --plant--> tick_k --bus--> rx_kernel_k --wake--> rx_k --law--> enc_k --reply--> arrival_k
+    (the tick)   (the plant's      (the sample at      (the controller    (decode, step,  (send, and the
+                  wake, its send)   the controller's    read it)           encode)         bus back to the
+                                    socket: kernel)                                        plant: kernel)
+
+Command k is on time when ``arrival_k < grid_{k+1}``.  A run of consecutive misses is a
+**hold**.  Each hold is attributed to the segment that took longer than it usually does
+(its excess over the segment's median in the on-time periods) in the hold's first period:
+
+* ``law``: the controller's compute (decode, step, encode) overran;
+* ``controller``: the controller was woken late, or did not run (the sample waited in its
+  socket); also its send;
+* ``plant``: the plant reached its tick late (it lost the CPU; with the default slip its clock
+  paused, so this is rare);
+* ``bus``: delivery, either way, took longer than usual, or a frame never came.
+
+A hold whose first period overran the law's budget is the law's whatever else happened:
+the law's budget is the period minus the rest of the exchange (the medians of the other
+segments).  Everything but ``law`` is the **rig**: a verdict that fails after a rig hold of
+at least :data:`STALL_PERIODS` periods exits 5, "the rig could not hold real time"
+(:func:`rig_failure`).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: the causes, in the order a report lists them
+CAUSES = ("law", "controller", "plant", "bus")
+RIG_CAUSES = ("controller", "plant", "bus")
+#: a rig hold this long (periods) before a failed verdict makes it the rig's failure (exit 5):
+#: the loops here tolerate isolated misses (half of the commands lost at random still passes,
+#: docs/tolerance.md), not a held command for many periods in a row
+STALL_PERIODS = 10
+_SEGMENTS = ("plant", "bus_out", "wake", "law", "reply")
+_SEGMENT_CAUSE = {"plant": "plant", "bus_out": "bus", "wake": "controller", "law": "law", "reply": "bus"}
+
+
+def _runs(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end (exclusive) indices of the runs of True in ``mask``."""
+    edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    return np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+
+
+def segments(pc: dict, cc: dict, n: int) -> dict[str, np.ndarray]:
+    """The five segments of each period's exchange (ns, float; NaN where a record is missing)."""
+    def col(d, name):
+        a = np.asarray(d.get(name, np.full(n, -1)), dtype=np.int64)[:n]
+        if a.size < n:
+            a = np.concatenate([a, np.full(n - a.size, -1, np.int64)])
+        return np.where(a >= 0, a.astype(float), math.nan)
+
+    grid, tick, arr = col(pc, "grid_ns"), col(pc, "tick_ns"), col(pc, "arrival_ns")
+    rxk, rx, enc = col(cc, "rx_kernel_ns"), col(cc, "rx_ns"), col(cc, "enc_ns")
+    if np.all(np.isnan(rxk)):          # records of a controller without kernel times: the read time
+        rxk = rx
+    return {"plant": tick - grid, "bus_out": rxk - tick, "wake": rx - rxk, "law": enc - rx, "reply": arr - enc}
+
+
+def attribute(pc: dict, cc: dict, n: int, rate_hz: float) -> dict:
+    """The ``details.misses`` document: counts of missed periods per cause, every hold with its
+    cause, the longest hold, the law's budget and the segments' medians."""
+    T = 1e9 / rate_hz
+    miss = np.asarray(pc.get("miss", np.zeros(n)), dtype=bool)[:n]
+    seg = segments(pc, cc, n)
+    ok = ~miss
+    med = {}
+    for name, v in seg.items():
+        good = v[ok & np.isfinite(v)]
+        med[name] = float(np.median(good)) if good.size else 0.0
+    budget = T - sum(m for name, m in med.items() if name != "law")
+    starts, ends = _runs(miss)
+    counts = {c: 0 for c in CAUSES}
+    holds = []
+    for a, b in zip(starts, ends):
+        cause, excess = _cause_of(seg, med, budget, int(a))
+        counts[cause] += int(b - a)
+        holds.append({"start": int(a), "periods": int(b - a), "cause": cause,
+                      "excess_us": None if excess is None else excess / 1e3})
+    longest = max(holds, key=lambda h: h["periods"]) if holds else None
+    rig = [h for h in holds if h["cause"] in RIG_CAUSES]
+    rig_longest = max(rig, key=lambda h: h["periods"]) if rig else None
+    return {"counts": counts, "holds": len(holds), "longest": longest, "longest_rig": rig_longest,
+            "law_budget_us": budget / 1e3, "medians_us": {k: v / 1e3 for k, v in med.items()},
+            "stall_periods": STALL_PERIODS,
+            "rig_stalls": sum(1 for h in rig if h["periods"] >= STALL_PERIODS),
+            "list": holds[:200], "listed": min(len(holds), 200)}
+
+
+def _cause_of(seg: dict, med: dict, budget: float, k: int) -> tuple[str, float | None]:
+    law = seg["law"][k]
+    if math.isfinite(law) and law > budget:
+        return "law", law - med["law"]
+    best, best_x = "bus", None
+    for name in _SEGMENTS:
+        v = seg[name][k]
+        if not math.isfinite(v):
+            # the chain broke here: the sample never reached the controller (bus), or its
+            # command was never sent (superseded: the controller was behind) or never came
+            if name in ("bus_out", "wake"):
+                return ("bus" if name == "bus_out" else "controller"), None
+            if name == "reply":
+                return ("controller" if math.isnan(seg["reply"][k]) and math.isfinite(seg["law"][k])
+                        else "bus"), None
+            continue
+        x = v - med[name]
+        if best_x is None or x > best_x:
+            best, best_x = _SEGMENT_CAUSE[name], x
+    return best, best_x
+
+
+def describe_hold(h: dict, rate_hz: float, t0_s: float = 0.0) -> str:
+    """One hold in words: "the controller was not running: 92 periods held (4.62 ms) from t = 0.412 s"."""
+    what = {"law": "the law overran its budget", "controller": "the controller was woken late or not running",
+            "plant": "the plant reached its tick late", "bus": "the bus delivered late or lost a frame"}[h["cause"]]
+    return (f"{what}: {h['periods']} periods held ({h['periods'] / rate_hz * 1e3:.2f} ms) from t = "
+            f"{t0_s + h['start'] / rate_hz:.3f} s")
+
+
+def rig_failure(doc: dict, misses: dict | None, rate_hz: float) -> str | None:
+    """The reason a failed verdict is the rig's (exit 5), or None: the verdict failed and the run
+    had a rig hold of at least :data:`STALL_PERIODS` periods (the longest is named)."""
+    if doc.get("verdict") == "pass" or not misses:
+        return None
+    h = misses.get("longest_rig")
+    if not h or h["periods"] < STALL_PERIODS:
+        return None
+    return (f"the rig could not hold real time: {describe_hold(h, rate_hz)}, then the verdict failed "
+            f"({doc.get('reason') or 'not stable'}); the law was not judged")
