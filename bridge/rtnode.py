@@ -176,6 +176,20 @@ WAIT_MODES = ("sleep", "spin")
 DEFAULT_SPIN_US = {"sleep": 20.0, "spin": 200.0}
 
 
+#: the share of every period a sleeping loop sleeps after its send (D28: chosen by measurement)
+DEFAULT_SLEEP_SHARE = 0.25
+
+
+def _share(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a share of the period 0 .. 0.9, got {text!r}") from None
+    if not 0.0 <= v <= 0.9:
+        raise argparse.ArgumentTypeError(f"{text}: expected a share of the period 0 .. 0.9")
+    return v
+
+
 def add_timing_args(ap: argparse.ArgumentParser) -> None:
     """``--rt`` / ``--no-rt``, ``--wait``, ``--spin-us``: the nodes' and ``hdd-hil run``'s."""
     g = ap.add_mutually_exclusive_group()
@@ -187,6 +201,9 @@ def add_timing_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--wait", choices=WAIT_MODES, default="sleep",
                     help="how the loops wait: sleep (default: sleep to just before each expected frame or tick, "
                          "then poll, under SCHED_FIFO) or spin (poll the whole period at normal priority)")
+    ap.add_argument("--sleep-share", type=_share, default=None, metavar="F",
+                    help=f"with --wait sleep: the share of every period each loop sleeps right after its send "
+                         f"(default {DEFAULT_SLEEP_SHARE:g}; a loop under SCHED_FIFO must leave the core now and then)")
     ap.add_argument("--spin-us", type=bounded_us, default=None, metavar="US",
                     help="poll (do not sleep) this long before each expected event (default "
                          f"{DEFAULT_SPIN_US['sleep']:g} us with --wait sleep; with --wait spin "
@@ -209,6 +226,8 @@ class NodeOptions:
     wait: str = "sleep"
     #: the polling window before each expected event, us (None: :data:`DEFAULT_SPIN_US` of the mode)
     spin_us: float | None = None
+    #: the share of every period a sleeping loop sleeps after its send (None: :data:`DEFAULT_SLEEP_SHARE`)
+    sleep_share: float | None = None
     timeout_s: float = 2.0
     ready_timeout_s: float = 60.0
     records: str | None = None
@@ -222,6 +241,7 @@ def common_options(args: argparse.Namespace) -> dict[str, Any]:
     """The :class:`NodeOptions` fields from the arguments of :func:`add_common_args`."""
     return dict(scenario=args.scenario, plant=args.plant, rate_hz=args.rate, duration_s=args.duration,
                 bus=args.bus, core=args.core, rt=args.rt, wait=args.wait, spin_us=args.spin_us,
+                sleep_share=args.sleep_share,
                 timeout_s=args.timeout,
                 ready_timeout_s=args.ready_timeout, records=args.records,
                 publisher_factory=load_publisher(args.publisher),
@@ -323,7 +343,8 @@ def open_node(node: str, opts: NodeOptions, meta: dict[str, Any]):
     meta["bus"] = {"interface": choice.interface, "channel": choice.channel, "reason": choice.reason}
     meta["rcvbuf"] = enlarge_receive_buffer(bus)
     try_fifo, why = resolve_rt(opts.rt)
-    waiter = Waiter(spin_ns=spin_ns_of(opts), rt=try_fifo, hold_fifo=opts.wait == "sleep")
+    share = DEFAULT_SLEEP_SHARE if opts.sleep_share is None else opts.sleep_share
+    waiter = Waiter(spin_ns=spin_ns_of(opts), rt=try_fifo, hold_fifo=opts.wait == "sleep", sleep_share=share)
     if waiter.rt:
         meta["rt"] = f"{waiter.rt_message}, {'held through the loop' if waiter.hold_fifo else 'while sleeping'} ({why})"
     elif try_fifo:
@@ -331,7 +352,8 @@ def open_node(node: str, opts: NodeOptions, meta: dict[str, Any]):
     else:
         meta["rt"] = why
     meta["rt_policy"] = opts.rt
-    meta["wait"] = {"mode": opts.wait, "spin_us": spin_ns_of(opts) / 1000, "fifo": waiter.rt}
+    meta["wait"] = {"mode": opts.wait, "spin_us": spin_ns_of(opts) / 1000, "fifo": waiter.rt,
+                    "sleep_share": share if opts.wait == "sleep" else None}
     if opts.rt == "on" and not waiter.rt:
         say(node, f"warning: --rt refused: {meta['rt']}")
     return bus, choice, waiter

@@ -97,6 +97,11 @@ class ServoNode:
                 self.publisher = o.publisher_factory(self.rec, self.meta)
             self._warm_up()
             self._before_start()
+            w = self.waiter
+            if w.rt and w.hold_fifo and self._holds_fifo():
+                # before READY: mlockall faults in every mapped page (tens of ms with numba and
+                # numpy loaded), which after START would keep the loop from its first samples
+                self.meta["memory"] = lock_memory()
             with gc_frozen():
                 first = rtnode.wait_for_start(self.bus, self.NODE, self.NODE_ID, cdc=self.codec, rt=self.waiter.rt,
                                               t_boot_ns=self.t_boot, timeout_s=o.ready_timeout_s, counts=self.counts,
@@ -137,10 +142,7 @@ class ServoNode:
         loop (when granted; memory locked first), its CPU duty measured (thread CPU time over
         the loop's wall time: ``meta["cpu_duty"]``; a loop that never sleeps would be throttled)."""
         w = self.waiter
-        hold = w.rt and w.hold_fifo and self._holds_fifo()
-        if hold and "memory" not in self.meta:
-            self.meta["memory"] = lock_memory()
-        if hold:
+        if w.rt and w.hold_fifo and self._holds_fifo():
             w.enter()
         c0, t0 = thread_cpu_ns(), clock_ns()
         try:

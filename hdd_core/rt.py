@@ -338,10 +338,18 @@ class Waiter:
                 sched_other()
             self.rt, self.rt_message = ok, msg
 
-    def idle_ns(self, period_ns: float) -> int:
-        """How long a loop sleeps in each period of ``period_ns`` (its :attr:`sleep_share`); a loop
+    #: the share of every period a loop holding SCHED_FIFO sleeps whatever else happens: with
+    #: sched_rt_runtime_us at 950000 a FIFO task must leave the core 5 % of the time or be
+    #: throttled for up to 50 ms at once (measured: holds of 1400 periods at 19.9 kHz)
+    MIN_SLEEP_SHARE = 0.1
+
+    def idle_ns(self, period_ns: float) -> tuple[int, int]:
+        """``(sleep, at_least)``: how long a loop sleeps in each period of ``period_ns`` when it can (its
+        :attr:`sleep_share`), and at least (:attr:`MIN_SLEEP_SHARE`, when it holds SCHED_FIFO); a loop
         that spins (``hold_fifo`` False) sleeps only what its spin window leaves."""
-        return int(self.sleep_share * period_ns) if self.hold_fifo else 1 << 62
+        if not self.hold_fifo:
+            return 1 << 62, 0
+        return int(self.sleep_share * period_ns), int(min(self.sleep_share, self.MIN_SLEEP_SHARE) * period_ns)
 
     def enter(self) -> None:
         """Hold SCHED_FIFO from now on (``hold_fifo`` and ``rt``; else nothing)."""

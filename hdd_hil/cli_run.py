@@ -155,7 +155,8 @@ def _request(args):
     checked_setup(args.controller, scn, args)          # the margins, before any process starts
     return RunRequest(controller=args.controller, scenario=args.scenario, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, bus=args.bus, bus_log=args.bus_log, seed=args.seed,
-                      plant=args.plant, rt=args.rt, wait=args.wait, spin_us=args.spin_us, timeout_s=args.timeout,
+                      plant=args.plant, rt=args.rt, wait=args.wait, spin_us=args.spin_us,
+                      sleep_share=args.sleep_share, timeout_s=args.timeout,
                       wall_clock=args.wall_clock, telemetry=telemetry, data_id=args.data_id,
                       watchdog_periods=args.watchdog_periods, wire=args.wire, inject_delay=args.inject_delay,
                       controller_args=["--gains", args.gains] if args.gains else [])
@@ -236,6 +237,7 @@ def cmd_demo(args, telemetry=None) -> int:
                      duration_s=getattr(args, "duration", None),
                      bus=getattr(args, "bus", None) or "auto", rt=getattr(args, "rt", "auto"),
                      wait=getattr(args, "wait", "sleep"), spin_us=getattr(args, "spin_us", None),
+                     sleep_share=getattr(args, "sleep_share", None),
                      telemetry=telemetry, controller_args=["--gains", gains] if gains else [])
     period_us = 1e6 / load_scenario(DEMO_SCENARIO).rate_hz
     floor = machine_floor(period_us) if mode == "realtime" else None   # the machine's own, just before

@@ -126,6 +126,8 @@ class RunRequest:
     wait: str = "sleep"
     #: the loops' polling window before each expected event, us (None: the wait mode's default)
     spin_us: float | None = None
+    #: the share of every period a sleeping loop sleeps after its send (None: the default)
+    sleep_share: float | None = None
     ready_timeout_s: float = 60.0
     #: a fixed wall-clock grid: the plant's own stalls count as misses too (no slip)
     wall_clock: bool = False
@@ -341,6 +343,8 @@ def _node_args(req: RunRequest, spec: str, records: Path, core: int | None) -> l
             "--ready-timeout", repr(req.ready_timeout_s)]
     if req.spin_us is not None:
         args += ["--spin-us", repr(req.spin_us)]
+    if req.sleep_share is not None:
+        args += ["--sleep-share", repr(req.sleep_share)]
     if req.plant:
         args += ["--plant", req.plant]
     if req.rate_hz:

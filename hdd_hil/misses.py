@@ -13,7 +13,9 @@ Command k is on time when ``arrival_k < grid_{k+1}``.  A run of consecutive miss
 **hold**.  Each hold is attributed to the segment that took longer than it usually does
 (its excess over the segment's median in the on-time periods) in the hold's first period:
 
-* ``law``: the controller's compute (decode, step, encode) overran;
+* ``law``: the controller's compute (decode, step, encode) overran its budget (but a step
+  that took more than :data:`STOPPED_IN_STEP` times the law's median and two periods is the
+  controller not running: the wall clock cannot tell them apart, a servo law does not vary so);
 * ``controller``: the controller was woken late, or did not run (the sample waited in its
   socket); also its send;
 * ``plant``: the plant reached its tick late (it lost the CPU; with the default slip its clock
@@ -39,6 +41,9 @@ RIG_CAUSES = ("controller", "plant", "bus")
 #: the loops here tolerate isolated misses (half of the commands lost at random still passes,
 #: docs/tolerance.md), not a held command for many periods in a row
 STALL_PERIODS = 10
+#: a "law overrun" this many times the law's median compute, and over two periods, is read as the
+#: controller process not running during its step (a host stall), not as the law being slow
+STOPPED_IN_STEP = 20
 _SEGMENTS = ("plant", "bus_out", "wake", "law", "reply")
 _SEGMENT_CAUSE = {"plant": "plant", "bus_out": "bus", "wake": "controller", "law": "law", "reply": "bus"}
 
@@ -80,7 +85,7 @@ def attribute(pc: dict, cc: dict, n: int, rate_hz: float) -> dict:
     counts = {c: 0 for c in CAUSES}
     holds = []
     for a, b in zip(starts, ends):
-        cause, excess = _cause_of(seg, med, budget, int(a))
+        cause, excess = _cause_of(seg, med, budget, int(a), T)
         counts[cause] += int(b - a)
         holds.append({"start": int(a), "periods": int(b - a), "cause": cause,
                       "excess_us": None if excess is None else excess / 1e3})
@@ -94,9 +99,13 @@ def attribute(pc: dict, cc: dict, n: int, rate_hz: float) -> dict:
             "list": holds[:200], "listed": min(len(holds), 200)}
 
 
-def _cause_of(seg: dict, med: dict, budget: float, k: int) -> tuple[str, float | None]:
+def _cause_of(seg: dict, med: dict, budget: float, k: int, period_ns: float) -> tuple[str, float | None]:
     law = seg["law"][k]
     if math.isfinite(law) and law > budget:
+        if law > STOPPED_IN_STEP * max(med["law"], 1.0) and law > 2 * period_ns:
+            # a step that took twenty times the law's usual time and more than two periods: the process
+            # did not run (the wall clock cannot tell the two apart; the law's own spikes are shorter)
+            return "controller", law - med["law"]
         return "law", law - med["law"]
     best, best_x = "bus", None
     for name in _SEGMENTS:

@@ -206,9 +206,13 @@ class ControllerNode(ServoNode):
         silence_ns = int(self.opts.timeout_s * 1e9)
         T_ns = int(1e9 / self.scn.rate_hz)
         spin = self.waiter.spin_ns
-        idle = self.waiter.idle_ns(T_ns)
+        idle, idle_min = self.waiter.idle_ns(T_ns)
+        debt, debt_max = 0, T_ns       # sleep owed (the guaranteed share), ns
         sleep_until = self.waiter.sleep_until
         t_tx_w = clock()               # when the last command went out (the sleep starts there)
+        # a blocked process at normal priority is woken late on a VM (0.4-4 ms measured here): only a
+        # loop holding SCHED_FIFO blocks; the others poll until the silence timeout
+        never_block = 0 if self.waiter.held else 1 << 62
         hb_every = max(1, int(self.scn.rate_hz * rtnode.HEARTBEAT_PERIOD_S))
         hb_next = hb_every
         rej = self.rej
@@ -237,7 +241,15 @@ class ControllerNode(ServoNode):
                     if wake > slept:
                         # sleep a share of the period after the send (SCHED_FIFO must leave the core
                         # now and then), never closer to the next sample than the spin window
-                        sleep_until(wake if wake < t_tx_w + idle else t_tx_w + idle)
+                        t_w = wake if wake < t_tx_w + idle else t_tx_w + idle
+                        debt += idle_min           # the guaranteed share on average: a loop that owes a
+                        if debt > debt_max and t_w < t_tx_w + debt:    # period's worth sleeps it off now
+                            t_w = t_tx_w + debt
+                        if t_w > t_tx_w:
+                            sleep_until(t_w)
+                            debt -= t_w - t_tx_w
+                            if debt < 0:
+                                debt = 0
                         slept = wake
                     f = recv()
                     if f is None:
@@ -318,10 +330,9 @@ class ControllerNode(ServoNode):
                         t_last = t_rx if t_tx < 0 else t_tx
                         if flags & PS_RT:           # the next sample is due a period after this one arrived
                             wake = t_k + T_ns - spin
-                            block_at = t_k + T_ns + spin
                         else:                       # lockstep: as soon as the plant has our command
                             wake = 0
-                            block_at = t_k + T_ns + spin
+                        block_at = t_k + T_ns + spin + never_block
                         A_rxk[k] = t_k
                         A_rx[k] = t_rx
                         A_enc[k] = t_c

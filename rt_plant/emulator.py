@@ -303,7 +303,8 @@ class PlantEmulator(ServoNode):
         step = self.plant.step
         wait, sleep_until = self.waiter.wait_until, self.waiter.sleep_until
         spin = self.waiter.spin_ns
-        idle = self.waiter.idle_ns(1e9 / self.scn.rate_hz)
+        idle, idle_min = self.waiter.idle_ns(1e9 / self.scn.rate_hz)
+        debt, debt_max = 0, int(1e9 / self.scn.rate_hz)        # sleep owed (the guaranteed share), ns
         clock = self.clock
         pub = self.publisher
         LIM = DIVERGE_M
@@ -315,7 +316,6 @@ class PlantEmulator(ServoNode):
         wd = self.opts.watchdog_periods
         wd = n + max_held + 1 if wd is None else max(1, int(wd))
         hb_every = max(1, int(rate * rtnode.HEARTBEAT_PERIOD_S))
-        hb_next = hb_every
         rej = self.rej
         nrej = sum(rej)
         c = self.counts
@@ -329,6 +329,35 @@ class PlantEmulator(ServoNode):
 
         ym, div = self._first_sample()
         payload = enc(0, ym, PS_REALTIME)
+        hb = [hb_every]                # the sample of the next heartbeat
+
+        def done(k, u_hold, now, t_sent, t_d, nrej, safe, s, misses):
+            """Period k's records (sample k+1 included), heartbeat and telemetry hook."""
+            A_u[k] = u_hold
+            A_tick[k] = now
+            A_sent[k] = t_sent
+            A_done[k] = t_d
+            A_rej[k] = nrej
+            k1 = k + 1
+            if safe:
+                A_safe[k] = 1
+            if k1 < n:
+                A_y[k1] = s[0]
+                A_ym[k1] = s[1]
+                A_rro[k1] = s[2]
+                A_nrro[k1] = s[3]
+                A_fd[k1] = s[4]
+            if k1 >= hb[0]:
+                hb[0] += hb_every
+                send(HB, self.beat(STATE_RUNNING, misses, safe))
+                offset.refresh()            # kernel receive times: CLOCK_REALTIME, which NTP slews
+            # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
+            if pub is not None:
+                tp = clock()
+                pub(k)
+                A_pub[k] = clock() - tp
+
+        pend_rec = None
         t0 = clock() + rtnode.START_LEAD_NS
         self.meta["t0_ns"] = t0
         carry = None
@@ -349,6 +378,9 @@ class PlantEmulator(ServoNode):
                 now = wait(grid)
                 send(POS, payload)
                 t_sent = clock()
+                if pend_rec is not None:
+                    done(*pend_rec)
+                    pend_rec = None
                 A_grid[k] = grid
                 # Slip: whenever the plant itself loses the CPU for more than slip_ns (late for its tick,
                 # its send, its wake, between two polls) its virtual clock pauses for that gap: the grid
@@ -373,10 +405,16 @@ class PlantEmulator(ServoNode):
                 # ---- sleep a share of the period (SCHED_FIFO must leave the core now and then),
                 # never closer to the tick than the spin window; then read what came, poll to the tick ----
                 t_w = t_sent + idle
-                if t_w > nxt - spin:
+                if t_w > nxt - spin:            # up to the spin window before the tick ...
                     t_w = nxt - spin
+                debt += idle_min                # ... but the guaranteed share on average: a loop that owes a
+                if debt > debt_max and t_w < t_sent + debt:     # period's worth sleeps it off now
+                    t_w = t_sent + debt
                 if t_w > t_sent:
                     sleep_until(t_w)
+                    debt -= t_w - t_sent
+                    if debt < 0:
+                        debt = 0
                 else:
                     t_w = t_sent
                 t_p = clock()
@@ -490,33 +528,16 @@ class PlantEmulator(ServoNode):
                                       f"({held / rate:.2f} s, since sample {k - held + 1}); "
                                       "is the controller alive?")
                     t_d = clock()
-                A_u[k] = u_hold
-                A_tick[k] = now
-                A_sent[k] = t_sent
-                A_done[k] = t_d
-                A_rej[k] = nrej
                 if safe:
-                    A_safe[k] = 1
                     safe_periods += 1
                 k1 = k + 1
                 ym = s[1]
                 if k1 < n:
-                    A_y[k1] = s[0]
-                    A_ym[k1] = ym
-                    A_rro[k1] = s[2]
-                    A_nrro[k1] = s[3]
-                    A_fd[k1] = s[4]
                     payload = enc(k1, ym, (PS_REALTIME if stepped else PS_REALTIME | PS_LATE_COMMAND)
                                   | (PS_SAFE_STATE if safe else 0))
-                if k1 >= hb_next:
-                    hb_next += hb_every
-                    send(HB, self.beat(STATE_RUNNING, misses, safe))
-                    offset.refresh()            # kernel receive times: CLOCK_REALTIME, which NTP slews
-                # ---- TELEMETRY HOOK: sample k is complete in self.rec ----
-                if pub is not None:
-                    tp = clock()
-                    pub(k)
-                    A_pub[k] = clock() - tp
+                # the rest of period k's records, its heartbeat and telemetry hook wait until sample k+1
+                # has gone out (done(), at the top of the loop): off the path from command k to sample k+1
+                pend_rec = (k, u_hold, now, t_sent, t_d, nrej, safe, s, misses)
                 k = k1
                 if div:          # sample k-1 was beyond DIVERGE_M of the reference: stop, as simulate does
                     self.meta["diverged"] = True
@@ -527,6 +548,8 @@ class PlantEmulator(ServoNode):
                     div = not (abs(quant(ym) - A_yd[k]) <= LIM)
         except (ValueError, rtnode.Interrupted) as exc:      # a non-finite position cannot be encoded
             reason = self.loop_failed(exc, k)
+        if pend_rec is not None:
+            done(*pend_rec)
         if fault and reason is None:
             reason = f"{fault} at sample {k}"
             self.meta["fault"] = fault

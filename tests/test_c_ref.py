@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import shutil
 import socket
 import subprocess
@@ -38,16 +39,25 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def test_c_pair_builds_runs_and_its_counts_add_up(tmp_path) -> None:
+@pytest.mark.parametrize("mode", [None, "spin", "sleep"])
+def test_c_pair_builds_runs_and_its_counts_add_up(tmp_path, mode) -> None:
     bench = _bench()
     binary, built = bench.build_c(tmp_path)
     assert binary is not None and binary.is_file(), built
     rec = tmp_path / "rec"
     rate, duration = 2000.0, 0.5
-    r = subprocess.run([str(binary), bench.GROUP, str(_port()), repr(rate), repr(duration), str(rec)],
+    extra = [] if mode is None else ["0", "1" if (os.cpu_count() or 1) > 1 else "0", mode]
+    r = subprocess.run([str(binary), bench.GROUP, str(_port()), repr(rate), repr(duration), str(rec), *extra],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
+    assert doc["mode"] == (mode or "spin")
+    assert 0 < doc["plant_cpu_duty"] <= 1.05 and 0 < doc["controller"]["cpu_duty"] <= 1.05
+    if mode == "sleep":
+        # it sleeps a quarter of every period (and SCHED_FIFO is held where this process may have it)
+        assert doc["plant_cpu_duty"] < 0.9 and doc["controller"]["cpu_duty"] < 0.9
+        from hdd_core.rt import rt_permission
+        assert doc["plant_fifo"] is rt_permission()[0]
     raw = np.fromfile(rec, dtype="<i8")
     n = int(raw[0])
     grid, tick, arr, slip, miss = raw[1:].reshape(5, n)
@@ -68,3 +78,6 @@ def test_c_pair_refuses_bad_arguments(tmp_path) -> None:
     r = subprocess.run([str(binary), "239.74.163.2", "0", "20000", "1", str(tmp_path / "x")],
                        capture_output=True, text=True, timeout=10)
     assert r.returncode == 2 and "bad port" in r.stderr
+    r = subprocess.run([str(binary), "239.74.163.2", str(_port()), "2000", "0.1", str(tmp_path / "x"), "0", "0", "nap"],
+                       capture_output=True, text=True, timeout=10)
+    assert r.returncode == 2 and "spin or sleep" in r.stderr

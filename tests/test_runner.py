@@ -297,8 +297,8 @@ class SimWorld:
     def sleep_until(self, t: int) -> None:
         self.now = max(self.now, t)
 
-    def idle_ns(self, period_ns: float) -> int:
-        return int(0.25 * period_ns)
+    def idle_ns(self, period_ns: float) -> tuple[int, int]:
+        return int(0.25 * period_ns), int(0.1 * period_ns)
 
     def recv(self, timeout=None):
         if self.queue and self.queue[0][0] <= self.now:

@@ -2,7 +2,7 @@
  * c_ref: a minimal C plant/controller pair over the servo loop's transport, the
  * reference the Python loop is held to (benchmarks/c_vs_python.py, issue 14 part 5).
  *
- *   c_ref GROUP PORT RATE_HZ DURATION_S RECORDS_FILE [PLANT_CORE CONTROLLER_CORE]
+ *   c_ref GROUP PORT RATE_HZ DURATION_S RECORDS_FILE [PLANT_CORE CONTROLLER_CORE [MODE]]
  *
  * Transport: as bridge/bus.py's HostLocalMulticastBus - IPv4 multicast, TTL 0, the group
  * joined on loopback and sent through it (IP_MULTICAST_IF 127.0.0.1), the receive socket
@@ -25,6 +25,22 @@
  * newest (rt_controller/node.py's catch-up).  Stopped (SIGTERM from the plant after its
  * last period), it counts the samples still queued as received and not answered.
  *
+ * MODE (the 8th argument, default spin) is how both processes wait, as the Python nodes'
+ * --wait does (docs/realtime.md, "Waiting"):
+ *   spin   the above: busy-polling the whole period at normal priority;
+ *   sleep  SCHED_FIFO 80 held (when permitted), and each process sleeps
+ *          (clock_nanosleep, absolute) a quarter of every period right after its send, never
+ *          closer than SPIN_US (20 us) to its next event, then polls.  Every datagram is read
+ *          with its kernel receive time (SO_TIMESTAMPNS, recvmsg), so the plant judges and
+ *          applies each command by its arrival, not by when it read it (a read after the next
+ *          tick of a command that arrived before it is on time), and the controller anchors
+ *          its next wake a period after the last sample's arrival; after SPIN_US past that it
+ *          blocks in poll() (woken by the frame).  The slip rule covers the plant's send, its
+ *          wake and its polls as the Python plant's does.
+ * Both modes drop their own datagrams in the kernel (a socket filter on the UDP source
+ * port), as HostLocalMulticastBus does.  Each process's CPU duty (thread CPU time over the
+ * loop's wall time) is reported.
+ *
  * Records (RECORDS_FILE, little-endian int64): n, then grid[n], tick[n], arrival[n]
  * (-1 never), slip[n], miss[n]; the plant's and controller's counters on stdout as JSON.
  * Statistics are computed by the benchmark with the same code as the Python run's.
@@ -39,6 +55,8 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <linux/filter.h>
+#include <poll.h>
 #include <sys/mman.h>
 #include <sys/socket.h>
 #include <sys/types.h>
@@ -55,6 +73,43 @@ static inline int64_t now_ns(void)
 	struct timespec ts;
 	clock_gettime(CLOCK_MONOTONIC, &ts);
 	return (int64_t)ts.tv_sec * 1000000000LL + ts.tv_nsec;
+}
+
+static int64_t cpu_ns(void)
+{
+	struct timespec ts;
+	clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+	return (int64_t)ts.tv_sec * 1000000000LL + ts.tv_nsec;
+}
+
+/* --- the wait mode (MODE sleep) --- */
+static int sleep_mode;             /* 0: spin, 1: sleep under SCHED_FIFO */
+static int fifo_ok;                /* SCHED_FIFO granted */
+static int64_t spin_ns = 20000;    /* poll this close to the next event */
+static double sleep_share = 0.25;  /* sleep this share of every period after the send */
+static int64_t rt_offset;          /* CLOCK_REALTIME - CLOCK_MONOTONIC, for the kernel's receive times */
+
+static void sleep_until(int64_t t)
+{
+	if (t <= now_ns())
+		return;
+	struct timespec ts = {t / 1000000000LL, t % 1000000000LL};
+	while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) == EINTR)
+		;
+}
+
+static void enter_fifo(void)
+{
+	struct sched_param sp = {.sched_priority = 80};
+	fifo_ok = sched_setscheduler(0, SCHED_FIFO | SCHED_RESET_ON_FORK, &sp) == 0;
+}
+
+static void read_offset(void)
+{
+	struct timespec r, m;
+	clock_gettime(CLOCK_REALTIME, &r);
+	clock_gettime(CLOCK_MONOTONIC, &m);
+	rt_offset = ((int64_t)r.tv_sec - m.tv_sec) * 1000000000LL + (r.tv_nsec - m.tv_nsec);
 }
 
 struct bus {
@@ -103,7 +158,51 @@ static int open_bus(struct bus *b, const char *group, int port)
 		return -1;
 	if (getsockname(b->tx, (struct sockaddr *)&b->own, &len) < 0)
 		return -1;
+	/* own datagrams dropped by the kernel: a filter on the UDP source port (at offset 0) */
+	struct sock_filter code[] = {
+		{0x28, 0, 0, 0},                            /* ldh [0]: the source port */
+		{0x15, 0, 1, ntohs(b->own.sin_port)},       /* jeq #port ? drop : accept */
+		{0x06, 0, 0, 0},
+		{0x06, 0, 0, 0xFFFFFFFF},
+	};
+	struct sock_fprog prog = {.len = 4, .filter = code};
+	setsockopt(b->rx, SOL_SOCKET, SO_ATTACH_FILTER, &prog, sizeof(prog));
+	setsockopt(b->rx, SOL_SOCKET, SO_TIMESTAMPNS, &one, sizeof(one));
 	return 0;
+}
+
+/* One datagram if there is one, with its kernel receive time on CLOCK_MONOTONIC (*t_arr; the read
+ * time where the kernel gave none): its length, -1 none. */
+static inline int poll_bus_ts(struct bus *b, unsigned char *buf, int size, int64_t *t_arr)
+{
+	struct sockaddr_in src;
+	char cbuf[64];
+	struct iovec iov = {buf, (size_t)size};
+	struct msghdr mh;
+	for (;;) {
+		memset(&mh, 0, sizeof(mh));
+		mh.msg_name = &src;
+		mh.msg_namelen = sizeof(src);
+		mh.msg_iov = &iov;
+		mh.msg_iovlen = 1;
+		mh.msg_control = cbuf;
+		mh.msg_controllen = sizeof(cbuf);
+		ssize_t r = recvmsg(b->rx, &mh, MSG_DONTWAIT);
+		if (r < 0)
+			return -1;
+		if (src.sin_port == b->own.sin_port && src.sin_addr.s_addr == b->own.sin_addr.s_addr)
+			continue;
+		*t_arr = -1;
+		for (struct cmsghdr *cm = CMSG_FIRSTHDR(&mh); cm; cm = CMSG_NXTHDR(&mh, cm))
+			if (cm->cmsg_level == SOL_SOCKET && cm->cmsg_type == SO_TIMESTAMPNS) {
+				struct timespec ts;
+				memcpy(&ts, CMSG_DATA(cm), sizeof(ts));
+				*t_arr = (int64_t)ts.tv_sec * 1000000000LL + ts.tv_nsec - rt_offset;
+			}
+		if (*t_arr < 0)
+			*t_arr = now_ns();
+		return (int)r;
+	}
 }
 
 /* One datagram if there is one: its length (-1: none), dropping our own. */
@@ -147,22 +246,44 @@ static int controller(struct bus *b, double period_ns, int ready_fd, int result_
 {
 	unsigned char buf[64], out[8];
 	long received = 0, sent = 0, skipped = 0, bad = 0;
-	int64_t last_tx = 0;
+	int64_t last_tx = 0, t_k = 0, wake = 0, block_at = 0, slept = 0;
+	int64_t idle = (int64_t)(sleep_share * period_ns);
 	double x = 0.0;               /* a one-state controller: something to compute */
 	char c = 1;
+	struct pollfd pfd = {.fd = b->rx, .events = POLLIN};
 	if (write(ready_fd, &c, 1) != 1)
 		return 1;
+	if (sleep_mode)
+		enter_fifo();
+	int64_t c0 = cpu_ns(), w0 = now_ns();
 	while (!stop_flag) {
-		int r = poll_bus(b, buf, sizeof(buf));
-		if (r < 0)
-			continue;
+		int r;
+		if (sleep_mode) {
+			if (wake > slept) {       /* sleep a share of the period after the send */
+				sleep_until(wake < last_tx + idle ? wake : last_tx + idle);
+				slept = wake;
+			}
+			r = poll_bus_ts(b, buf, sizeof(buf), &t_k);
+			if (r < 0) {
+				if (now_ns() >= block_at)
+					poll(&pfd, 1, 20);       /* late: block until the frame comes */
+				continue;
+			}
+		} else {
+			r = poll_bus(b, buf, sizeof(buf));
+			if (r < 0)
+				continue;
+		}
 		int64_t t_rx = now_ns();
+		if (!sleep_mode)
+			t_k = t_rx;
 		if (r != 8) { bad++; continue; }
 		received++;
 		unsigned seq = buf[0] | (buf[1] << 8);
 		int32_t y;
 		memcpy(&y, buf + 2, 4);
-		if (last_tx && t_rx - last_tx > (int64_t)period_ns) {   /* catch-up after a stall */
+		if (last_tx && (t_rx - last_tx > (int64_t)period_ns || t_rx - t_k > (int64_t)period_ns)) {
+			/* catch-up after a stall */
 			for (;;) {
 				x = 0.999 * x + 1e-3 * (double)y;               /* step this sample */
 				int r2 = poll_bus(b, buf, sizeof(buf));
@@ -181,7 +302,10 @@ static int controller(struct bus *b, double period_ns, int ready_fd, int result_
 		sendto(b->tx, out, 8, 0, (struct sockaddr *)&b->dest, sizeof(b->dest));
 		last_tx = now_ns();
 		sent++;
+		wake = t_k + (int64_t)period_ns - spin_ns;    /* the next sample: a period after this one arrived */
+		block_at = t_k + (int64_t)period_ns + spin_ns;
 	}
+	double duty = (double)(cpu_ns() - c0) / (double)(now_ns() - w0);
 	for (int r; (r = poll_bus(b, buf, sizeof(buf))) >= 0;) {   /* count what came after the last answer */
 		if (r == 8)
 			received++, skipped++;
@@ -190,8 +314,9 @@ static int controller(struct bus *b, double period_ns, int ready_fd, int result_
 	}
 	char text[256];
 	int n = snprintf(text, sizeof(text),
-	                 "\"controller\": {\"received\": %ld, \"sent\": %ld, \"skipped\": %ld, \"bad\": %ld}",
-	                 received, sent, skipped, bad);
+	                 "\"controller\": {\"received\": %ld, \"sent\": %ld, \"skipped\": %ld, \"bad\": %ld, "
+	                 "\"cpu_duty\": %.4f, \"fifo\": %s}",
+	                 received, sent, skipped, bad, duty, fifo_ok ? "true" : "false");
 	if (write(result_fd, text, n) != n)
 		return 1;
 	return 0;
@@ -199,16 +324,24 @@ static int controller(struct bus *b, double period_ns, int ready_fd, int result_
 
 int main(int argc, char **argv)
 {
-	if (argc != 6 && argc != 8) {
-		fprintf(stderr, "usage: %s GROUP PORT RATE_HZ DURATION_S RECORDS_FILE [PLANT_CORE CONTROLLER_CORE]\n",
+	if (argc != 6 && argc != 8 && argc != 9) {
+		fprintf(stderr, "usage: %s GROUP PORT RATE_HZ DURATION_S RECORDS_FILE [PLANT_CORE CONTROLLER_CORE [spin|sleep]]\n",
 		        argv[0]);
 		return 2;
+	}
+	if (argc == 9) {
+		if (strcmp(argv[8], "sleep") == 0)
+			sleep_mode = 1;
+		else if (strcmp(argv[8], "spin") != 0) {
+			fprintf(stderr, "c_ref: mode %s: spin or sleep\n", argv[8]);
+			return 2;
+		}
 	}
 	const char *group = argv[1];
 	int port = atoi(argv[2]);
 	double rate = atof(argv[3]), duration = atof(argv[4]);
 	const char *records = argv[5];
-	int pcore = argc == 8 ? atoi(argv[6]) : -1, ccore = argc == 8 ? atoi(argv[7]) : -1;
+	int pcore = argc >= 8 ? atoi(argv[6]) : -1, ccore = argc >= 8 ? atoi(argv[7]) : -1;
 	if (port <= 0 || port > 65535 || !(rate > 0) || !(duration > 0)) {
 		fprintf(stderr, "c_ref: bad port, rate or duration\n");
 		return 2;
@@ -235,6 +368,8 @@ int main(int argc, char **argv)
 			_exit(1);
 		}
 		mlockall(MCL_CURRENT | MCL_FUTURE);
+		if (sleep_mode)
+			read_offset();
 		_exit(controller(&cb, T, ready[1], result[1]));
 	}
 	struct bus b;
@@ -276,40 +411,78 @@ int main(int argc, char **argv)
 		now_ns();
 		poll_bus(&b, buf, sizeof(buf));
 	}
+	int64_t idle = (int64_t)(sleep_share * T);
+	if (sleep_mode) {
+		enter_fifo();
+		read_offset();
+	}
+	int64_t c0 = cpu_ns(), w0 = now_ns();
 	int64_t t0 = now_ns() + 20000000LL;
 	for (long k = 0; k < n; k++) {
-		int64_t grid = t0 + (int64_t)(k * T), nxt = t0 + (int64_t)((k + 1) * T);
+		int64_t grid = t0 + (int64_t)(k * T), nxt;
 		int64_t now;
+		if (sleep_mode)
+			sleep_until(grid - spin_ns);
 		while ((now = now_ns()) < grid)
 			;
 		put_frame(out, (unsigned)k, (int32_t)(y * 65536.0), 1, 0);
 		sendto(b.tx, out, 8, 0, (struct sockaddr *)&b.dest, sizeof(b.dest));
+		int64_t t_sent = now_ns();
 		A_grid[k] = grid;
+		/* slip: the plant's own gaps over T/2 pause its clock (tick, send, wake, polls); a frame
+		 * that arrived in such a gap arrived, in virtual time, when it began */
+		int64_t sh_g = 0, sh_end = 0;
 		int64_t g = now - grid;
-		if (g > slip_ns) {          /* the plant itself lost the CPU: its clock pauses */
-			t0 += g; grid += g; nxt += g; t_carry += g;
+		if (g > slip_ns) {
+			t0 += g; grid += g; t_carry += g;
 			A_slip[k] = g; slips++; slipped += g;
 		}
-		int64_t t_p = now, t_a;
+		nxt = t0 + (int64_t)((k + 1) * T);
+		g = t_sent - now;
+		if (g > slip_ns) {
+			t0 += g; grid += g; nxt += g;
+			A_slip[k] += g; slips++; slipped += g; sh_g = g; sh_end = t_sent;
+		}
+		int64_t t_p = t_sent, t_a = 0;
+		if (sleep_mode) {                   /* a quarter period asleep, never closer than spin to the tick */
+			int64_t t_w = t_sent + idle < nxt - spin_ns ? t_sent + idle : nxt - spin_ns;
+			if (t_w > t_sent)
+				sleep_until(t_w);
+			else
+				t_w = t_sent;
+			t_p = now_ns();
+			g = t_p - t_w;
+			if (g > slip_ns) {
+				t0 += g; grid += g; nxt += g;
+				A_slip[k] += g; slips++; slipped += g; sh_g += g; sh_end = t_p;
+			}
+		}
 		int stepped = 0, pend = 0;
 		long pj = -1;
 		double pu = 0.0;
 		for (;;) {
 			int r;
 			if (carry_len < 0) {
-				r = poll_bus(&b, buf, sizeof(buf));
-				t_a = now_ns();
-				g = t_a - t_p;
-				t_p = t_a;
-				if (g > slip_ns) {
-					t0 += g; grid += g; nxt += g;
-					A_slip[k] += g; slips++; slipped += g;
+				r = sleep_mode ? poll_bus_ts(&b, buf, sizeof(buf), &t_a) : poll_bus(&b, buf, sizeof(buf));
+				if (r < 0 || !sleep_mode) {
+					int64_t t = now_ns();
+					g = t - t_p;
+					t_p = t;
+					if (!sleep_mode)
+						t_a = t;
+					if (g > slip_ns) {
+						t0 += g; grid += g; nxt += g;
+						A_slip[k] += g; slips++; slipped += g;
+						if (sleep_mode) { sh_g += g; sh_end = t; }
+					}
+					if (r < 0) {
+						if (t >= nxt)
+							break;
+						continue;
+					}
 				}
-				if (r < 0) {
-					if (t_a >= nxt)
-						break;
-					continue;
-				}
+				if (t_a < sh_end)
+					t_a = t_a + sh_g < sh_end ? t_a + sh_g : sh_end;
 			} else {
 				r = carry_len;
 				memcpy(buf, carry, (size_t)r);
@@ -360,6 +533,11 @@ int main(int argc, char **argv)
 			y = 0.9 * y + 1e-9 * u_hold;
 		}
 	}
+	double duty = (double)(cpu_ns() - c0) / (double)(now_ns() - w0);
+	if (fifo_ok) {
+		struct sched_param sp0 = {.sched_priority = 0};
+		sched_setscheduler(0, SCHED_OTHER, &sp0);
+	}
 	kill(child, SIGTERM);
 	char ctext[256] = "\"controller\": null";
 	ssize_t m = read(result[0], ctext, sizeof(ctext) - 1);
@@ -375,7 +553,9 @@ int main(int argc, char **argv)
 	fclose(f);
 	printf("{\"rate_hz\": %.6f, \"samples\": %ld, \"deadline_misses\": %ld, \"late_applied\": %ld, "
 	       "\"on_time\": %ld, \"stale\": %ld, \"bad\": %ld, \"commands_received\": %ld, \"plant_slips\": %ld, "
-	       "\"plant_slipped_ms\": %.3f, \"plant_core\": %d, \"controller_core\": %d, %s}\n",
-	       rate, n, misses, late, on_time, stale, bad, received, slips, slipped / 1e6, pcore, ccore, ctext);
+	       "\"plant_slipped_ms\": %.3f, \"plant_core\": %d, \"controller_core\": %d, \"mode\": \"%s\", "
+	       "\"plant_cpu_duty\": %.4f, \"plant_fifo\": %s, %s}\n",
+	       rate, n, misses, late, on_time, stale, bad, received, slips, slipped / 1e6, pcore, ccore,
+	       sleep_mode ? "sleep" : "spin", duty, fifo_ok ? "true" : "false", ctext);
 	return WIFEXITED(status) && WEXITSTATUS(status) == 0 ? 0 : 1;
 }
