@@ -191,13 +191,18 @@ def _run_and_print(req, as_json: bool):
         print(f"hdd-hil: run failed: {exc.reason}", file=sys.stderr)
         return EXIT_RUN_FAILED, None
     print_json(result.summary) if as_json else print(format_table(result.summary))
-    if result.summary.get("verdict") == "pass":
-        return 0, result
-    rig = (result.summary.get("rig") or {}).get("reason")
-    if rig:
-        print(f"hdd-hil: {rig}", file=sys.stderr)
-        return EXIT_RIG, result
-    return EXIT_VERDICT, result
+    status = exit_status(result.summary)
+    if status == EXIT_RIG:
+        print(f"hdd-hil: {result.summary['rig']['reason']}", file=sys.stderr)
+    return status, result
+
+
+def exit_status(summary: dict) -> int:
+    """The exit status of a completed run: 0 passed; 5 failed after the rig lost real time (a
+    rig stall before the failure: the law was not judged, hdd_hil/misses.py); 4 failed its verdict."""
+    if summary.get("verdict") == "pass":
+        return 0
+    return EXIT_RIG if (summary.get("rig") or {}).get("reason") else EXIT_VERDICT
 
 
 def cmd_run(args) -> int:

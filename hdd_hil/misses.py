@@ -9,22 +9,23 @@ The exchange of period k, on one clock (CLOCK_MONOTONIC, both processes on one h
                   wake, its send)   the controller's    read it)           encode)         bus back to the
                                     socket: kernel)                                        plant: kernel)
 
-Command k is on time when ``arrival_k < grid_{k+1}``.  A run of consecutive misses is a
-**hold**.  Each hold is attributed to the segment that took longer than it usually does
-(its excess over the segment's median in the on-time periods) in the hold's first period:
+Command k is on time when ``arrival_k < grid_{k+1}``.  Each missed period is attributed to the
+segment that took longer than it usually does (its largest excess over the segment's median in
+the on-time periods), or to where its chain broke; a run of consecutive misses is a **hold**,
+attributed to the cause of most of its periods:
 
-* ``law``: the controller's compute (decode, step, encode) overran its budget (but a step
-  that took more than :data:`STOPPED_IN_STEP` times the law's median and two periods is the
-  controller not running: the wall clock cannot tell them apart, a servo law does not vary so);
+* ``law``: the controller's compute (decode, step, encode) took the most time beyond its usual
+  (a step that took more than :data:`STOPPED_IN_STEP` times the law's median and two periods is
+  the controller not running: the wall clock cannot tell them apart, a servo law does not vary so);
 * ``controller``: the controller was woken late, or did not run (the sample waited in its
   socket); also its send;
 * ``plant``: the plant reached its tick late (it lost the CPU; with the default slip its clock
   paused, so this is rare);
 * ``bus``: delivery, either way, took longer than usual, or a frame never came.
 
-A hold whose first period overran the law's budget is the law's whatever else happened:
-the law's budget is the period minus the rest of the exchange (the medians of the other
-segments).  Everything but ``law`` is the **rig**: a verdict that fails after a rig hold of
+The law's budget (the period minus the medians of the other segments: what the rest of the
+exchange leaves it) is reported beside, with the compute percentiles.  Everything but ``law``
+is the **rig**: a verdict that fails after a rig hold of
 at least :data:`STALL_PERIODS` periods exits 5, "the rig could not hold real time"
 (:func:`rig_failure`).
 """
@@ -63,32 +64,39 @@ def segments(pc: dict, cc: dict, n: int) -> dict[str, np.ndarray]:
         return np.where(a >= 0, a.astype(float), math.nan)
 
     grid, tick, arr = col(pc, "grid_ns"), col(pc, "tick_ns"), col(pc, "arrival_ns")
-    rxk, rx, enc = col(cc, "rx_kernel_ns"), col(cc, "rx_ns"), col(cc, "enc_ns")
+    rxk, rx, enc, tx = col(cc, "rx_kernel_ns"), col(cc, "rx_ns"), col(cc, "enc_ns"), col(cc, "tx_ns")
     if np.all(np.isnan(rxk)):          # records of a controller without kernel times: the read time
         rxk = rx
-    return {"plant": tick - grid, "bus_out": rxk - tick, "wake": rx - rxk, "law": enc - rx, "reply": arr - enc}
+    # a command computed and never sent (superseded: the controller was behind) has no reply at all
+    reply = np.where(np.isnan(tx) & np.isfinite(enc), math.inf, arr - enc)
+    return {"plant": tick - grid, "bus_out": rxk - tick, "wake": rx - rxk, "law": enc - rx, "reply": reply}
 
 
 def attribute(pc: dict, cc: dict, n: int, rate_hz: float) -> dict:
-    """The ``details.misses`` document: counts of missed periods per cause, every hold with its
-    cause, the longest hold, the law's budget and the segments' medians."""
+    """The ``details.misses`` document: missed periods per cause, every hold with its cause, the
+    longest hold (and the longest one of the rig), the law's budget and the segments' medians."""
     T = 1e9 / rate_hz
     miss = np.asarray(pc.get("miss", np.zeros(n)), dtype=bool)[:n]
     seg = segments(pc, cc, n)
     ok = ~miss
     med = {}
     for name, v in seg.items():
-        good = v[ok & np.isfinite(v)]
+        good = v[ok & np.isfinite(v)]      # (inf: a command never sent)
         med[name] = float(np.median(good)) if good.size else 0.0
     budget = T - sum(m for name, m in med.items() if name != "law")
+    idx = np.flatnonzero(miss)
+    cause, excess = causes_of(seg, med, idx, T)
+    counts = {c: int(np.count_nonzero(cause == i)) for i, c in enumerate(CAUSES)}
     starts, ends = _runs(miss)
-    counts = {c: 0 for c in CAUSES}
+    pos = np.searchsorted(idx, starts)
     holds = []
-    for a, b in zip(starts, ends):
-        cause, excess = _cause_of(seg, med, budget, int(a), T)
-        counts[cause] += int(b - a)
-        holds.append({"start": int(a), "periods": int(b - a), "cause": cause,
-                      "excess_us": None if excess is None else excess / 1e3})
+    for a, b, i in zip(starts, ends, pos):
+        c = cause[i:i + (b - a)]
+        top = int(np.bincount(c, minlength=len(CAUSES)).argmax())     # the hold's cause: most of its periods'
+        x = excess[i:i + (b - a)][c == top]
+        x = x[np.isfinite(x)]
+        holds.append({"start": int(a), "periods": int(b - a), "cause": CAUSES[top],
+                      "excess_us": float(x.max()) / 1e3 if x.size else None})
     longest = max(holds, key=lambda h: h["periods"]) if holds else None
     rig = [h for h in holds if h["cause"] in RIG_CAUSES]
     rig_longest = max(rig, key=lambda h: h["periods"]) if rig else None
@@ -99,30 +107,32 @@ def attribute(pc: dict, cc: dict, n: int, rate_hz: float) -> dict:
             "list": holds[:200], "listed": min(len(holds), 200)}
 
 
-def _cause_of(seg: dict, med: dict, budget: float, k: int, period_ns: float) -> tuple[str, float | None]:
-    law = seg["law"][k]
-    if math.isfinite(law) and law > budget:
-        if law > STOPPED_IN_STEP * max(med["law"], 1.0) and law > 2 * period_ns:
-            # a step that took twenty times the law's usual time and more than two periods: the process
-            # did not run (the wall clock cannot tell the two apart; the law's own spikes are shorter)
-            return "controller", law - med["law"]
-        return "law", law - med["law"]
-    best, best_x = "bus", None
-    for name in _SEGMENTS:
-        v = seg[name][k]
-        if not math.isfinite(v):
-            # the chain broke here: the sample never reached the controller (bus), or its
-            # command was never sent (superseded: the controller was behind) or never came
-            if name in ("bus_out", "wake"):
-                return ("bus" if name == "bus_out" else "controller"), None
-            if name == "reply":
-                return ("controller" if math.isnan(seg["reply"][k]) and math.isfinite(seg["law"][k])
-                        else "bus"), None
-            continue
-        x = v - med[name]
-        if best_x is None or x > best_x:
-            best, best_x = _SEGMENT_CAUSE[name], x
-    return best, best_x
+def causes_of(seg: dict, med: dict, idx: np.ndarray, period_ns: float) -> tuple[np.ndarray, np.ndarray]:
+    """The cause of each missed period ``idx`` (indices into :data:`CAUSES`) and its excess (ns, NaN
+    where the chain broke): the segment with the largest excess over its median (module doc); a
+    chain that broke (the sample never delivered, never read, its command computed and not sent)
+    names who broke it; nothing standing out and no command: the bus."""
+    v = np.stack([seg[name][idx] for name in _SEGMENTS])                     # (segment, period)
+    m = np.array([med[name] for name in _SEGMENTS])[:, None]
+    x = np.where(np.isfinite(v), v - m, -np.inf)
+    best = np.argmax(x, axis=0)
+    ex = x[best, np.arange(idx.size)]
+    code = {c: i for i, c in enumerate(CAUSES)}
+    cause = np.array([code[_SEGMENT_CAUSE[s]] for s in _SEGMENTS])[best]
+    law = v[_SEGMENTS.index("law")]
+    stopped = (np.array(_SEGMENTS)[best] == "law") & (law > STOPPED_IN_STEP * max(med["law"], 1.0)) \
+        & (law > 2 * period_ns)
+    # a step that took twenty times the law's usual time and more than two periods: the process did
+    # not run (the wall clock cannot tell the two apart; a servo law does not vary so)
+    cause = np.where(stopped, code["controller"], cause)
+    reply = v[_SEGMENTS.index("reply")]
+    lost = np.isnan(reply) & (ex < period_ns / 2)
+    cause = np.where(lost, code["bus"], cause)                               # nothing stood out, no command
+    cause = np.where(reply == np.inf, code["controller"], cause)             # computed, never sent: behind
+    cause = np.where(np.isnan(v[_SEGMENTS.index("wake")]), code["controller"], cause)   # never read
+    cause = np.where(np.isnan(v[_SEGMENTS.index("bus_out")]), code["bus"], cause)       # never delivered
+    ex = np.where(np.isfinite(ex), ex, np.nan)
+    return cause, ex
 
 
 def describe_hold(h: dict, rate_hz: float, t0_s: float = 0.0) -> str:

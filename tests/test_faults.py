@@ -635,3 +635,36 @@ def test_an_auth_file_readable_by_others_is_refused(tmp_path: Path) -> None:
     f.chmod(0o644)
     with pytest.raises(UserError, match="readable by other users"):
         read_auth_file(str(f))
+
+
+# ------------------------------------------------------------------ a stall named, and exit 5
+def test_a_stopped_controller_is_named_as_the_cause_of_its_hold() -> None:
+    """SIGSTOP the controller for 100 ms: the samples wait in its socket (their kernel receive
+    times against its reads), so the hold they cause is the controller's, not the law's."""
+    res = run(RunRequest(controller="idcarc", scenario="timing", rate_hz=10_000, duration_s=2.0, timeout_s=5.0),
+              on_start=_signal_controller_after(0.5, signal.SIGSTOP, resume_after_s=0.1))
+    ms = res.summary["details"]["misses"]
+    longest = ms["longest"]
+    assert longest["periods"] >= 500, ms                       # 100 ms at 10 kHz, minus the run's own slack
+    assert longest["cause"] == "controller", longest
+    assert ms["counts"]["controller"] >= longest["periods"]
+    assert res.summary["rig"]["held_real_time"]                # it passed: a hold, but no failed verdict
+    from hdd_hil.misses import describe_hold
+    assert "the controller was woken late or not running" in describe_hold(longest, 10_000)
+
+
+def test_a_verdict_lost_to_a_rig_stall_exits_5_and_says_so() -> None:
+    """The controller stopped for 300 ms in track following: the plant's watchdog cuts the current, the
+    head drifts off the track; the verdict fails and the reason names the stall (exit 5, not 4)."""
+    from hdd_hil.cli_run import exit_status
+
+    res = run(RunRequest(controller="idcarc", scenario="demo", duration_s=1.5, timeout_s=5.0),
+              on_start=_signal_controller_after(0.2, signal.SIGSTOP, resume_after_s=0.3))
+    s = res.summary
+    assert s["verdict"] == "fail", "300 ms at 0 A in track following should have lost the track"
+    assert s["rig"]["held_real_time"] is False
+    assert s["reason"].startswith("the rig could not hold real time: the controller was woken late or not running")
+    assert "the law was not judged" in s["reason"]
+    assert exit_status(s) == 5
+    s2 = dict(s, rig={"held_real_time": True, "reason": None})
+    assert exit_status(s2) == 4 and exit_status(dict(s, verdict="pass")) == 0

@@ -298,3 +298,86 @@ def test_machine_floor_of_the_demo_adds_up() -> None:
     assert 0.0 <= f["lost"] <= 1.0 and f["gaps_per_s"] >= 0.0 and f["period_us"] == 50.0
     g = machine_floor(10e6, duration_s=0.2)          # a 10 s "period": no gap is that long
     assert g["lost"] == 0.0 and g["gaps_per_s"] == 0.0
+
+
+# ---------------------------------------------------------------- the loops' real-time policy
+
+
+def test_rt_policy_follows_permission(monkeypatch):
+    """auto: SCHED_FIFO where permitted (root, CAP_SYS_NICE or RLIMIT_RTPRIO); off: never; a
+    user with none of them runs at SCHED_OTHER and is told why."""
+    import resource
+
+    assert rt.resolve_rt("off") == (False, "SCHED_OTHER (--no-rt)")
+    monkeypatch.setattr(rt.os, "geteuid", lambda: 1000)
+    monkeypatch.setattr(rt, "_cap_sys_nice", lambda: False)
+    monkeypatch.setattr(resource, "getrlimit", lambda what: (0, 0))
+    ok, why = rt.rt_permission()
+    assert not ok and "RLIMIT_RTPRIO 0" in why and "not root" in why
+    try_fifo, why = rt.resolve_rt("auto")
+    assert not try_fifo and why.startswith("SCHED_OTHER: SCHED_FIFO not permitted")
+    assert rt.resolve_rt("on")[0] is False               # asked for, not permitted: refused, said
+    monkeypatch.setattr(resource, "getrlimit", lambda what: (95, 95))
+    assert rt.rt_permission() == (True, "RLIMIT_RTPRIO 95")
+    monkeypatch.setattr(rt, "_cap_sys_nice", lambda: True)
+    assert rt.rt_permission() == (True, "CAP_SYS_NICE")
+    with pytest.raises(UserError, match="real-time policy"):
+        rt.resolve_rt("always")
+
+
+def test_open_node_without_permission_runs_at_normal_priority_and_says_so(monkeypatch, tmp_path):
+    """The node's policy through bridge.rtnode.open_node: refused SCHED_FIFO leaves the waiter at
+    SCHED_OTHER (it never holds FIFO) and the node's meta says why, for the run's report."""
+    from bridge import rtnode
+
+    monkeypatch.setattr(rt, "rt_permission", lambda priority=80: (False, "not root, no CAP_SYS_NICE"))
+    meta: dict = {}
+    port = 20000 + os.getpid() % 10000
+    opts = rtnode.NodeOptions(scenario="timing", bus=f"udp_multicast:239.74.163.2:{port}", core=None)
+    bus, _choice, waiter = rtnode.open_node("plant", opts, meta)
+    try:
+        assert not waiter.rt and waiter.hold_fifo
+        assert meta["rt"].startswith("SCHED_OTHER: SCHED_FIFO not permitted (not root")
+        assert meta["wait"] == {"mode": "sleep", "spin_us": 20.0, "fifo": False, "sleep_share": 0.25}
+        waiter.enter()                                  # nothing to hold
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER and not waiter.held
+    finally:
+        bus.shutdown()
+
+
+def test_waiter_holds_fifo_only_between_enter_and_leave(restore_sched):
+    w = rt.Waiter(spin_ns=5_000, rt=True, hold_fifo=True)
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER            # not before enter()
+    if not w.rt:
+        pytest.skip(f"SCHED_FIFO refused here: {w.rt_message}")
+    w.enter()
+    try:
+        assert os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0) == os.SCHED_FIFO
+        base = rt.clock_ns()
+        for k in range(50):
+            d = base + 40_000 * (k + 1)
+            assert w.wait_until(d) >= d
+        w.sleep_until(rt.clock_ns() + 30_000)
+        # a child forked under it does not inherit SCHED_FIFO (SCHED_RESET_ON_FORK)
+        r = subprocess.run([sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"],
+                           capture_output=True, text=True, timeout=30)
+        assert r.stdout.strip() == str(os.SCHED_OTHER)
+    finally:
+        w.leave()
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER and not w.held
+    assert w.idle_ns(50_000) == (12_500, 5_000)
+    assert rt.Waiter(hold_fifo=False).idle_ns(50_000)[1] == 0
+    with pytest.raises(UserError, match="sleep share"):
+        rt.Waiter(sleep_share=1.5)
+
+
+def test_realtime_offset_maps_kernel_times_onto_the_monotonic_clock():
+    off = rt.RealtimeOffset()
+    m = rt.clock_ns()
+    r = time.clock_gettime_ns(time.CLOCK_REALTIME)
+    assert abs((r - off.value) - m) < 1_000_000            # within a millisecond of each other
+    off.refresh()
+    assert off.steps == 0
+    off.value -= 10_000_000                                  # as if the wall clock had been set
+    off.refresh()
+    assert off.steps == 1
