@@ -47,6 +47,7 @@ import can  # noqa: E402
 import msgpack  # noqa: E402
 from can.interfaces.udp_multicast.utils import pack_message  # noqa: E402
 
+from bridge import bus as bus_mod  # noqa: E402
 from bridge import codec  # noqa: E402
 from bridge.bus import HostLocalMulticastBus  # noqa: E402
 from hdd_core.rt import clock_ns, pin_to_core  # noqa: E402
@@ -148,11 +149,23 @@ def measure(n: int) -> dict:
             while recv_raw() is not None:
                 pass
             out["fast_datagram_bytes"] = 11 + len(payload)
+        if hasattr(bus_mod, "fast_io"):            # the timestamped fast path (issue 19)
+            frx, ftx = bus_mod.fast_io(rx_bus), bus_mod.fast_io(tx_bus)
+            pid = codec.ID_POSITION_SAMPLE
+            while frx.recv() is not None:
+                pass
+            out["poll_empty_ts_ns"] = per_call_ns(frx.recv, n)
+            out["recv_frame_ts_ns"] = per_call_ns(frx.recv, n // 4, setup=lambda: ftx.send(pid, payload))
+            out["send_frame_ts_ns"] = per_call_ns(lambda: ftx.send(pid, payload), n // 4)
+            while frx.recv() is not None:
+                pass
+            out["own_frames_filtered"] = bool(getattr(rx_bus, "_own_filter", False))
     finally:
         rx_bus.shutdown()
         tx_bus.shutdown()
         rx.close()
         tx.close()
+    out.update(waits(n))
     out["encode_command_ns"] = per_call_ns(lambda: cdc.encode_current_command(7, 1e-3, 3, 0), n)
     out["decode_sample_ns"] = per_call_ns(lambda: cdc.decode_position_sample(payload, 6), n)
     if hasattr(cdc, "read_position_sample_data"):
@@ -169,6 +182,40 @@ def measure(n: int) -> dict:
     plant.reset(1)
     out["plant_step_ns"] = per_call_ns(lambda: plant.step(1e-4, 0.3), n)
     out["clock_ns"] = per_call_ns(clock_ns, n)
+    return out
+
+
+def waits(n: int) -> dict:
+    """What waiting costs here (the loops' --wait sleep): a 10-us sleep's CPU and wall time, the
+    lateness of an absolute sleep to a 50-us grid, under SCHED_FIFO when this process may have it,
+    and one read of the thread's CPU clock."""
+    import hdd_core.rt as rt
+
+    out = {}
+    w = rt.Waiter(spin_ns=0, rt=True, hold_fifo=True)
+    out["fifo"] = w.rt
+    w.enter()
+    try:
+        m = max(200, n // 20)
+        c0, t0 = rt.thread_cpu_ns(), clock_ns()
+        for _ in range(m):
+            w.sleep_until(clock_ns() + 10_000)
+        out["sleep_10us_wall_ns"] = (clock_ns() - t0) / m
+        out["sleep_10us_cpu_ns"] = (rt.thread_cpu_ns() - c0) / m
+        late = []
+        g = clock_ns() + 100_000
+        for _ in range(m):
+            w.sleep_until(g)
+            late.append(clock_ns() - g)
+            g += 50_000
+            while g < clock_ns():
+                g += 50_000
+        late.sort()
+        out["wake_late_p50_ns"] = late[len(late) // 2]
+        out["wake_late_p99_ns"] = late[int(len(late) * 0.99)]
+    finally:
+        w.leave()
+    out["thread_cpu_clock_ns"] = per_call_ns(rt.thread_cpu_ns, max(1000, n // 10))
     return out
 
 
@@ -216,6 +263,27 @@ def report(r: dict) -> str:
             f"frame {us('recv_frame_fast_ns'):.2f} us; send a frame {us('send_frame_fast_ns'):.2f} us; payload read "
             f"{rd:.2f} us; datagram {r['fast_datagram_bytes']} bytes",
             f"one round trip's path on the fast path: {f_total:.1f} us (python-can message path above: {total:.1f} us)",
+        ]
+    if "recv_frame_ts_ns" in r:
+        rd = us("read_sample_data_ns")
+        step_c, step_p, enc_c = us("controller_step_ns"), us("plant_step_ns"), us("encode_command_ns")
+        sl_cpu = us("sleep_10us_cpu_ns")
+        ctrl = us("recv_frame_ts_ns") + rd + step_c + enc_c + us("send_frame_ts_ns")
+        plant = us("send_frame_ts_ns") + us("recv_frame_ts_ns") + rd + step_p + enc_c
+        lines += [
+            "",
+            f"the timestamped fast path (issue 19: bridge.bus.fast_io, kernel receive times; own frames "
+            f"{'dropped by the kernel' if r.get('own_frames_filtered') else 'read and dropped'}): poll, nothing there "
+            f"{us('poll_empty_ts_ns'):.2f} us; receive a frame with its time {us('recv_frame_ts_ns'):.2f} us; send "
+            f"{us('send_frame_ts_ns'):.2f} us",
+            f"waiting ({'SCHED_FIFO' if r.get('fifo') else 'SCHED_OTHER: FIFO not permitted'}): a 10-us sleep costs "
+            f"{us('sleep_10us_wall_ns'):.1f} us of wall time and {sl_cpu:.1f} us of CPU; an absolute sleep to a 50-us "
+            f"grid wakes {us('wake_late_p50_ns'):.1f} us late (p50), {us('wake_late_p99_ns'):.1f} us (p99); the "
+            f"thread's CPU clock costs {us('thread_cpu_clock_ns'):.2f} us a read",
+            f"per period, work alone: controller recv+read+step+encode+send {ctrl:.1f} us, plant send+recv+read+step+"
+            f"encode {plant:.1f} us, each plus one sleep's {sl_cpu:.1f} us of CPU: at 19.9 kHz (50.3 us) that is "
+            f"{100 * (ctrl + sl_cpu) / 50.25:.0f} % and {100 * (plant + sl_cpu) / 50.25:.0f} % of the period before "
+            "any polling (the loops' CPU duty in run --json adds the polling and the records)",
         ]
     return "\n".join(lines)
 

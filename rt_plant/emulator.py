@@ -429,9 +429,9 @@ class PlantEmulator(ServoNode):
                 stepped = pend = False
                 while True:
                     if carry is None:
+                        t = clock()         # before the read: a frame that is not there yet arrives after t
                         f = recv()
                         if f is None:
-                            t = clock()
                             g = t - t_p
                             t_p = t
                             if g > slip_ns:      # lost the CPU between two polls
@@ -452,6 +452,8 @@ class PlantEmulator(ServoNode):
                     if t_a >= nxt:              # arrived after this period (kernel time): the next one's
                         carry = f
                         break
+                    if t_a < grid:              # (a frame of the period before, read late: at the tick)
+                        t_a = grid
                     if aid == CMD:
                         cause, j, u, _mode, _status = readc(data, k)
                         if cause or not -ILIM <= u <= ILIM:

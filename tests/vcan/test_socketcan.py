@@ -194,6 +194,33 @@ def test_a_node_never_receives_its_own_frames(open_node) -> None:
     assert drain(a) == []
 
 
+def test_the_fast_path_reads_socketcan_with_the_kernels_receive_time(open_node) -> None:
+    """bridge.bus.fast_io on python-can's socketcan bus reads its raw socket itself: every frame with
+    the kernel's receive time (SO_TIMESTAMPNS on CLOCK_MONOTONIC), not the time it was read; and
+    its send reaches a stock python-can reader bit for bit."""
+    from bridge.bus import fast_io
+    from hdd_core.rt import clock_ns
+
+    a, _ = open_node("socketcan:vcan0", node="plant")          # its kernel filters: commands, RunControl
+    b, _ = open_node("socketcan:vcan0", node="controller")     # samples, RunControl
+    fa, fb = fast_io(a), fast_io(b)
+    assert fb.kernel_ts and "SO_TIMESTAMPNS" in fb.how and "socketcan vcan0" in fb.how
+    assert fb.recv() is None
+    payload = X.encode_position_sample(9, 1e-7)
+    t_send = clock_ns()
+    fa.send(codec.ID_POSITION_SAMPLE, payload)
+    time.sleep(0.3)                         # the guest is slow: read it long after it arrived
+    t_read = clock_ns()
+    assert fb.wait(FRAME_TIMEOUT_S)
+    fid, data, t = fb.recv()
+    assert (fid, bytes(data)) == (codec.ID_POSITION_SAMPLE, payload)
+    assert t_send <= t < t_read - 200_000_000, (t_send, t, t_read)
+    assert fa.recv() is None                 # its own frame is not looped back to it
+    fb.send(codec.ID_CURRENT_COMMAND, X.encode_current_command(9, 0.001))
+    got = [m for m in drain(a) if m.arbitration_id == codec.ID_CURRENT_COMMAND]
+    assert len(got) == 1 and bytes(got[0].data) == X.encode_current_command(9, 0.001) and not got[0].is_extended_id
+
+
 # --- CAN FD ------------------------------------------------------------------------------------------
 def _fd_ready() -> None:
     mtu = netdev_mtu("vcan1")
