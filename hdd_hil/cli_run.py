@@ -25,7 +25,13 @@ def register(sub) -> None:
     p = sub.add_parser("run", help="the two-process real-time run over the servo bus, verdict",
                        description="Start the plant and the controller as two processes on the servo bus, "
                                    "start them together, wait, and print one summary (docs/realtime.md).")
-    p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
+    p.add_argument("--controller", required=True,
+                   help="arc, dcarc, idcarc or msc, or external: a controller process of its own on the servo bus "
+                        "(--dut-cmd, docs/dut.md)")
+    p.add_argument("--dut-cmd", metavar="'CMD ARGS'",
+                   help="with --controller external: start the controller under test with this command (its bus, "
+                        "rate and data ID in its environment) and stop it at the end; without it the plant waits "
+                        "for one already on the bus")
     p.add_argument("--scenario", required=True, help="scenario TOML file or shipped name")
     p.add_argument("--rate", type=_rate, metavar="HZ", help="servo rate (default: the scenario's)")
     p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
@@ -152,14 +158,16 @@ def _request(args):
 
     telemetry = telemetry_options(args)
     scn = load_scenario(args.scenario, plant=args.plant, rate_hz=args.rate, duration_s=args.duration)
-    checked_setup(args.controller, scn, args)          # the margins, before any process starts
+    if args.controller.lower() != "external":
+        checked_setup(args.controller, scn, args)      # the margins, before any process starts
     return RunRequest(controller=args.controller, scenario=args.scenario, mode=args.mode, rate_hz=args.rate,
                       duration_s=args.duration, bus=args.bus, bus_log=args.bus_log, seed=args.seed,
                       plant=args.plant, rt=args.rt, wait=args.wait, spin_us=args.spin_us,
                       sleep_share=args.sleep_share, timeout_s=args.timeout,
                       wall_clock=args.wall_clock, telemetry=telemetry, data_id=args.data_id,
                       watchdog_periods=args.watchdog_periods, wire=args.wire, inject_delay=args.inject_delay,
-                      controller_args=["--gains", args.gains] if args.gains else [])
+                      controller_args=["--gains", args.gains] if args.gains else [],
+                      dut_cmd=getattr(args, "dut_cmd", None))
 
 
 def _run_and_print(req, as_json: bool):

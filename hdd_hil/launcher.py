@@ -146,6 +146,9 @@ class RunRequest:
     controller_args: list[str] = field(default_factory=list)
     #: None: no telemetry at all (no zenoh session anywhere)
     telemetry: TelemetryOptions | None = None
+    #: ``controller="external"``: the command that starts the controller under test (its bus, rate,
+    #: data ID and scenario in its environment, docs/dut.md); None: wait for one already on the bus
+    dut_cmd: str | None = None
 
 
 @dataclass
@@ -170,6 +173,8 @@ class _Node:
     proc: subprocess.Popen
     records: Path
     stderr: Path
+    #: an external controller the launcher had to signal to stop (not a failure: the run was over)
+    stopped_by: str | None = None
 
     def last_line(self) -> str:
         try:
@@ -196,8 +201,23 @@ class _Node:
 def _validate(req: RunRequest) -> Scenario:
     if req.mode not in MODES:
         raise UserError(f"--mode {req.mode!r}: choose one of {', '.join(MODES)}")
-    if req.controller.lower() not in CONTROLLERS:
-        raise UserError(f"--controller {req.controller!r}: choose one of {', '.join(CONTROLLERS)}")
+    if req.controller.lower() not in CONTROLLERS + (EXTERNAL,):
+        raise UserError(f"--controller {req.controller!r}: choose one of {', '.join(CONTROLLERS)} or {EXTERNAL}")
+    if req.dut_cmd is not None and not is_external(req):
+        raise UserError("--dut-cmd needs --controller external")
+    if is_external(req):
+        if req.inject_delay:
+            raise UserError("--inject-delay needs a controller the rig runs (not --controller external)")
+        if req.dut_cmd is not None:
+            import shlex
+            try:
+                argv = shlex.split(req.dut_cmd)
+            except ValueError as exc:
+                raise UserError(f"--dut-cmd {req.dut_cmd!r}: {exc}") from None
+            if not argv:
+                raise UserError("--dut-cmd is empty")
+            if shutil.which(argv[0]) is None:
+                raise UserError(f"--dut-cmd: {argv[0]!r} is not an executable file or a command on PATH")
     if req.duration_s is not None and not rtnode.MIN_DURATION_S <= req.duration_s <= rtnode.MAX_DURATION_S:
         raise UserError(f"--duration {req.duration_s:g}: expected {rtnode.MIN_DURATION_S:g} .. "
                         f"{rtnode.MAX_DURATION_S:g} s")
@@ -223,7 +243,32 @@ def _validate(req: RunRequest) -> Scenario:
     scn = load_scenario(req.scenario, plant=req.plant, rate_hz=req.rate_hz, duration_s=req.duration_s)
     if not scn.duration_s <= rtnode.MAX_DURATION_S:
         raise UserError(f"{scn.path}: duration {scn.duration_s:g} s: a run lasts at most {rtnode.MAX_DURATION_S:g} s")
+    if is_external(req) and req.dut_cmd is None:
+        from bridge.bus import parse_bus_spec
+        spec = parse_bus_spec(req.bus)
+        if spec.interface == "auto" or (spec.interface == "udp_multicast" and ":" not in (spec.channel or "")):
+            raise UserError("--controller external without --dut-cmd: name the bus the controller under test is on "
+                            "(--bus socketcan:can0, or udp_multicast:GROUP:PORT), and give it the run's --data-id")
+    if is_external(req) and scn.trajectory_kind != "hold":
+        raise UserError(f"--controller external: scenario {scn.name!r} seeks ({scn.trajectory_kind}); the servo bus "
+                        "carries no reference, so a controller on it follows the scenario's track: use a hold "
+                        "scenario (runout, timing, large-disturbance, ...; docs/dut.md)")
     return scn
+
+
+#: ``--controller external``: the controller under test is a process of its own on the servo bus
+EXTERNAL = "external"
+
+
+def is_external(req: RunRequest) -> bool:
+    return req.controller.lower() == EXTERNAL
+
+
+def dut_env(choice: BusChoice, scn: Scenario, data_id: int) -> dict[str, str]:
+    """What an external controller finds in its environment (docs/dut.md)."""
+    return {"HDD_HIL_BUS": choice.spec, "HDD_HIL_RATE_HZ": repr(scn.rate_hz), rtnode.DATA_ID_ENV: str(data_id),
+            "HDD_HIL_SCENARIO": scn.name, "HDD_HIL_TRACK_PITCH_M": repr(scn.plant.track_pitch_m),
+            "HDD_HIL_CURRENT_LIMIT_A": repr(float(scn.plant.current_limit))}
 
 
 def _validate_telemetry(t: TelemetryOptions) -> None:
@@ -299,7 +344,7 @@ def _telemetry_node_args(t: TelemetryOptions) -> list[str]:
     return args + _zenoh_args(t, "node")
 
 
-def _start_recorder(t: TelemetryOptions, work: Path, timeout_s: float, servo_cores=()):
+def _start_recorder(t: TelemetryOptions, work: Path, timeout_s: float, servo_cores=(), streams: int = RIG_STREAMS):
     """The recorder process, subscribed (its ready document) before the nodes start."""
     from telemetry.recorder import RecorderProcess
 
@@ -307,7 +352,7 @@ def _start_recorder(t: TelemetryOptions, work: Path, timeout_s: float, servo_cor
     err = open(work / "recorder.stderr", "wb")
     try:
         rp = RecorderProcess(str(Path(t.record).expanduser()) if t.record else None, serve=t.serve, spawn=t.spawn,
-                             rig=t.rig, expect_streams=RIG_STREAMS, timeout_s=timeout_s, web_port=t.web_port,
+                             rig=t.rig, expect_streams=streams, timeout_s=timeout_s, web_port=t.web_port,
                              zenoh_args=_zenoh_args(t, "recorder"), workdir=str(work), stdout=out, stderr=err,
                              env=child_env(),
                              extra_args=["--flush-ms", str(RECORDER_FLUSH_MS_LIVE if (t.serve or t.spawn)
@@ -458,7 +503,8 @@ def run(req: RunRequest, *, on_bus: Callable[[BusChoice], None] | None = None,
     writer = open_bus_log(req.bus_log) if req.bus_log else None   # fail on a bad suffix before starting
     if writer is not None:
         writer.stop()
-    data_id = req.data_id if req.data_id is not None else new_data_id()
+    data_id = req.data_id if req.data_id is not None else (
+        codec.DEFAULT_DATA_ID if is_external(req) and req.dut_cmd is None else new_data_id())
     cdc = codec.ServoCodec(data_id)
     with _signals_interrupt() as sigs:
         try:
@@ -493,11 +539,13 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
         if tel is not None and tel.recorder:
             # idle timeout: covers the nodes' start-up; the launcher stops it itself after the run
             recorder, ready = _start_recorder(tel, work, req.ready_timeout_s + 30.0 + tel.wait_s,
-                                              (req.plant_core, req.controller_core))
+                                              (req.plant_core, req.controller_core),
+                                              streams=RIG_STREAMS // 2 if is_external(req) else RIG_STREAMS)
             if on_recorder is not None:
                 on_recorder(ready)
         if frames is not None:   # room for every frame of the run (~1 kB each on udp_multicast)
             rtnode.enlarge_receive_buffer(bus, int(min(512 << 20, max(8 << 20, 1536 * (2 * scn.n_steps + 1000)))))
+        external = is_external(req)
         for name, module, core, extra in (
                 ("controller", "rt_controller", req.controller_core,
                  ["--controller", req.controller] + list(req.controller_args)
@@ -509,9 +557,20 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
                  + list(req.plant_args))):
             records = work / f"{name}.npz"
             stderr = work / f"{name}.stderr"
-            cmd = [sys.executable, "-m", module] + _node_args(req, choice.spec, records, core) + extra
+            if name == "controller" and external:
+                if req.dut_cmd is None:      # one already on the bus (a board on a CAN adapter): wait for it
+                    continue
+                import shlex
+                cmd = shlex.split(req.dut_cmd)
+                denv = {**env, **dut_env(choice, scn, cdc.data_id)}
+            else:
+                cmd = [sys.executable, "-m", module] + _node_args(req, choice.spec, records, core) + extra
+                denv = env
             with open(stderr, "wb") as err:
-                proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=err, stderr=err, env=env)
+                try:
+                    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=err, stderr=err, env=denv)
+                except OSError as exc:
+                    raise RunFailed(f"--dut-cmd {req.dut_cmd!r} could not be started: {exc.strerror}") from None
             nodes[name] = _Node(name, proc, records, stderr)
         _await_ready(bus, cdc, nodes, req.ready_timeout_s, frames)
         seed = scn.seed if req.seed is None else req.seed
@@ -525,7 +584,15 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
             listener = _Listener(bus, frames)
             listener.start()
         try:
-            _await_exit(nodes, limit)
+            if is_external(req):
+                # the run is the plant's: when it is done the controller under test is asked to stop
+                _await_exit({"plant": nodes["plant"]}, limit)
+                dut = {k: v for k, v in nodes.items() if k == "controller"}
+                if dut:
+                    how = _stop_nodes(bus, cdc, dut, grace_s=2.0)
+                    nodes["controller"].stopped_by = how if "SIG" in how else None
+            else:
+                _await_exit(nodes, limit)
         finally:
             if listener is not None:
                 listener.finish()
@@ -556,7 +623,9 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
                 m.channel = None         # the writer's: the bus this run used
                 w(m)
         n_logged = len(frames)
-    failures = [f"{n.name} {n.describe_exit()}" for n in nodes.values() if n.proc.returncode != 0]
+    failures = [f"{n.name} {n.describe_exit()}" for n in nodes.values()
+                if n.proc.returncode != 0 and not (n.name == "controller" and is_external(req)
+                                                   and getattr(n, "stopped_by", None))]
     if interrupted:
         failures.insert(0, interrupted)
     loaded = {}
@@ -574,9 +643,16 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
     from rt_plant.emulator import PlantRecords
 
     if "plant" in loaded and "controller" not in loaded:    # the controller died: merge what the plant saw
-        loaded["controller"] = ({k: v[:0] for k, v in ControllerRecords(0).columns.items()},
-                                {"status": "no records", "reason": nodes["controller"].describe_exit(),
-                                 "controller": req.controller.upper(), "counts": {}})
+        if is_external(req):                                 # its records are the plant's alone
+            dut = nodes.get("controller")
+            loaded["controller"] = ({k: v[:0] for k, v in ControllerRecords(0).columns.items()},
+                                    {"status": "external", "reason": "", "counts": {},
+                                     "controller": f"external ({req.dut_cmd or 'already on the bus'})",
+                                     "end": dut.describe_exit() if dut is not None else "not started by the rig"})
+        else:
+            loaded["controller"] = ({k: v[:0] for k, v in ControllerRecords(0).columns.items()},
+                                    {"status": "no records", "reason": nodes["controller"].describe_exit(),
+                                     "controller": req.controller.upper(), "counts": {}})
     if "controller" in loaded and "plant" not in loaded:    # the plant died: what the controller saw
         loaded["plant"] = ({k: v[:0] for k, v in PlantRecords(0).columns.items()},
                            {"status": "no records", "reason": nodes["plant"].describe_exit(), "mode": req.mode,
@@ -645,17 +721,21 @@ def _recorder_exit(rp, work: Path) -> str:
 
 def _await_ready(bus: can.BusABC, cdc: codec.ServoCodec, nodes: dict[str, _Node], timeout_s: float,
                  frames: list[can.Message] | None) -> None:
+    """Until both the plant and the controller say READY (a controller the rig did not start, too:
+    ``--controller external`` without ``--dut-cmd``), or one of the processes the rig started exits."""
     want = {codec.ID_HEARTBEAT_PLANT: "plant", codec.ID_HEARTBEAT_CONTROLLER: "controller"}
     seen: set[str] = set()
     last_seq, steps = -1, 0          # another run's plant: PositionSample seqs counting up, one by one
     deadline = time.monotonic() + timeout_s
-    while seen != set(nodes):
+    while seen != set(want.values()):
         for node in nodes.values():
             if node.proc.poll() is not None:
                 raise RunFailed(f"{node.name} {node.describe_exit()} before the start")
         if time.monotonic() > deadline:
-            missing = ", ".join(sorted(set(nodes) - seen))
-            raise RunFailed(f"no READY heartbeat from {missing} within {timeout_s:g} s")
+            missing = ", ".join(sorted(set(want.values()) - seen))
+            hint = ("; is the controller under test on this bus, with this run's data ID (docs/dut.md)?"
+                    if "controller" in missing and "controller" not in nodes else "")
+            raise RunFailed(f"no READY heartbeat from {missing} within {timeout_s:g} s{hint}")
         msg = bus.recv(0.05)
         if msg is None:
             continue
@@ -976,6 +1056,8 @@ def summarize_telemetry(tel: TelemetryOptions, pc: dict, pm: dict, cc: dict, cm:
         streams = [st for st in report.get("streams", []) if st.get("rig") == tel.rig]
         doc["gaps"] = sum(len(st.get("gaps", [])) for st in streams)
         want = {("plant", "plant"), ("plant", "timing"), ("controller", "controller"), ("controller", "timing")}
+        if cm.get("status") == "external":       # the controller under test publishes nothing of the rig's
+            want = {w for w in want if w[0] == "plant"}
         seen = {(st["node"], st["group"]) for st in streams}
         doc["complete"] = bool(streams) and want <= seen and all(st.get("complete") for st in streams)
         for st in streams:

@@ -23,6 +23,10 @@ attributed to the cause of most of its periods:
   paused, so this is rare);
 * ``bus``: delivery, either way, took longer than usual, or a frame never came.
 
+With an external controller (``--controller external``: no records but the plant's) the plant
+sees only the round trip: a miss is the ``plant``'s (late for its tick) or the ``controller``'s
+(the controller under test and the bus together).
+
 The law's budget (the period minus the medians of the other segments: what the rest of the
 exchange leaves it) is reported beside, with the compute percentiles.  Everything but ``law``
 is the **rig**: a verdict that fails after a rig hold of
@@ -65,6 +69,9 @@ def segments(pc: dict, cc: dict, n: int) -> dict[str, np.ndarray]:
 
     grid, tick, arr = col(pc, "grid_ns"), col(pc, "tick_ns"), col(pc, "arrival_ns")
     rxk, rx, enc, tx = col(cc, "rx_kernel_ns"), col(cc, "rx_ns"), col(cc, "enc_ns"), col(cc, "tx_ns")
+    if np.all(np.isnan(rx)):           # no controller records (an external controller): the plant's view
+        z = np.zeros(n)
+        return {"plant": tick - grid, "bus_out": z, "wake": arr - tick, "law": z, "reply": z}
     if np.all(np.isnan(rxk)):          # records of a controller without kernel times: the read time
         rxk = rx
     # a command computed and never sent (superseded: the controller was behind) has no reply at all
