@@ -269,8 +269,10 @@ int main(int argc, char **argv)
 				bad++;
 				continue;
 			}
+			if (k == last && answered)
+				send_frame(ID_CMD, out);  /* sent again (lockstep: our answer was lost): the same answer */
 			if (k <= last)
-				continue;                 /* stale, or sent again (lockstep): answered already */
+				continue;                 /* stale, or answered already */
 			started = 1;
 			last = k;
 			int32_t raw;
