@@ -349,7 +349,7 @@ class Waiter:
         that spins (``hold_fifo`` False) sleeps only what its spin window leaves."""
         if not self.hold_fifo:
             return 1 << 62, 0
-        return int(self.sleep_share * period_ns), int(min(self.sleep_share, self.MIN_SLEEP_SHARE) * period_ns)
+        return int(self.sleep_share * period_ns), int(self.MIN_SLEEP_SHARE * period_ns)
 
     def enter(self) -> None:
         """Hold SCHED_FIFO from now on (``hold_fifo`` and ``rt``; else nothing)."""
