@@ -11,6 +11,12 @@ any key of the file that no parser asked for, at any depth, is an error naming i
 a misspelled key is never silently ignored.  A file that is not UTF-8 or not TOML,
 missing, a directory or unreadable is one line too (:func:`load_toml`).
 
+Physical ranges (issue 23): a loader hands the table the range of every numeric key
+(``ranges``: dotted key -> :class:`hdd_core.limits.Range`, array entries as ``[]``); the
+getters check it where the key is read, so that no absurd but finite number (a current
+limit of 1e308 A) reaches the numerics; :meth:`Table.in_range` checks a value derived from
+a key (a gain in SI after the file's unit) against the same table.
+
 Every problem at once (:meth:`Table.parsed_all`, plant files): the table *collects* the
 problems instead of raising at the first.  A getter whose key is missing or wrong records
 ``FILE: key 'k': reason (what is expected); e.g. <an example line>`` and returns the
@@ -29,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UserError, UserErrors, where
+from .limits import Range
 
 
 #: Data files are small; anything larger is refused before it is read whole.
@@ -37,14 +44,16 @@ MAX_FILE_BYTES = 4 << 20
 
 def load_toml(path: str | Path) -> "Table":
     """The TOML file ``path`` as a :class:`Table`; every failure is a one-line :class:`UserError`."""
+    from .files import open_regular
+
     p = Path(path)
     try:
-        with open(p, "rb") as f:
+        with open_regular(p) as f:                  # a FIFO or a device: one line, never a blocked read
             raw = f.read(MAX_FILE_BYTES + 1)
-    except FileNotFoundError:
-        raise UserError(f"{p}: file not found") from None
-    except IsADirectoryError:
-        raise UserError(f"{p}: is a directory, expected a TOML file") from None
+    except UserError as exc:
+        if "is a directory" in str(exc):
+            raise UserError(f"{p}: is a directory, expected a TOML file") from None
+        raise
     except OSError as exc:
         raise UserError(f"{p}: cannot read: {exc.strerror or exc}") from None
     if len(raw) > MAX_FILE_BYTES:
@@ -65,16 +74,43 @@ def load_toml(path: str | Path) -> "Table":
 class Table:
     """A TOML table that knows its file and dotted key prefix, and which keys were asked for."""
 
-    def __init__(self, data: dict[str, Any], path: Path, prefix: str, collector: "_Collector | None" = None):
+    def __init__(self, data: dict[str, Any], path: Path, prefix: str, collector: "_Collector | None" = None,
+                 ranges: "dict[str, Range | tuple[Range, ...]] | None" = None):
         self.data, self.path, self.prefix = data, path, prefix
         self.asked: set[str] = set()
         self.children: dict[str, "Table"] = {}
         self._collector = collector
         self._quiet = False      # a stand-in for a missing table: its own keys are not reported
+        #: the physical range of each numeric key (dotted, array entries as ``[]``): checked
+        #: where the key is read (:meth:`float`, :meth:`int`, :meth:`floats`, :meth:`in_range`)
+        self.ranges = ranges if ranges is not None else {}
+
+    def with_ranges(self, ranges: "dict[str, Range | tuple[Range, ...]]") -> "Table":
+        """This table (and its children) checking ``ranges`` from now on; returns itself."""
+        self.ranges = ranges
+        for child in self.children.values():
+            child.with_ranges(ranges)
+        return self
+
+    def range_of(self, name: str) -> "Range | tuple[Range, ...] | None":
+        """The physical range of key ``name`` here, if its loader gave one."""
+        import re
+        return self.ranges.get(re.sub(r"\[\d+\]", "[]", self.key(name))) if self.ranges else None
+
+    def in_range(self, name: str | None, v: float, rng: Range | None = None, shown: str | None = None) -> bool:
+        """Whether ``v`` (a value derived from key ``name``, e.g. in SI after the file's unit)
+        lies within ``rng`` (default: the key's own range); if not, the problem is recorded
+        (raised when not collecting) naming the key."""
+        rng = rng if rng is not None else self.range_of(name) if name else None
+        p = rng.problem(v, shown) if isinstance(rng, Range) else None
+        if p:
+            self.problem(name, p)
+            return False
+        return True
 
     # -------------------------------------------------- every problem at once
     def parsed_all(self, parse, *args: Any, examples: dict[str, str] | None = None,
-                   known: tuple[str, ...] = (), **kwargs: Any):
+                   known: tuple[str, ...] = (), ranges: dict | None = None, **kwargs: Any):
         """As :meth:`parsed`, but collecting: every missing or wrong key, every
         :meth:`problem` and every unknown key is reported at once (module doc).
         ``examples``: an example line per dotted key (array indices as ``[]``:
@@ -83,6 +119,8 @@ class Table:
         col = self._collector = _Collector(self.path, examples or {})
         for child in self.children.values():
             child._collector = col
+        if ranges is not None:
+            self.with_ranges(ranges)
         try:
             result = parse(self, *args, **kwargs)
         except _Abort:
@@ -120,6 +158,11 @@ class Table:
                     return hit
         return None
 
+    def was_bad(self, name: str) -> bool:
+        """Whether key ``name`` was wrong and a stand-in took its place (collecting): checks
+        between it and other keys would only report the stand-in."""
+        return self._collector is not None and self.key(name) in self._collector.stood_in
+
     def problem_count(self) -> int:
         """How many problems were recorded so far (0 when not collecting)."""
         return len(self._collector.items) if self._collector is not None else 0
@@ -129,10 +172,15 @@ class Table:
         return self._collector is not None
 
     def problem(self, name: str | None, reason: str) -> None:
-        """A problem with key ``name``: recorded when collecting, else raised at once."""
+        """A problem with key ``name``: recorded when collecting, else raised at once. A key
+        whose value was wrong already (a stand-in took its place) gets no second line: what
+        the parse finds on the stand-in is not the file's."""
         if self._collector is None:
             raise self.error(name, reason)
-        self._collector.add(self.key(name) if name else (self.prefix or ""), reason)
+        key = self.key(name) if name else (self.prefix or "")
+        if key in self._collector.stood_in:
+            return
+        self._collector.add(key, reason)
 
     def _bad(self, name: str, reason: str, default: Any, stand_in: Any = ...) -> Any:
         """A missing or wrong value of ``name``: raise, or record it and return a stand-in
@@ -151,13 +199,17 @@ class Table:
         if ex is ...:
             raise self.error(name, reason)        # nothing to go on with: stop here
         self._collector.add(key, reason)
+        self._collector.stood_in.add(key)
         return ex
 
-    def parsed(self, parse, *args: Any, known: tuple[str, ...] = (), **kwargs: Any):
+    def parsed(self, parse, *args: Any, known: tuple[str, ...] = (), ranges: dict | None = None, **kwargs: Any):
         """``parse(self, *args, **kwargs)``, then :meth:`reject_unknown`; returns what ``parse`` did.
 
         ``known``: top-level keys that are valid although the parse may not read them (a
-        value the caller overrides, e.g. ``duration_s`` when ``--duration`` is given)."""
+        value the caller overrides, e.g. ``duration_s`` when ``--duration`` is given);
+        ``ranges``: the physical range of each numeric key (:attr:`ranges`)."""
+        if ranges is not None:
+            self.with_ranges(ranges)
         result = parse(self, *args, **kwargs)
         self.asked.update(known)
         self.reject_unknown()
@@ -182,7 +234,7 @@ class Table:
     def _child(self, v: dict[str, Any], prefix: str) -> "Table":
         t = self.children.get(prefix)
         if t is None or t.data is not v:
-            t = self.children[prefix] = Table(v, self.path, prefix, self._collector)
+            t = self.children[prefix] = Table(v, self.path, prefix, self._collector, self.ranges)
         return t
 
     def key(self, name: str) -> str:
@@ -249,11 +301,13 @@ class Table:
             return self._bad(name, f"expected {what}, got {v!r}", default, min if min is not None else 1)
         if min is not None and v < min:
             return self._bad(name, f"must be >= {min}, got {v}", default, min)
-        return v
+        return self._ranged(name, v, default)
 
     def float(self, name: str, default: Any = ..., *, min: float | None = None,
               max: float | None = None, positive: bool = False,
-              nonnegative: bool = False) -> float:
+              nonnegative: bool = False, ranged: bool = True) -> float:
+        """A finite number (and the key's physical range, unless ``ranged=False``: the parser
+        checks it itself with :meth:`in_range`, after checks of its own with better words)."""
         cond = [c for c, on in (("> 0", positive), (">= 0", nonnegative),
                                 (f">= {min}", min is not None), (f"<= {max}", max is not None)) if on]
         what = "a number" + (" " + " and ".join(cond) if cond else "")
@@ -263,9 +317,10 @@ class Table:
         v = self.raw(name, default, expect=what, stand_in=stand)
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             return self._bad(name, f"expected {what}, got {v!r}", default, stand)
-        v = float(v)
+        raw, v = v, _as_float(v)
         if not math.isfinite(v):
-            return self._bad(name, f"must be finite, got {v}", default, stand)
+            got = f"an integer of {len(str(abs(raw)))} digits" if isinstance(raw, int) else f"{v}"
+            return self._bad(name, f"must be finite, got {got}", default, stand)
         if positive and not v > 0:
             return self._bad(name, f"must be > 0, got {v}", default, stand)
         if nonnegative and v < 0:
@@ -274,6 +329,16 @@ class Table:
             return self._bad(name, f"must be >= {min}, got {v}", default, stand)
         if max is not None and v > max:
             return self._bad(name, f"must be <= {max}, got {v}", default, stand)
+        return self._ranged(name, v, default) if ranged else v
+
+    def _ranged(self, name: str, v, default: Any):
+        """``v`` if within the key's physical range (:meth:`range_of`), else the problem."""
+        rng = self.range_of(name) if name in self.data else None     # a default is in range
+        if isinstance(rng, Range):
+            p = rng.problem(v)
+            if p:
+                clip = rng.clip(v)
+                return self._bad(name, p, default, int(round(clip)) if isinstance(v, int) else clip)
         return v
 
     def floats(self, name: str, default: Any = ..., length: int | None = None) -> list[float]:
@@ -284,11 +349,17 @@ class Table:
             return self._bad(name, f"expected {what}, got {v!r}", default, stand)
         out = []
         for i, x in enumerate(v):
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(float(x)):
+            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(_as_float(x)):
                 return self._bad(name, f"{name}[{i}]: expected a finite number, got {x!r}", default, stand)
             out.append(float(x))
         if length is not None and len(out) != length:
             return self._bad(name, f"expected {length} numbers, got {len(out)}", default, stand)
+        rng = self.range_of(name) if name in self.data else None
+        for i, x in enumerate(out):
+            r = rng[min(i, len(rng) - 1)] if isinstance(rng, tuple) else rng
+            p = r.problem(x) if r is not None else None
+            if p:
+                return self._bad(name, f"{name}[{i}]: {p}", default, stand)
         return out
 
     def unit(self, name: str, allowed: tuple[str, ...], default: Any = ...) -> str:
@@ -297,6 +368,14 @@ class Table:
             return self._bad(name, f"unit {v!r} not supported; use one of {', '.join(allowed)}", default,
                              allowed[0])
         return v
+
+
+def _as_float(x) -> float:
+    """A TOML number as a float (an integer beyond any float: infinite, refused as such)."""
+    try:
+        return float(x)
+    except OverflowError:
+        return math.inf if x > 0 else -math.inf
 
 
 class _Abort(Exception):
@@ -310,6 +389,7 @@ class _Collector:
     def __init__(self, path: Path, examples: dict[str, str]):
         self.path, self.examples = path, examples
         self.items: list[tuple[str, str]] = []
+        self.stood_in: set[str] = set()       # keys whose wrong value a stand-in replaced
 
     @staticmethod
     def _pattern(key: str) -> str:

@@ -1,11 +1,109 @@
 """Bounds of the command-line values (argparse types): a value beyond them is one line and
 exit 2, before anything is allocated or started (issue 13: ``--duration 1e9`` asked numpy
-for 145 TiB, ``--timeout 1e308`` waited forever).  Light: the standard library only (the
-foundation layer: it imports nothing of the project above it)."""
+for 145 TiB, ``--timeout 1e308`` waited forever); and :class:`Range`, the physical range
+of every number a data file gives (issue 23), which :class:`hdd_core.config.Table` checks
+where it reads the key.  Light: the standard library only (the foundation layer: it
+imports nothing of the project above it)."""
 from __future__ import annotations
 
 import argparse
 import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Range:
+    """The physical range of a number a file or an option gives (issue 23): every number has
+    one, checked where it is read (:class:`hdd_core.config.Table` looks a key's range up in
+    the ``ranges`` table its loader hands it; options use :func:`option`), the key or the
+    option named, exit 2.
+
+    ``lo .. hi`` inclusive (``lo_open``: ``lo`` itself excluded, ``hi_open`` likewise);
+    ``signed``: the magnitude is ranged, either sign allowed; ``zero``: 0 is allowed besides
+    the range (a mode frequency of 0 is the rigid body); ``integer``: a whole number;
+    ``unit`` and ``what`` (a few words: what the range is) go into the message."""
+
+    lo: float
+    hi: float
+    unit: str = ""
+    what: str = ""
+    lo_open: bool = False
+    hi_open: bool = False
+    signed: bool = False
+    zero: bool = False
+    integer: bool = False
+
+    def text(self) -> str:
+        u = f" {self.unit}" if self.unit else ""
+        lo = f"{'> ' if self.lo_open else ''}{self.lo:g}"
+        hi = f"{'< ' if self.hi_open else ''}{self.hi:g}"
+        mag = "|x| " if self.signed else ""
+        return f"{mag}{lo} .. {hi}{u}" + (" or 0" if self.zero else "")
+
+    def contains(self, v: float) -> bool:
+        if isinstance(v, float) and not math.isfinite(v):
+            return False
+        if self.integer and v != int(v):
+            return False
+        if v == 0 and self.zero:
+            return True
+        x = abs(v) if self.signed else v
+        above = x > self.lo if self.lo_open else x >= self.lo
+        below = x < self.hi if self.hi_open else x <= self.hi
+        return above and below
+
+    def problem(self, v: float, shown: str | None = None, word: str = "the physical range") -> str | None:
+        """None when ``v`` is within the range, else the reason (``shown``: how the value is
+        printed, when not as ``v`` in the range's unit)."""
+        if self.contains(v):
+            return None
+        u = f" {self.unit}" if self.unit else ""
+        val = shown if shown is not None else f"{_num(v)}{u}"
+        return f"{val} is outside {word} {self.text()}" + (f" ({self.what})" if self.what else "")
+
+    def clip(self, v: float) -> float:
+        """The nearest value within the range (the stand-in of a collecting parse)."""
+        v = _num_float(v)
+        if not math.isfinite(v):
+            return self.lo if self.lo > 0 or not self.zero else 0.0
+        s = -1.0 if self.signed and v < 0 else 1.0
+        x = min(max(abs(v) if self.signed else v, self.lo), self.hi)
+        if self.lo_open and x <= self.lo:
+            x = self.lo * 1.5 if self.lo > 0 else (self.lo + self.hi) / 2
+        if self.hi_open and x >= self.hi:
+            x = (self.lo + self.hi) / 2
+        return s * x
+
+
+def _num_float(v) -> float:
+    try:
+        return float(v)
+    except OverflowError:                  # a TOML integer beyond any float
+        return math.inf if v > 0 else -math.inf
+
+
+def _num(v) -> str:
+    """A number as a message shows it (``1e+308``, ``12``; an integer too large for a float
+    by its digit count)."""
+    if isinstance(v, int) and not isinstance(v, bool):
+        return str(v) if abs(v) < 10**15 else f"an integer of {len(str(abs(v)))} digits"
+    return f"{v:g}"
+
+
+def option(rng: Range, name: str = ""):
+    """An argparse ``type`` for a number option within ``rng`` (one line and exit 2 beyond it)."""
+    def parse(text: str):
+        try:
+            v = int(text) if rng.integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected {'an integer' if rng.integer else 'a number'}, got {text!r}") from None
+        p = rng.problem(v, shown=text + (f" {rng.unit}" if rng.unit else ""), word="the range")
+        if p:
+            raise argparse.ArgumentTypeError(p)
+        return v
+    parse.__name__ = name or "number"
+    return parse
 
 
 #: The E2E data ID's range (bridge.codec's frames carry it in their CRC).
