@@ -24,6 +24,8 @@ from pathlib import Path
 
 from hdd_core.config import Table, load_toml
 from hdd_core.errors import UserError
+from hdd_core.limits import Range
+from rt_plant.spec import RANGES as PLANT_RANGES
 
 from .arc import adaptive_gains
 from .design import Design, cached_design, evaluate, law_from_gains
@@ -45,6 +47,36 @@ KEYS = {"adaptive": {"k1", "k_s", "gamma", "theta0", "velocity", "robust", "k2",
                 "spring_tolerance"},
         "filters": {"designed", "lowpass_hz", "notch"}}
 NOTCH_KEYS = {"f_hz", "width_hz", "depth_db"}
+
+_POS = dict(lo_open=True)
+#: The physical range of every number a gains file may give (issue 23), checked where the
+#: file is read (:func:`load_gains_file`): generous (about 1e3 beyond any designed or printed
+#: loop of the shipped and test plants), so that no absurd value reaches the design layer.
+RANGES = {
+    "adaptive.k1": Range(0.0, 1e7, "1/s", **_POS),
+    "adaptive.k_s": Range(0.0, 1e6, "A/(m/s)", **_POS),
+    "adaptive.gamma": Range(0.0, 1e12, "", "an adaptation rate"),
+    "adaptive.theta0": PLANT_RANGES["design.theta_min"],
+    "adaptive.k2": Range(0.0, 1e6),
+    "adaptive.eps": Range(0.0, 1e6, "", **_POS),
+    "adaptive.delta_d": Range(0.0, 50.0, "A"),
+    "dcarc.k_s": Range(0.0, 1e6, "A/(m/s)", **_POS),
+    "idcarc.k_s": Range(0.0, 1e6, "A/(m/s)", **_POS),
+    "idcarc.k": Range(0.0, 1e6, "s"),
+    "msc.alpha": Range(0.0, 1.0, "", **_POS, hi_open=True),
+    "msc.accel_fraction": Range(0.0, 1.0, "", "a fraction of the current limit", **_POS),
+    "msc.w_n": Range(0.0, 1e6, "rad/s", **_POS),
+    "msc.k_s": Range(0.0, 1e6, "A/(m/s)", **_POS),
+    "msc.k1": Range(0.0, 1e7, "1/s", **_POS),
+    "msc.k_i": Range(0.0, 1e7, "1/s"),
+    "msc.switch_tracks": Range(0.0, 1e6, "tracks", **_POS),
+    "msc.switch_velocity": Range(0.0, 1e3, "m/s", **_POS),
+    "msc.spring_tolerance": Range(0.0, 1.0),
+    "filters.lowpass_hz": Range(1.0, 1e6, "Hz", "0: none", zero=True),
+    "filters.notch[].f_hz": Range(1.0, 1e6, "Hz"),
+    "filters.notch[].width_hz": Range(0.0, 1e6, "Hz", **_POS),
+    "filters.notch[].depth_db": Range(-200.0, 0.0, "dB"),
+}
 
 
 def load_gains_file(name_or_path: str) -> Table:
@@ -71,6 +103,12 @@ def load_gains_file(name_or_path: str) -> Table:
             for key in n.data:
                 if key not in NOTCH_KEYS:
                     raise n.error(key, f"unknown key: a notch has {', '.join(sorted(NOTCH_KEYS))}")
+    t.with_ranges(RANGES)               # the notches' numbers are read (and ranged) by _filters
+    for sec, body in t.data.items():    # every number here: its type, finiteness and range
+        for key, v in body.items():
+            if f"{sec}.{key}" in RANGES:
+                tbl = t.table(sec)
+                tbl.floats(key) if isinstance(v, list) else tbl.float(key)
     return t
 
 

@@ -38,6 +38,7 @@ import numpy as np
 
 from hdd_core.config import Table, load_toml
 from hdd_core.errors import UserError
+from hdd_core.limits import Range
 from rt_plant.discrete import DiscretePlant
 from rt_plant.plant import PlantParams
 
@@ -49,6 +50,16 @@ from .verdict import judge
 PERTURB_DIR = Path(__file__).parent / "perturbations"
 DEFAULT_PERTURBATION = "default"
 WHATS = ("gain", "freq", "damping", "friction")
+#: the range of a perturbation's factor, by what it changes (issue 23); the perturbed plant
+#: itself must stay within the plant file's ranges too (:func:`check_perturbed`)
+SCALE_RANGES = {"gain": Range(0.01, 100.0, "", "a factor on the residues; -1 flips a sign", signed=True),
+                "freq": Range(0.1, 10.0, "", "a factor on the natural frequency"),
+                "damping": Range(0.01, 100.0, "", "a factor on the damping ratio"),
+                "friction": Range(0.0, 1e3, "", "a factor on the Coulomb friction")}
+#: a band's edges ({ above_hz, below_hz })
+RANGES = {"range[].sections.above_hz": Range(0.0, 1e6, "Hz"), "range[].sections.below_hz": Range(0.0, 1e6, "Hz"),
+          "case[].change[].sections.above_hz": Range(0.0, 1e6, "Hz"),
+          "case[].change[].sections.below_hz": Range(0.0, 1e6, "Hz")}
 #: margins are computed per run up to this many runs unless asked (``margins=True``)
 MARGINS_MAX_RUNS = 200
 
@@ -108,6 +119,12 @@ class Change:
                 raise UserError(f"{path}: key '{self.key}.sections': section {rigid[0]} of {spec.name} is the rigid "
                                 f"body: it has no {'frequency' if self.what == 'freq' else 'damping'}")
             out = [i for i in out if has_f[i]]
+        if not out:                    # a change that changes nothing is a mistake, not a nominal run
+            shown = (f"{{ above_hz = {sel[1]:g}, below_hz = {sel[2]:g} }}" if isinstance(sel, tuple) and sel
+                     and sel[0] == "band" else repr(sel))
+            raise UserError(f"{path}: key '{self.key}.sections': {shown} selects no section of plant {spec.name} "
+                            f"that has a {self.what if self.what != 'freq' else 'frequency'} (sections: "
+                            + "; ".join(f"[{i}] {b.label}" for i, b in enumerate(blocks)) + ")")
         return out
 
 
@@ -187,7 +204,7 @@ def _change(t: Table, ranged: bool) -> Change:
                 t.problem("sections", f"expected a non-empty list of section indices (integers >= 0), got {raw!r}")
             sections = tuple(i for i in raw if isinstance(i, int))
         elif isinstance(raw, dict):
-            band = t.table("sections")
+            band = t.table("sections").with_ranges(RANGES)
             lo = band.float("above_hz", 0.0, nonnegative=True)
             hi = band.float("below_hz", math.inf, positive=True) if band.has("below_hz") else math.inf
             if not lo < hi:
@@ -202,19 +219,26 @@ def _change(t: Table, ranged: bool) -> Change:
         lo, hi = sc
         if not lo <= hi:
             t.problem("scale", f"expected [lo, hi] with lo <= hi, got {sc}")
-        if what in ("freq", "damping") and not lo > 0:
+        elif what in ("freq", "damping") and not lo > 0:
             t.problem("scale", f"a {what} factor must be > 0, got {lo:g}")
-        if what == "friction" and lo < 0:
+        elif what == "friction" and lo < 0:
             t.problem("scale", f"a friction factor must be >= 0, got {lo:g}")
+        elif what == "gain" and lo <= 0 <= hi:
+            t.problem("scale", f"[{lo:g}, {hi:g}] spans 0: some plants would have no gain (a sign flip is a "
+                               "case of its own: scale = -1)")
+        elif t.in_range("scale", lo, SCALE_RANGES[what], shown=f"the low end {lo:g}"):
+            t.in_range("scale", hi, SCALE_RANGES[what], shown=f"the high end {hi:g}")
         correlated = t.bool("correlated", what in ("gain", "friction"))
         return Change(what, sections, (lo, hi), correlated, t.prefix)
     sc = t.float("scale")
     if what in ("freq", "damping") and not sc > 0:
         t.problem("scale", f"a {what} factor must be > 0, got {sc:g}")
-    if what == "friction" and sc < 0:
+    elif what == "friction" and sc < 0:
         t.problem("scale", f"a friction factor must be >= 0, got {sc:g}")
-    if what == "gain" and sc == 0:
+    elif what == "gain" and sc == 0:
         t.problem("scale", "a gain factor of 0 removes the sections (a sign flip is -1)")
+    elif not t.in_range("scale", sc, SCALE_RANGES[what]):
+        sc = SCALE_RANGES[what].clip(sc)
     return Change(what, sections, float(sc), True, t.prefix)
 
 
@@ -333,10 +357,64 @@ def run_seeds(scn: Scenario, n: int) -> list[int]:
     return [scn.seed * 100_003 + j for j in range(n)]
 
 
+def check_perturbed(scn: Scenario, model: Perturbation) -> None:
+    """A :class:`UserError` naming the change when a perturbed plant leaves the plant file's
+    physical ranges (a mode's damping ratio pushed to 1, where its two poles turn real; a
+    mode beyond 200 kHz; the friction at the current limit): every case's plant, or a random
+    model's extremes (every factor at the low or at the high end of its range)."""
+    from rt_plant.spec import RANGES as PLANT_RANGES, ZETA
+
+    spec = scn.plant
+    blocks = spec.blocks
+    f_hz = [math.sqrt(b.alpha0) / (2 * math.pi) for b in blocks]
+    zeta = [b.alpha1 / (2 * math.sqrt(b.alpha0)) if b.alpha0 > 0 else 0.0 for b in blocks]
+    freq_range = PLANT_RANGES["linear.modes[].freq_hz"]
+
+    def judge(changes, pick, what_plants):
+        ff, fd = [1.0] * len(blocks), [1.0] * len(blocks)
+        last = {}
+        fc = 1.0
+        for c in changes:
+            v = pick(c.scale)
+            if c.what == "friction":
+                fc *= v
+                last["friction"] = c
+                continue
+            for b in c.selected(spec, model.path):
+                if c.what == "freq":
+                    ff[b] *= v
+                    last[("freq", b)] = c
+                elif c.what == "damping":
+                    fd[b] *= v
+                    last[("damping", b)] = c
+        for b in range(len(blocks)):
+            if blocks[b].alpha0 <= 0:
+                continue
+            for kind, val, rng, txt in (("freq", f_hz[b] * ff[b], freq_range, f"{f_hz[b] * ff[b]:g} Hz"),
+                                        ("damping", zeta[b] * fd[b], ZETA, f"a damping ratio of {zeta[b] * fd[b]:g}")):
+                c = last.get((kind, b))
+                if c is not None and not rng.contains(val):
+                    raise UserError(f"{model.path}: key '{c.key}.scale': {what_plants} takes section [{b}] "
+                                    f"({blocks[b].label}, zeta {zeta[b]:.3g}) to {txt}, outside a plant's physical "
+                                    f"range {rng.text()} ({rng.what or 'a mode'}): the perturbed plant would not load")
+        c = last.get("friction")
+        if c is not None and spec.friction.coulomb * fc >= spec.current_limit:
+            raise UserError(f"{model.path}: key '{c.key}.scale': {what_plants} takes the Coulomb friction to "
+                            f"{spec.friction.coulomb * fc:g} A, at or beyond the current limit {spec.current_limit:g} A")
+
+    if model.cases:
+        for name, changes in model.cases:
+            judge(changes, lambda v: v, f"case {name!r}")
+    else:
+        judge(model.ranges, lambda v: v[0], "the low end of its range")
+        judge(model.ranges, lambda v: v[1], "the high end of its range")
+
+
 def perturbed_params(scn: Scenario, model: Perturbation | None = None, n: int | None = None,
                      seed: int = 0) -> PlantParams:
     """The batch's plants: ``n`` random plants of ``model`` (default file), or every case of
     a cases file (a UserError for a change the plant cannot take, before anything runs)."""
+    check_perturbed(scn, model or load_perturbation(DEFAULT_PERTURBATION))
     if model is not None and model.cases:
         return case_params(scn, model)
     if n is None:

@@ -27,15 +27,42 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from hdd_core.config import Table, load_toml
-from hdd_core.errors import UserError
-from hdd_core.limits import RATE_RANGE_HZ
+from hdd_core.errors import UserError, where
+from hdd_core.limits import MAX_DURATION_S, RATE_RANGE_HZ, Range
 from rt_plant.disturbance import Disturbance, ForceEvent
-from rt_plant.spec import PlantSpec, load_plant
+from rt_plant.spec import MAX_CURRENT_A, MAX_STROKE_M, PlantSpec, load_plant
 
 from .trajectory import Hold, SmartSeek, Workload, shortest_duration
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 PAPER_SCENARIOS = ("set1", "set2", "set3", "runout", "large-disturbance")
+
+#: The physical range of every number of a scenario file (issue 23), checked where the key
+#: is read; relations (a seek within the actuator's stroke, a force step within the run, ...)
+#: are checked by :func:`parse_scenario`.
+RANGES = {
+    "rate_hz": Range(RATE_RANGE_HZ[0], RATE_RANGE_HZ[1], "Hz", "the servo rate; 0 the plant's", zero=True),
+    "duration_s": Range(0.0, MAX_DURATION_S, "s"),
+    "duration_revs": Range(0.0, 1e6, "revolutions", lo_open=True),
+    "delay_fraction": Range(0.0, 1.0, "", "a fraction of the period", hi_open=True),
+    "seed": Range(0, 2**32 - 1, "", "a noise seed", integer=True),
+    "pes_skip_revs": Range(0, 1_000_000, "revolutions", integer=True),
+    "plant_changes.gain_scale": Range(0.01, 100.0, "", "a factor on the plant's gain"),
+    "plant_changes.coulomb": Range(0.0, MAX_CURRENT_A, "A"),
+    "plant_changes.coulomb_scale": Range(0.0, 1e6, "", "a factor on the plant file's Coulomb friction"),
+    "plant_changes.coulomb_fraction": Range(0.0, 1.0, "", "a fraction of the current limit"),
+    "trajectory.tracks": Range(0.0, 1e7, "tracks", signed=True),
+    "trajectory.seek_time_s": Range(1e-5, 10.0, "s", "0: the shortest the current allows", zero=True),
+    "trajectory.margin": Range(0.0, 1.0, "", "a fraction of the current limit", lo_open=True),
+    "trajectory.start_s": Range(0.0, MAX_DURATION_S, "s"),
+    "trajectory.n_seeks": Range(1, 100_000, "", integer=True),
+    "trajectory.max_tracks": Range(1, 10_000_000, "tracks", integer=True),
+    "trajectory.dwell_s": Range(0.0, 60.0, "s"),
+    "disturbance.force[].t_on_s": Range(0.0, MAX_DURATION_S, "s"),
+    "disturbance.force[].t_off_s": Range(0.0, MAX_DURATION_S, "s"),
+    "disturbance.force[].amplitude_a": Range(0.0, MAX_CURRENT_A, "A", signed=True),
+    "disturbance.force[].amplitude_fraction": Range(0.0, 1.0, "", "a fraction of the current limit", signed=True),
+}
 
 
 def scenario_names() -> list[str]:
@@ -117,7 +144,7 @@ def load_scenario(name_or_path: str, *, plant: str | None = None, rate_hz: float
                   duration_s: float | None = None) -> Scenario:
     path = resolve_scenario_path(name_or_path)
     t = load_toml(path)
-    return t.parsed(parse_scenario, plant=plant, rate_hz=rate_hz, duration_s=duration_s,
+    return t.parsed(parse_scenario, plant=plant, rate_hz=rate_hz, duration_s=duration_s, ranges=RANGES,
                     known=("plant", "rate_hz", "duration_s", "duration_revs"))   # unknown keys refused (overridden ones are known)
 
 
@@ -140,12 +167,15 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
     if ch.has("coulomb_fraction"):
         coulomb = i_max * ch.float("coulomb_fraction", nonnegative=True, max=1.0)
     if coulomb is not None:
+        if coulomb >= i_max:
+            raise ch.error(given[0], f"a Coulomb friction of {coulomb:g} A: at or beyond the current limit {i_max:g} A "
+                                     f"of {spec.name} (the head could never move)")
         spec = replace(spec, friction=replace(spec.friction, coulomb=coulomb))
     lo, hi = RATE_RANGE_HZ
     if rate_hz:
         rate, src = float(rate_hz), "--rate"
-    elif t.float("rate_hz", 0.0, nonnegative=True):
-        rate, src = t.float("rate_hz"), f"{t.path}: key 'rate_hz'"
+    elif t.float("rate_hz", 0.0, nonnegative=True, ranged=False):
+        rate, src = t.float("rate_hz", ranged=False), f"{t.path}: key 'rate_hz'"
     else:
         rate, src = spec.default_rate_hz, (f"{spec.path}: the plant's default rate (spindle_rpm x servo_sectors "
                                            "/ 60); give --rate")
@@ -153,14 +183,13 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
         raise UserError(f"{src}: rate {rate:g} Hz: the servo rate must be within {lo / 1e3:g} kHz .. "
                         f"{hi / 1e3:g} kHz")
     delay = t.float("delay_fraction", 0.0, min=0.0)
-    if delay >= 1.0:
-        raise t.error("delay_fraction", f"must be < 1 (a fraction of the period), got {delay:g}")
 
     tr = t.table("trajectory")
     kind = tr.str("kind", choices=("seek", "hold", "workload"))
     tt: dict = {}
     if kind in ("seek", "hold"):
         tt["tracks"] = tr.float("tracks", 0.0)
+        _within_stroke(tr, "tracks", tt["tracks"], spec)
     if kind == "seek":
         if tt["tracks"] == 0:
             raise tr.error("tracks", "a seek needs a non-zero number of tracks")
@@ -170,6 +199,7 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
     if kind == "workload":
         tt["n_seeks"] = tr.int("n_seeks", min=1)
         tt["max_tracks"] = tr.int("max_tracks", min=1)
+        _within_stroke(tr, "max_tracks", tt["max_tracks"], spec)
         tt["dwell_s"] = tr.float("dwell_s", nonnegative=True)
         tt["margin"] = tr.float("margin", 0.8, positive=True, max=1.0)
 
@@ -181,8 +211,14 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
                                                  "or amplitude_a (A)")
         amp = ev.float("amplitude_a") if ev.has("amplitude_a") else i_max * ev.float("amplitude_fraction", min=-1.0,
                                                                                      max=1.0)
-        events.append(ForceEvent(t_on=ev.float("t_on_s", nonnegative=True), amplitude_a=amp,
-                                 t_off=ev.float("t_off_s", math.inf) if ev.has("t_off_s") else math.inf))
+        if abs(amp) > i_max:
+            raise ev.error("amplitude_a", f"{amp:g} A: beyond the current limit {i_max:g} A of {spec.name} (no "
+                                          "command could hold against it; amplitude_fraction is relative to it)")
+        t_on = ev.float("t_on_s", nonnegative=True)
+        t_off = ev.float("t_off_s", math.inf) if ev.has("t_off_s") else math.inf
+        if not t_off > t_on:
+            raise ev.error("t_off_s", f"{t_off:g} s: the step ends before it starts (t_on_s = {t_on:g} s)")
+        events.append(ForceEvent(t_on=t_on, amplitude_a=amp, t_off=t_off))
     dist = Disturbance.from_runout(spec.runout, rro=d.bool("rro", False), nrro=d.bool("nrro", False),
                                    noise=d.bool("sensor_noise", True), force=tuple(events),
                                    force_noise=d.bool("force_noise", False))
@@ -193,7 +229,6 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
         disturbance=dist, pes_skip_revs=t.int("pes_skip_revs", 0, min=0), nominal_plant=nominal)
     if t.has("duration_s") and t.has("duration_revs"):
         raise t.error("duration_revs", "give either duration_s or duration_revs, not both")
-    from hdd_core.limits import MAX_DURATION_S
     if duration_s:
         dur = duration_s
     elif t.has("duration_revs"):
@@ -206,7 +241,26 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
         if kind != "workload":
             raise t.error("duration_s", "must be > 0 (0 means 'the workload's own length', workloads only)")
         dur = scn.trajectory().duration_s
+    if not duration_s:                  # the file's own length: what it schedules must lie within it
+        dkey = "duration_revs" if t.has("duration_revs") else "duration_s"
+        for i, ev in enumerate(events):
+            if ev.t_on >= dur:
+                raise where(t.path, f"disturbance.force[{i}].t_on_s",
+                            f"{ev.t_on:g} s: at or after the run's end ({dkey}: {dur:g} s); the step would never act")
+        if kind == "seek" and tt["start_s"] >= dur:
+            raise tr.error("start_s", f"{tt['start_s']:g} s: at or after the run's end ({dkey}: {dur:g} s)")
+        if kind == "hold" and scn.pes_skip_revs / spec.spindle_hz >= dur:
+            raise t.error("pes_skip_revs", f"{scn.pes_skip_revs} revolutions ({scn.pes_skip_revs / spec.spindle_hz:g} s):"
+                                           f" the whole run ({dkey}: {dur:g} s); no sample would be judged")
     return replace(scn, duration_s=float(dur))
+
+
+def _within_stroke(t: Table, key: str, tracks: float, spec: PlantSpec) -> None:
+    """A seek (or a workload's reach) within the actuator's stroke on ``spec``."""
+    reach = abs(tracks) * spec.track_pitch_m
+    if reach > MAX_STROKE_M:
+        raise t.error(key, f"{tracks:g} tracks of {spec.track_pitch_m:g} m = {reach:g} m: beyond the stroke of any "
+                           f"HDD actuator ({MAX_STROKE_M * 1e3:g} mm)")
 
 
 __all__ = ["Scenario", "load_scenario", "scenario_names", "PAPER_SCENARIOS"]

@@ -8,7 +8,8 @@ is the ``reason``):
 2. **no limit cycle at the amplifier limit**: the command does not sit at the limit in
    more than half of the run's last quarter (a loop unstable in the small, bounded only
    by saturation);
-3. **settled**: in every track-following window (after each seek; after the start-up
+3. **settled**: there is track following to judge (a run that ends before its seek does
+   is not settled), and in every track-following window (after each seek; after the start-up
    revolutions of a hold) the PES = target - y_m enters the settle band
    (``settle_band`` x track pitch, 10 %) and stays there for ``settle_hold_s`` (1 ms):
    the point from which a drive would write. The settle time is from the seek's start.
@@ -157,6 +158,9 @@ def judge(*, e, pes, u, dt: float, i_max: float, pitch: float, windows: list[tup
     hold = max(1, int(round(rules.settle_hold_s / dt)))
     band = rules.settle_band * pitch
     settled = []
+    if not any(b > a for a, b in windows):       # nothing to judge is not a pass
+        return fail(f"not settled: no track-following sample: the run ended at {n * dt * 1e3:.2f} ms, before the "
+                    "seek (or the start-up revolutions of a hold) did", False)
     for (a, b), t_seek in zip(windows, seek_starts):
         if b - a <= 0:
             continue

@@ -50,7 +50,7 @@ import numpy as np
 
 from hdd_core.config import Table, load_toml
 from hdd_core.errors import UserError
-from hdd_core.limits import RATE_RANGE_HZ
+from hdd_core.limits import RATE_RANGE_HZ, Range
 
 PLANT_DIR = Path(__file__).parent / "plants"
 #: the plant every command takes without --plant (the shipped scenarios name it too): the
@@ -70,6 +70,59 @@ DEFAULT_SERVO_SECTORS = 200            # 24 kHz at 7200 rpm
 #: +/- the current limit (no larger disturbance can be compensated)
 BOUND_FACTOR = 2.0
 MAX_INPUT_DELAY_S = 1e-3
+#: the highest natural frequency of a section: twice the fastest servo rate (a slider mode
+#: far above any Nyquist frequency still folds into the band)
+MAX_MODE_HZ = 2e5
+#: the longest seek or workload reach: the stroke of a 3.5-inch drive's actuator (about 30 mm)
+MAX_STROKE_M = 0.03
+#: the damping ratio of a resonant section (zpk or modal): a resonance with Q of 5000 at
+#: least, an underdamped pair at most (at zeta -> 1 the pair turns into two real poles)
+ZETA = Range(1e-4, 0.95, "", "a resonance's damping ratio")
+#: the modal gain Kp, checked in SI whatever the file's units (the zpk form's leading
+#: coefficient has no physical range of its own: its linear part's inertia is checked)
+MODAL_GAIN = Range(1.0, 1e12, "m/(A s^2)", "the modal gain Kp in SI", signed=True)
+#: current-equivalent forces and levels are within this (no HDD amplifier gives more)
+MAX_CURRENT_A = 50.0
+#: the design model's inertia J = current per acceleration: 1/J from 1 to 1e9 m/s^2 per A
+J_RANGE = Range(1e-9, 1.0, "A s^2/m", "1/J from 1 to 1e9 m/s^2 per A")
+
+#: The physical range of every number of a plant file (issue 23): checked where the key is
+#: read (hdd_core.config.Table), one line naming it; an absurd but finite value (a current
+#: limit of 1e308 A) never reaches the numerics. Relations between keys (friction within
+#: the current limit, ...) are checked by :func:`parse_plant`.
+RANGES = {
+    "track_pitch_m": Range(1e-9, 1e-4, "m", "a track pitch of 1 nm .. 100 um"),
+    "spindle_rpm": Range(300.0, 30_000.0, "rpm", "a disk spindle"),
+    "servo_sectors": Range(1, 10_000, "", "servo sectors per revolution", integer=True),
+    "input_delay_s": Range(0.0, MAX_INPUT_DELAY_S, "s"),
+    "linear.modes[].freq_hz": Range(1.0, MAX_MODE_HZ, "Hz", "a mode; 0 for the rigid body", zero=True),
+    "linear.modes[].zeta": Range(ZETA.lo, ZETA.hi, "", "a mode's damping ratio", zero=True),
+    "linear.modes[].kappa": Range(0.0, 1e4, "", "a modal residue relative to the gain", signed=True),
+    "linear.match_freq_hz": Range(1.0, 1e5, "Hz"),
+    "amplifier.current_limit": Range(1e-3, MAX_CURRENT_A, "A", "an HDD actuator's amplifier"),
+    "friction.viscous": Range(0.0, 1e4, "A/(m/s)"),
+    "friction.coulomb": Range(0.0, MAX_CURRENT_A, "A"),
+    "friction.stick_velocity": Range(1e-9, 1.0, "m/s"),
+    "hysteresis.f_c": Range(0.0, MAX_CURRENT_A, "A"),
+    "hysteresis.sigma": Range(0.0, 1e9, "A/m"),
+    "design.J": J_RANGE,
+    "design.B": Range(0.0, 1e4, "A s/m"),
+    "design.K": Range(0.0, 1e7, "A/m", "a pivot spring"),
+    "design.A_f": Range(0.0, MAX_CURRENT_A, "A"),
+    "design.d_n": Range(0.0, MAX_CURRENT_A, "A", signed=True),
+    "design.theta_min": (Range(0.0, J_RANGE.hi, "A s^2/m"), Range(0.0, 1e4, "A s/m"), Range(0.0, MAX_CURRENT_A, "A"),
+                         Range(0.0, MAX_CURRENT_A, "A", signed=True)),
+    "design.theta_max": (Range(0.0, J_RANGE.hi, "A s^2/m"), Range(0.0, 1e4, "A s/m"), Range(0.0, MAX_CURRENT_A, "A"),
+                         Range(0.0, MAX_CURRENT_A, "A", signed=True)),
+    "runout.rro[].harmonic": Range(1, 1000, "", "a harmonic of the spindle", integer=True),
+    "runout.rro[].amplitude_m": Range(0.0, 1e-4, "m"),
+    "runout.rro[].phase_deg": Range(0.0, 360.0, "deg", signed=True),
+    "runout.nrro[].freq_hz": Range(0.1, 1e5, "Hz"),
+    "runout.nrro[].zeta": Range(0.0, 10.0, "", "a shaping filter's damping ratio"),
+    "runout.nrro[].sigma_m": Range(0.0, 1e-4, "m"),
+    "runout.sensor_noise_m": Range(0.0, 1e-4, "m"),
+    "runout.force_noise_a": Range(0.0, MAX_CURRENT_A, "A"),
+}
 
 #: An example line for every key (shown with its problem; its value stands in for a
 #: missing or wrong one while the rest of the file is checked). Array entries as ``[]``.
@@ -293,7 +346,7 @@ def load_plant(name_or_path: str | Path) -> PlantSpec:
     path = resolve_plant_path(name_or_path)
     t = load_toml(path)
     try:
-        return t.parsed_all(parse_plant, examples=EXAMPLES)
+        return t.parsed_all(parse_plant, examples=EXAMPLES, ranges=RANGES)
     except UserError:
         raise
     except Exception as exc:       # a net under the checks above: a plant file never gives a traceback
@@ -314,12 +367,24 @@ def _complex_list(t: Table, key: str) -> list[complex]:
                 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in item)):
             t.problem(f"{key}[{i}]", f"expected [re, im] in rad/s, got {item!r}")
             continue
-        re, im = float(item[0]), float(item[1])
+        try:
+            re, im = float(item[0]), float(item[1])
+        except OverflowError:                      # an integer beyond any float
+            re = im = math.inf
         if not (math.isfinite(re) and math.isfinite(im)):
             t.problem(f"{key}[{i}]", f"must be finite, got {item!r}")
             continue
+        if not t.in_range(f"{key}[{i}]", abs(complex(re, im)), ROOT_RANGES[key],
+                          shown=f"|{re:g}{im:+g}j| = {abs(complex(re, im)):g} rad/s"):
+            continue
         out.append(complex(re, im))
     return out
+
+
+#: the magnitude of a zpk root: a pole is a section's natural frequency (at most
+#: MAX_MODE_HZ), a zero may lie further out (idcarc_drive's at 108 kHz)
+ROOT_RANGES = {"poles": Range(0.0, 2 * math.pi * MAX_MODE_HZ, "rad/s", "a pole up to 200 kHz"),
+               "zeros": Range(0.0, 1e8, "rad/s", "a zero up to 16 MHz")}
 
 
 def _check_conjugates(t: Table, key: str, roots: list[complex]) -> None:
@@ -452,9 +517,12 @@ def fit_design_model(blocks, viscous: float = 0.0) -> tuple[float, float, float]
 
 
 def _modal_blocks(lin: Table, unit_gain: float):
-    Kp = lin.float("gain") * unit_gain
+    file_gain = lin.float("gain")
+    Kp = file_gain * unit_gain
     if Kp == 0:
         lin.problem("gain", "must be non-zero")
+    elif not lin.in_range("gain", Kp, MODAL_GAIN, shown=f"{file_gain:g} in the file's units = {Kp:g} m/(A s^2) in SI"):
+        Kp = math.copysign(1e6, Kp)                # a stand-in: the rest of the file is checked on
     modes = lin.tables("modes")
     if not modes and lin.has("modes"):
         lin.problem("modes", "at least one mode is needed")
@@ -464,7 +532,7 @@ def _modal_blocks(lin: Table, unit_gain: float):
     n_rigid = 0
     for m in modes:
         f = m.float("freq_hz", nonnegative=True)
-        z = m.float("zeta")
+        z = m.float("zeta", ranged=False)
         kappa = m.float("kappa")
         if z < 0:
             m.problem("zeta", f"negative damping {z:g}: the mode would be unstable")
@@ -472,6 +540,8 @@ def _modal_blocks(lin: Table, unit_gain: float):
             m.problem("zeta", "undamped resonance: a mode with freq_hz > 0 needs zeta > 0")
         elif f > 0 and z >= 1:
             m.problem("zeta", f"zeta = {z:g}: an overdamped mode (two real poles) is not supported; 0 < zeta < 1")
+        elif f > 0 and not m.in_range("zeta", z):
+            z = ZETA.clip(z)
         if f == 0 and z != 0:
             m.problem("zeta", "the rigid-body mode (freq_hz = 0) takes zeta = 0 (a viscous pole: [friction] viscous)")
         if f == 0:
@@ -515,6 +585,8 @@ def _zpk_blocks(lin: Table, unit_gain: float, design_jb, design: Table):
                                  "poles may lie on the imaginary axis, none in the right half plane")
         if p.real == 0 and p.imag != 0:
             lin.problem("poles", f"undamped resonance {pair}: a mode needs damping > 0")
+        elif p.real < 0 and p.imag != 0:
+            lin.in_range("poles", -p.real / abs(p), ZETA, shown=f"pole {pair}: damping ratio {-p.real / abs(p):g}")
     n_origin = sum(1 for p in poles if p == 0)
     if n_origin > 2:
         lin.problem("poles", f"{n_origin} poles at the origin; at most 2 (a double integrator)")
@@ -592,6 +664,23 @@ def parse_plant(t: Table) -> PlantSpec:
     elif len(blocks) > MAX_SECTIONS:
         lin.problem(None, f"{len(blocks)} second-order sections: at most {MAX_SECTIONS} are supported")
         blocks = None
+    elif not any(b.n0 or b.n1 for b in blocks):
+        lin.problem("modes" if form == "modal" else "gain",
+                    "every section's residue is zero: the plant has no gain (no current moves the head)")
+        blocks = None
+    elif not all(math.isfinite(v) for b in blocks for v in (b.n0, b.n1, b.alpha0, b.alpha1)):
+        lin.problem("gain", "the linear part is not finite in SI units: the gain is too large")
+        blocks = None
+    else:
+        try:
+            J_lin = fit_design_model(blocks)[0]
+        except ValueError:
+            J_lin = None                       # judged with [design] below
+        if J_lin is not None and not J_RANGE.contains(J_lin):
+            lin.problem("gain", f"the linear part's inertia from its low-frequency response is J = {J_lin:g} "
+                                f"A s^2/m, outside the physical range {J_RANGE.text()} ({J_RANGE.what}): check "
+                                "the gain, the residues and the units (input_unit, output_unit)")
+            blocks = None
 
     fr = t.table("friction", {})
     friction = Friction(viscous=fr.float("viscous", 0.0, nonnegative=True),
@@ -606,7 +695,14 @@ def parse_plant(t: Table) -> PlantSpec:
         hy.problem("f_c", "the Dahl model needs f_c > 0 and sigma > 0 (or model = \"none\")")
     amp = t.table("amplifier")
     current_limit = amp.float("current_limit", positive=True)
+    for tbl, key, v in ((fr, "coulomb", friction.coulomb), (hy, "f_c", hysteresis.f_c)):
+        if v >= current_limit:
+            tbl.problem(key, f"{v:g} A: at or beyond the amplifier's current limit {current_limit:g} A (the head "
+                             "could never move)")
     runout = parse_runout(t.table("runout", {}))
+    if runout.force_noise_a > current_limit:
+        t.table("runout", {}).problem("force_noise_a", f"{runout.force_noise_a:g} A per sample: beyond the "
+                                                        f"amplifier's current limit {current_limit:g} A")
 
     design = _design_model(d, given, blocks, friction, current_limit)
     return PlantSpec(
@@ -628,6 +724,14 @@ def _design_model(d: Table, given: dict, blocks, friction: Friction, current_lim
         try:
             J, B, K = fit_design_model(blocks, friction.viscous)
             vals = {"J": J, "B": B, "K": K} | given
+            for k, v in (("J", J), ("B", B), ("K", K)):
+                if k in fitted and not RANGES[f"design.{k}"].contains(v):
+                    d.problem(None, f"the design model fitted from the linear part has {k} = {v:g} "
+                                    f"{RANGES[f'design.{k}'].unit}, outside the physical range "
+                                    f"{RANGES[f'design.{k}'].text()}: check [linear] gain and the units "
+                                    f"(input_unit, output_unit), or give [design] {k}")
+                    vals = dict(given)
+                    break
         except ValueError as exc:
             d.problem(None, f"no design model can be fitted from the linear part ({exc}): give [design] J, B "
                             "(and K, the pivot spring, for a plant without a rigid body)")
@@ -637,11 +741,15 @@ def _design_model(d: Table, given: dict, blocks, friction: Friction, current_lim
     J, B, K = vals.get("J", 1.0), vals.get("B", 0.0), vals.get("K", 0.0)
     A_f = d.float("A_f", friction.coulomb, nonnegative=True)
     d_n = d.float("d_n", 0.0)
+    if abs(d_n) > current_limit:
+        d.problem("d_n", f"{d_n:g} A: beyond the amplifier's current limit {current_limit:g} A")
     f = BOUND_FACTOR
     dflt_min = [J / f, B / f, 0.0, -current_limit]
     dflt_max = [J * f, B * f, f * A_f, current_limit]
     theta_min = d.floats("theta_min", dflt_min, length=4)
     theta_max = d.floats("theta_max", dflt_max, length=4)
+    if d.was_bad("theta_min") or d.was_bad("theta_max"):      # reported; nothing to check the rest on
+        theta_min, theta_max = dflt_min, dflt_max
     for i, (lo, hi) in enumerate(zip(theta_min, theta_max)):
         if not lo <= hi:
             d.problem("theta_min", f"theta_min[{i}] = {lo:g} exceeds theta_max[{i}] = {hi:g}")
@@ -669,9 +777,11 @@ def parse_runout(r: Table) -> Runout:
     nrro = []
     for c in (r.tables("nrro") if r.has("nrro") else []):
         kind = c.str("kind", choices=("lowpass", "bandpass"))
-        zeta = c.float("zeta", 0.7)
+        zeta = c.float("zeta", 0.7, ranged=False)
         if zeta <= 0:
             c.problem("zeta", f"negative or zero damping {zeta:g}: the shaping filter must be stable")
+            zeta = 0.7
+        elif not c.in_range("zeta", zeta):
             zeta = 0.7
         nrro.append(NrroComponent(kind=kind, freq_hz=c.float("freq_hz", positive=True), zeta=zeta,
                                   sigma_m=c.float("sigma_m", nonnegative=True)))
