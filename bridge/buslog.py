@@ -94,8 +94,9 @@ def read_bus_log(path: str | Path) -> Iterator[can.Message]:
     path = Path(path)
     fmt, _gz = log_format(path)
     kwargs = {"relative_timestamp": False} if fmt == ".asc" else {}
-    if path.is_dir():
-        raise UserError(f"{path}: is a directory, expected a bus log")
+    from hdd_core.files import regular_file
+
+    regular_file(path)                 # a directory, a FIFO or a device: one line, never a blocked read
     try:
         reader = can.LogReader(path, **kwargs)
     except OSError as exc:

@@ -12,6 +12,7 @@ import math
 import sys
 
 from hdd_core.errors import EXIT_OK, EXIT_RUN_FAILED, EXIT_VERDICT, UserError
+from hdd_core.files import output_dir, output_file, plot_option, write_plot, writing
 from hdd_core.output import jsonable, print_json  # noqa: F401 (the commands' JSON)
 from hdd_core.limits import (OneLineParser, bounded_duration, bounded_freq, bounded_rate, bounded_runs,  # noqa: F401
                              parse_seed, positive_float, renamed_option)
@@ -22,13 +23,18 @@ def cmd_frf(args) -> int:
     from rt_plant.frf import bode_plot, features, frf_table
     from rt_plant.spec import load_plant
 
+    plot_option(args)
     spec = load_plant(args.plant)
     rate = args.rate or spec.default_rate_hz       # --rate is bounded by its parser, the plant's by the loader
     doc = frf_table(spec, rate, args.freq)
-    if args.plot:
-        bode_plot(frf_table(spec, rate, None) if args.freq else doc, args.plot)
+
+    def plot():                                    # after the result is out: a failed write loses nothing
+        with writing("--plot", args.plot):
+            bode_plot(frf_table(spec, rate, None) if args.freq else doc, args.plot)
     if args.json:
         print_json(doc)
+        if args.plot:
+            plot()
         return 0
     feat = features(spec)
     print(f"plant {spec.name!r} ({spec.path}): {spec.description}")
@@ -57,8 +63,11 @@ def cmd_frf(args) -> int:
         print(f"  {p['freq_hz']:9.1f} {p['mag_db']:9.2f} {p['phase_deg']:8.1f} {p['simple_mag_db']:10.2f} "
               f"{p['mag_db'] - p['simple_mag_db']:12.2f} {p['discrete_mag_db']:8.2f} {p['discrete_phase_deg']:8.1f}")
     if args.plot:
+        sys.stdout.flush()
+        plot()
         print(f"  Bode plot written to {args.plot}")
     return 0
+
 
 
 # ----------------------------------------------------------------------------- simulate
@@ -73,6 +82,7 @@ def cmd_simulate(args) -> int:
 
     from .cli_design import checked_setup, margins_line
 
+    plot_option(args)
     scn = _scenario(args)
     st = checked_setup(args.controller, scn, args)
     timing = timing_doc = None
@@ -83,11 +93,11 @@ def cmd_simulate(args) -> int:
     doc = summarize(scn, rec)
     if timing_doc is not None:
         doc["timing"] = timing_doc
-    if args.plot:
-        plot_record(scn, rec, args.plot)
     status = EXIT_OK if doc["verdict"] == "pass" else EXIT_VERDICT
     if args.json:
         print_json(doc)
+        if args.plot:
+            write_plot(args, plot_record, scn, rec)
         return status
     from .launcher import indices_text, pes_text, verdict_text
 
@@ -110,6 +120,7 @@ def cmd_simulate(args) -> int:
             print("  settle    " + (f"{stt * 1e3:.2f} ms from the seek's start (|PES| within 10 % of the track "
                                     "pitch for 1 ms)" if math.isfinite(stt) else "not settled"))
     if args.plot:
+        write_plot(args, plot_record, scn, rec)
         print(f"  plot written to {args.plot}")
     return status
 
@@ -125,6 +136,8 @@ def cmd_compare(args) -> int:
         if not args.json:
             print(f"  {s:18s} {d['controller']:7s} {d['verdict']}", file=sys.stderr)
 
+    if args.out_dir:
+        output_dir(args.out_dir, "--out-dir")          # before the study: a bad place loses nothing
     by_plant, files, recs_all = {}, {}, {}
     for plant in STUDY_PLANTS:
         if not args.json:
@@ -133,17 +146,21 @@ def cmd_compare(args) -> int:
     margins_md = margins_markdown()
     pi = pi_limit_study()
     pi_md = pi_limit_markdown(pi)
-    report = None
-    if args.out_dir:
+
+    def write_out():                                  # after the tables are out (a failed write: one line)
+        sys.stdout.flush()
         out = Path(args.out_dir)
-        for plant in STUDY_PLANTS:
-            sub = out if plant == STUDY_PLANTS[0] else out / plant
-            names = study_plots(recs_all[plant], sub)
-            files[plant] = [str((sub / n).relative_to(out)) for n in names]
-        report = write_report(by_plant, files, out, STUDY_SCENARIOS, margins_md, pi_md)
+        with writing("--out-dir", args.out_dir):
+            for plant in STUDY_PLANTS:
+                sub = out if plant == STUDY_PLANTS[0] else out / plant
+                names = study_plots(recs_all[plant], sub)
+                files[plant] = [str((sub / n).relative_to(out)) for n in names]
+            return write_report(by_plant, files, out, STUDY_SCENARIOS, margins_md, pi_md)
     if args.json:
         print_json({"runs": [d | {"plant": p} for p, docs in by_plant.items() for d in docs.values()],
                     "pi_gain_limit": pi})
+        if args.out_dir:
+            write_out()
         return 0
     print("## The loops\n")
     print(margins_md)
@@ -156,7 +173,8 @@ def cmd_compare(args) -> int:
         print(pes_markdown(docs))
     print("\n## The limit of IDCARC's PI gain\n")
     print(pi_md)
-    if report:
+    if args.out_dir:
+        report = write_out()
         print(f"\nreport {report} and {sum(len(v) for v in files.values())} plots in {args.out_dir}")
     return 0
 
@@ -175,11 +193,7 @@ def cmd_robust(args) -> int:
     if args.perturb and args.cases:
         raise UserError("give --perturb FILE (random plants) or --cases FILE (explicit plants), not both")
     if args.out:
-        out = Path(args.out)
-        if out.suffix != ".parquet":
-            raise UserError(f"--out {args.out}: the per-run table is written as Parquet: name a FILE.parquet")
-        if not out.parent.is_dir():
-            raise UserError(f"--out {args.out}: no such directory {str(out.parent)!r}")
+        output_file(args.out, "--out", suffixes=(".parquet",), what="Parquet table")
     if args.dask:
         from .dask_sweep import client_for, parse_scheduler, require_distributed, sweep_dask
         parse_scheduler(args.dask)                  # a bad address: one line, before any work
@@ -212,15 +226,20 @@ def cmd_robust(args) -> int:
     else:
         table, report = sweep_local(sweep, args.batch or batch_runs(sweep), progress=progress)
     bar.close()
-    if args.out:
-        write_parquet(table, args.out)
     doc = summary_from_table(scn, table, controller=report["controller"], design=report.pop("design"), model=model)
     report.pop("controller")
     doc["sweep"] = report
     doc["table"] = args.out
     status = EXIT_OK if doc["passed_runs"] == doc["runs"] else EXIT_VERDICT
+
+    def write_table():                               # after the summary is out (a failed write: one line)
+        sys.stdout.flush()
+        with writing("--out", args.out):
+            write_parquet(table, args.out)
     if args.json:
         print_json(doc)
+        if args.out:
+            write_table()
         return status
     print(f"{doc['controller']} on {scn.name} (plant {scn.plant.name}), nominal loop: {margins_line(st.design)}")
     print(f"  perturbation {model.name} ({model.path}): {model.description}")
@@ -231,8 +250,6 @@ def cmd_robust(args) -> int:
           + (f"; {sw['workers_lost']} workers lost, {sw['batches_rerun_lost_worker']} batches run again on "
              f"another worker, {sw['batches_retried_after_error']} retried after an error"
              if sw["backend"] == "dask" else ""))
-    if args.out:
-        print(f"  per-run table ({doc['runs']} rows) written to {args.out}")
     print(f"  {doc['passed_runs']}/{doc['runs']} runs pass the verdict, {doc['stable_runs']} stable "
           f"({100 * doc['fraction_stable']:.1f} %)")
     for reason, count in doc["fail_reasons"].items():
@@ -264,12 +281,15 @@ def cmd_robust(args) -> int:
     for k, v in doc["indices"].items():
         scale, unit = _INDEX_UNITS.get(k, (1.0, ""))
         print(f"  {k:6s} {unit:4s} " + " ".join(f"{v[q] * scale:9.4g}" for q in ("p5", "p50", "p95", "max")))
+    if args.out:
+        write_table()
+        print(f"  per-run table ({doc['runs']} rows) written to {args.out}")
     return status
 
 
 #: the robust report's index table in the field's units (Sec. IV.A: errors in m, currents in A)
 _INDEX_UNITS = {"L2_e": (1e6, "µm"), "e_M": (1e6, "µm"), "e_F": (1e6, "µm"),
-                "L2_u": (1e3, "mA"), "L2_du": (1e3, "mA"), "c_u": (1e3, "mA")}
+                "L2_u": (1e3, "mA"), "L2_du": (1e3, "mA"), "c_u": (1.0, "")}   # c_u = L2_du / L2_u: a ratio
 #: the worst-case figures as a reader names them
 _WORST_NAMES = {"gain_margin_db": "lowest GM", "phase_margin_deg": "lowest PM",
                 "sensitivity_peak_db": "highest |S|max", "pes_three_sigma_pct": "highest 3σ PES",
@@ -297,8 +317,9 @@ def cmd_demo(args) -> int:
     from .cli_run import DEMO_CONTROLLER, DEMO_SCENARIO
 
     telemetry = telemetry_options(args)    # a telemetry usage error before any work
-    out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_dir(args.out_dir, "--out-dir")
+    with writing("--out-dir", args.out_dir):
+        out.mkdir(parents=True, exist_ok=True)
     scn = load_scenario(DEMO_SCENARIO, duration_s=args.duration)
     st = checked_setup(DEMO_CONTROLLER, scn, args)
     # with --json the run's document is the only thing on stdout; the report goes to stderr
@@ -404,7 +425,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG", help="write a four-panel plot of the run")
     p.set_defaults(func=cmd_simulate)
 
-    p = sub.add_parser("compare", help="the paper's comparison study (Table II, PES, Figs. 6-11)")
+    p = sub.add_parser("compare", help="the paper's comparison study (Table II, PES, Figs. 6-11)",
+                       description="The paper's comparison study on both plants (idcarc_drive, idcarc_paper): every "
+                                   "controller on set1, set2, set3, runout, large-disturbance and runout-friction, "
+                                   "offline; the loops' margins, Table II beside the paper's printed figures, "
+                                   "IDCARC's PI-gain limit and plots like Figs. 6-11.")
     p.add_argument("--json", action="store_true", help="print every run's JSON document")
     p.add_argument("--out-dir", metavar="DIR", help="write compare.md and PNG plots into DIR")
     renamed_option(p, "--out", "--out-dir", dest="out_dir", metavar="DIR")

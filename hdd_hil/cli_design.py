@@ -45,8 +45,13 @@ def checked_setup(controller: str, scn, args, out=sys.stderr):
 def margins_line(dsg) -> str:
     m = dsg.margins
     lgm = f", lower GM {m.lower_gain_margin_db:.1f} dB" if math.isfinite(m.lower_gain_margin_db) else ""
+    n = len(m.crossovers_hz or ())
+    which = ""
+    if n > 1 and math.isfinite(m.phase_margin_hz):      # which gain crossover the PM is the angle from -1 at
+        i = min(range(n), key=lambda j: abs(m.crossovers_hz[j] - m.phase_margin_hz))
+        which = f" at {m.phase_margin_hz:.0f} Hz (crossover {i + 1} of {n}; the angle from -1)"
     return (f"crossover {m.crossover_hz:.0f} Hz, GM {m.gain_margin_db:.2f} dB at {m.gain_margin_hz:.0f} Hz{lgm}, "
-            f"PM {m.phase_margin_deg:.1f} deg, |S|max {m.sensitivity_peak_db:.2f} dB at {m.sensitivity_peak_hz:.0f} Hz, "
+            f"PM {m.phase_margin_deg:.1f} deg{which}, |S|max {m.sensitivity_peak_db:.2f} dB at {m.sensitivity_peak_hz:.0f} Hz, "
             f"closed loop {'stable' if m.closed_loop_stable else 'UNSTABLE'}")
 
 
@@ -80,8 +85,11 @@ def cmd_design(args) -> int:
 
     from hdd_core.output import print_json
 
+    from hdd_core.files import plot_option, write_plot
+
     if not 0.0 <= args.delay_fraction < 1.0:
         raise UserError(f"--delay-fraction {args.delay_fraction:g}: must be within [0, 1)")
+    plot_option(args)
     scn = load_scenario("runout", plant=args.plant, rate_hz=args.rate)
     scn = replace(scn, delay_fraction=args.delay_fraction)
     st = controller_setup(args.controller, scn, args.gains, crossover_hz=args.crossover)
@@ -98,10 +106,10 @@ def cmd_design(args) -> int:
                                 "disturbance": "the plant file's [runout]: RRO, NRRO, sensor and force noise"}
     if dsg.controller == "idcarc":
         doc["pi_gain_limit"] = [pi_gain_limit(dsg, notches=True), pi_gain_limit(dsg, notches=False)]
-    if args.plot:
-        plot_design(dsg, spec, args.plot)
     if args.json:
         print_json(doc)
+        if args.plot:
+            write_plot(args, plot_design, dsg, spec)
     else:
         delay = f" + the plant's input delay {spec.input_delay_s * 1e6:g} us" if spec.input_delay_s else ""
         print(f"{dsg.controller.upper()} on {spec.name} ({spec.path}) at {dsg.rate_hz:.1f} Hz, command delay "
@@ -130,6 +138,7 @@ def cmd_design(args) -> int:
                   f"(k_s held; this loop: {lim['rho_design']:.3g}): {req_txt}, "
                   f"the closed loop is stable up to {lim['rho_stable']:.3g}")
         if args.plot:
+            write_plot(args, plot_design, dsg, spec)
             print(f"  plot written to {args.plot}")
     return 0 if dsg.meets_requirements else 4
 

@@ -10,15 +10,17 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from hdd_core.errors import EXIT_RUN_FAILED, EXIT_VERDICT, UserError
+from hdd_core.errors import EXIT_RUN_FAILED, EXIT_USER_ERROR, EXIT_VERDICT, UserError
 from hdd_core.limits import bounded_duration as _duration
 from hdd_core.limits import bounded_rate as _rate
 from hdd_core.limits import bounded_seconds as _seconds
 from hdd_core.limits import parse_data_id as _data_id
 from hdd_core.limits import parse_seed as _seed
 from hdd_core.limits import parse_watchdog as _watchdog
-from hdd_core.limits import renamed_option
-from hdd_core.limits import renamed_option
+from hdd_core.limits import Range, option, renamed_option
+
+#: a TCP port the user names
+PORT = Range(1, 65535, "", "a TCP port", integer=True)
 
 
 def register(sub) -> None:
@@ -86,12 +88,13 @@ def add_telemetry_arguments(p) -> None:
     g = p.add_argument_group("telemetry (docs/telemetry.md; without these no zenoh session is opened)")
     g.add_argument("--out", dest="record", metavar="FILE.rrd",
                    help="start the recorder before the nodes, publish from both, save the recording here and "
-                        "report its completeness")
+                        "report its completeness (an existing file is refused: --overwrite)")
+    g.add_argument("--overwrite", action="store_true", help="--out may replace an existing recording")
     renamed_option(g, "--record", "--out", dest="record", metavar="FILE.rrd")
     g.add_argument("--serve", action="store_true",
                    help="with the recorder: a live web viewer on 127.0.0.1 (its address is printed)")
     g.add_argument("--spawn", action="store_true", help="with the recorder: stream to a native rerun viewer")
-    g.add_argument("--web-port", type=int, metavar="PORT", help="port of the --serve web viewer (default: free)")
+    g.add_argument("--web-port", type=option(PORT), metavar="PORT", help="port of the --serve web viewer (default: free)")
     g.add_argument("--telemetry", action="store_true",
                    help="publish only (no recorder: run `hdd-hil record` yourself)")
     g.add_argument("--rig", metavar="NAME", help=f"rig name in the key expressions hdd/<rig>/... (default {DEFAULT_RIG})")
@@ -101,7 +104,7 @@ def add_telemetry_arguments(p) -> None:
     g.add_argument("--zenoh-listen", metavar="ENDPOINT", action="append", default=None,
                    help="the recorder listens here (repeatable; replaces tcp/127.0.0.1:PORT); the nodes connect "
                         "to it")
-    g.add_argument("--zenoh-port", metavar="PORT", type=int, default=None,
+    g.add_argument("--zenoh-port", metavar="PORT", type=option(PORT), default=None,
                    help="the recorder's port of the loopback defaults (default 7450)")
     g.add_argument("--zenoh-mode", choices=[m for m in MODES if m != "router"], default="peer",
                    help="zenoh mode of the nodes' and the recorder's sessions (default peer; a router is a "
@@ -112,7 +115,7 @@ def add_telemetry_arguments(p) -> None:
     g.add_argument("--zenoh-config", metavar="FILE", default=None,
                    help="a zenoh configuration file every session of the run starts from (default: $ZENOH_CONFIG "
                         "if set); multicast scouting stays off; its endpoints count as named (docs/telemetry.md)")
-    g.add_argument("--telemetry-wait", type=float, default=2.0, metavar="S",
+    g.add_argument("--telemetry-wait", type=option(Range(0.0, 600.0, "s")), default=2.0, metavar="S",
                    help="each node waits up to S s for the recorder's subscription before READY (default 2)")
     g.add_argument("--telemetry-inline", action="store_true",
                    help="build and send the blocks inside the servo loops (default: one sidecar process per "
@@ -128,6 +131,8 @@ def telemetry_options(args):
     named = bool(args.zenoh_connect or args.zenoh_listen or args.zenoh_port is not None or args.rig
                  or args.telemetry_inline or args.zenoh_auth or args.zenoh_config)
     want = bool(args.record or args.serve or args.spawn or args.telemetry)
+    if args.overwrite and not args.record:
+        raise UserError("--overwrite names an existing --out FILE.rrd to replace: it needs --out")
     if not want:
         if named or args.web_port is not None:
             raise UserError("--rig, --web-port, --telemetry-inline and the --zenoh-* options need --out FILE.rrd "
@@ -137,11 +142,14 @@ def telemetry_options(args):
         raise UserError("--web-port needs --serve")
     if not 0 <= args.telemetry_wait <= 600:
         raise UserError(f"--telemetry-wait {args.telemetry_wait:g}: expected 0 .. 600 s")
-    return TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=args.rig or DEFAULT_RIG,
+    opts = TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=args.rig or DEFAULT_RIG,
                             connect=list(args.zenoh_connect or []), listen=list(args.zenoh_listen or []),
                             port=args.zenoh_port, mode=args.zenoh_mode, web_port=args.web_port, auth=args.zenoh_auth,
-                            config=args.zenoh_config,
+                            config=args.zenoh_config, overwrite=args.overwrite,
                             wait_s=args.telemetry_wait, inline=args.telemetry_inline)
+    from .launcher import _validate_telemetry
+    _validate_telemetry(opts)           # the recording's path, the zenoh files: before any work
+    return opts
 
 
 def _request(args):
@@ -151,6 +159,12 @@ def _request(args):
     from .launcher import RunRequest
 
     telemetry = telemetry_options(args)
+    if args.bus_log:                                   # every output path before any work
+        from bridge.buslog import log_format
+        from hdd_core.files import output_file
+
+        log_format(args.bus_log)
+        output_file(args.bus_log, "--bus-log", what="bus log")
     scn = load_scenario(args.scenario, plant=args.plant, rate_hz=args.rate, duration_s=args.duration)
     checked_setup(args.controller, scn, args)          # the margins, before any process starts
     return RunRequest(controller=args.controller, scenario=args.scenario, mode=args.mode, rate_hz=args.rate,
@@ -190,6 +204,11 @@ def _run_and_print(req, as_json: bool):
         print(f"hdd-hil: run failed: {exc.reason}", file=sys.stderr)
         return EXIT_RUN_FAILED, None
     print_json(result.summary) if as_json else print(format_table(result.summary))
+    bus_log_error = (result.summary["details"].get("bus_log") or {}).get("error")
+    if bus_log_error:                  # the summary is out; the log could not be written after the run
+        sys.stdout.flush()
+        print(f"hdd-hil: error: --bus-log {req.bus_log}: {bus_log_error}", file=sys.stderr)
+        return EXIT_USER_ERROR, result
     return (0 if result.summary.get("verdict") == "pass" else EXIT_VERDICT), result
 
 

@@ -91,8 +91,11 @@ def cmd_tolerance(args) -> int:
     from .cli_design import checked_setup, margins_line
     from .cli_design import scenario_from_args as _scenario
 
+    from hdd_core.files import plot_option, write_plot
+
     kind, values = (("delay", args.delay) if args.delay is not None else ("jitter", args.jitter_us)
                     if args.jitter_us is not None else ("drop", args.drop))
+    plot_option(args)
     scn = _scenario(args)
     if kind == "jitter" and max(values) * 1e-6 * scn.rate_hz > 50:
         raise UserError(f"--jitter-us {max(values):g}: more than 50 periods at {scn.rate_hz:g} Hz")
@@ -103,10 +106,10 @@ def cmd_tolerance(args) -> int:
         arrivals, source = load_arrivals(args.timing_from, scn)
     doc = tolerance(scn, args.controller, kind, values, setup=st, seed=args.seed, arrivals=arrivals,
                     timing_source=source)
-    if args.plot:
-        plot(doc, args.plot)
     if args.json:
         print_json(doc)
+        if args.plot:
+            write_plot(args, plot, doc)
         return EXIT_OK
     unit = {"delay": "T", "jitter": "µs", "drop": ""}[kind]
     print(f"{doc['controller']} on {scn.name}, plant {scn.plant.name}, {scn.rate_hz:.1f} Hz (T = {doc['period_us']:.2f} µs), "
@@ -143,5 +146,6 @@ def cmd_tolerance(args) -> int:
     print(f"  measured  first failing point: {_f(ff, 'g')} {unit}; last pass below it: "
           f"{_f(doc['last_pass_below_first_fail'], 'g')} {unit}")
     if args.plot:
+        write_plot(args, plot, doc)
         print(f"  plot written to {args.plot}")
     return EXIT_OK

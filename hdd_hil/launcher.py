@@ -100,6 +100,8 @@ class TelemetryOptions:
     inline: bool = False
     #: how long to wait for the recorder's end-of-stream report after the nodes exit
     report_timeout_s: float = 60.0
+    #: ``record`` may name an existing recording (else that is refused: ``--overwrite``)
+    overwrite: bool = False
 
     @property
     def recorder(self) -> bool:
@@ -235,21 +237,20 @@ def _validate_telemetry(t: TelemetryOptions) -> None:
         from telemetry.zenoh_session import read_auth_file
 
         read_auth_file(t.auth)                        # readable, 0600, user:password (UserError otherwise)
-    if t.config:
+    config = t.config or os.environ.get("ZENOH_CONFIG")   # the nodes and the recorder read the variable too
+    if config:
         from telemetry.zenoh_session import load_config_file
 
-        load_config_file(t.config, t.mode)            # a mistake in it is one line before anything starts
+        load_config_file(config, t.mode)              # a mistake in it is one line before anything starts
     check_endpoints(t.connect, True, "connect")       # syntax; named by the user, so remote is allowed
     check_endpoints(t.listen, True, "listen")
     if t.listen and not t.recorder:
         raise UserError("--zenoh-listen names the recorder's endpoints: it needs --out FILE.rrd (or --serve / "
                         "--spawn); without a recorder the nodes only connect (--zenoh-connect)")
     if t.record:
-        d = Path(t.record).expanduser().resolve().parent
-        if not d.is_dir():
-            raise UserError(f"--out {t.record}: directory {d} does not exist")
-        if Path(t.record).suffix != ".rrd":
-            raise UserError(f"--out {t.record}: expected a .rrd file name")
+        from hdd_core.files import output_file
+
+        output_file(t.record, "--out", suffixes=(".rrd",), overwrite=t.overwrite, what="recording")
 
 
 def _wildcard_to_loopback(endpoint: str) -> str:
@@ -535,12 +536,15 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
     wall = time.monotonic() - t_start
     if recorder is not None:
         report = _finish_recorder(recorder, nodes, tel, quick=interrupted is not None)
-    n_logged = None
+    n_logged = bus_log_error = None
     if req.bus_log and frames is not None:
-        with open_bus_log(req.bus_log, channel=channel_name(choice.interface, choice.channel)) as w:
-            for m in frames:
-                m.channel = None         # the writer's: the bus this run used
-                w(m)
+        try:                             # a failed write (a full disk) must not lose the run's summary
+            with open_bus_log(req.bus_log, channel=channel_name(choice.interface, choice.channel)) as w:
+                for m in frames:
+                    m.channel = None     # the writer's: the bus this run used
+                    w(m)
+        except (OSError, UserError) as exc:
+            bus_log_error = f"cannot write: {getattr(exc, 'strerror', None) or exc}"
         n_logged = len(frames)
     failures = [f"{n.name} {n.describe_exit()}" for n in nodes.values() if n.proc.returncode != 0]
     if interrupted:
@@ -581,7 +585,8 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
             logged_cmd = sum(1 for m in frames if m.arbitration_id == codec.ID_CURRENT_COMMAND)
             fr = summary["frames"]
             missing = max(0, fr["pos_sent"] - logged_pos) + max(0, fr["cmd_sent"] - logged_cmd)
-            summary["details"]["bus_log"] = {"path": str(req.bus_log), "frames": n_logged, "missing": missing}
+            summary["details"]["bus_log"] = {"path": str(req.bus_log), "frames": n_logged, "missing": missing,
+                                             "error": bus_log_error}
         if tel is not None:
             summary["telemetry"] = summarize_telemetry(tel, pc, pm, cc, cm, report, ready)
         result = RunResult(summary, scn, record, pc, pm, cc, cm, choice, n_logged, report, ready)
@@ -1059,8 +1064,12 @@ def format_table(doc: dict) -> str:
                      f"max {_f(ij['injected_us']['max'])} µs)")
     if d.get("bus_log"):
         bl = d["bus_log"]
-        lines.append(f"bus log   {bl['frames']} frames written to {bl['path']}"
-                     + (f"; {bl['missing']} servo frames MISSING (the receive buffer overflowed)" if bl["missing"] else ""))
+        if bl.get("error"):
+            lines.append(f"bus log   {bl['frames']} frames NOT written to {bl['path']}: {bl['error']}")
+        else:
+            lines.append(f"bus log   {bl['frames']} frames written to {bl['path']}"
+                         + (f"; {bl['missing']} servo frames MISSING (the receive buffer overflowed)"
+                            if bl["missing"] else ""))
     return "\n".join(lines)
 
 

@@ -50,7 +50,7 @@ def read_servo_stream(path: str | Path, data_id: int | None = None) -> dict:
     pos_k: list[int] = []
     pos_y: list[float] = []
     cmds: dict[int, float] = {}
-    stale = other = bad = 0
+    stale = other = bad = bad_pos = 0
     last_k = -1
     cmd_seq: list[tuple[int, float]] = []
     frames = list(read_bus_log(path))
@@ -70,6 +70,7 @@ def read_servo_stream(path: str | Path, data_id: int | None = None) -> dict:
             cause, k, y_m, _flags = cdc.read_position_sample(msg, last_k if last_k >= 0 else 0x7FFF)
             if cause:
                 bad += 1
+                bad_pos += 1
                 continue
             if last_k >= 0 and k <= last_k:
                 stale += 1
@@ -96,7 +97,8 @@ def read_servo_stream(path: str | Path, data_id: int | None = None) -> dict:
         else:
             cmds[j] = u
     return {"k": np.array(pos_k, dtype=np.int64), "y_m": np.array(pos_y), "commands": cmds,
-            "stale": stale, "other": other, "bad": bad, "duplicate_commands": dup}
+            "stale": stale, "other": other, "bad": bad, "bad_positions": bad_pos, "duplicate_commands": dup,
+            "data_id": cdc.data_id}
 
 
 def replay(path: str | Path, *, controller: str, scenario: str, rate_hz: float | None = None,
@@ -105,6 +107,11 @@ def replay(path: str | Path, *, controller: str, scenario: str, rate_hz: float |
     """Replay the log at ``path``; the report (keys in docs/realtime.md)."""
     stream = read_servo_stream(path, data_id)
     ks, ys, cmds = stream["k"], stream["y_m"], stream["commands"]
+    if ks.size == 0 and stream["bad_positions"]:
+        given = (f"the data ID {data_id} given (--data-id); without it the run's is found from the log's control "
+                 "frames" if data_id is not None else f"the data ID {stream['data_id']} of the log's control frames")
+        raise UserError(f"{path}: {stream['bad_positions']} PositionSample frames (id "
+                        f"0x{codec.ID_POSITION_SAMPLE:03X}), none of which checks under {given}")
     if ks.size == 0:
         raise UserError(f"{path}: no PositionSample frames (id 0x{codec.ID_POSITION_SAMPLE:03X}) in the log")
     scn = load_scenario(scenario, plant=plant, rate_hz=rate_hz, duration_s=duration_s)

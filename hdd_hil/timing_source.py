@@ -31,6 +31,7 @@ import numpy as np
 from rt_controller import timing as tm
 
 from hdd_core.errors import UserError
+from hdd_core.files import regular_file
 
 from bridge.buslog import SUFFIXES as BUS_LOG_SUFFIXES
 from bridge.buslog import is_bus_log
@@ -112,9 +113,7 @@ def arrivals_from_bus_log(path: str | Path, rate_hz: float) -> np.ndarray:
 
 def load_timing(path: str | Path, scn) -> tuple[tm.Schedule, dict]:
     """The schedule for ``scn`` from ``path`` (module doc) and a JSON-ready description."""
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"--timing-from {path}: no such file")
+    p = regular_file(path, "--timing-from")
     suffix = p.suffix.lower()
     if suffix == ".rrd":
         a, safe = arrivals_from_rrd(p, scn.rate_hz)
@@ -151,9 +150,7 @@ def _plant_records(path, p: Path, column: str):
 def load_arrivals(path: str | Path, scn) -> tuple[np.ndarray, str]:
     """Per-command arrival times (periods after the tick, ``inf``: never), ``scn.n_steps`` of
     them (a shorter file padded with the scenario's delay), for ``tolerance --timing-from``."""
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"--timing-from {path}: no such file")
+    p = regular_file(path, "--timing-from")
     suffix = p.suffix.lower()
     if suffix == ".rrd":
         a, _safe = arrivals_from_rrd(p, scn.rate_hz)

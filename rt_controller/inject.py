@@ -82,9 +82,12 @@ def parse_delay(text: str) -> DelayDist:
                 raise UserError(f"--inject-delay {text}: A must not exceed B")
             return DelayDist(text, "uniform", a, b)
     if kind == "hist" and rest:
+        from hdd_core.files import open_regular
+
         path = Path(rest)
         try:
-            lines = path.read_text().splitlines()
+            with open_regular(path, "--inject-delay hist:") as f:
+                lines = f.read(4 << 20).decode("utf-8").splitlines()
         except (OSError, UnicodeDecodeError) as exc:
             raise UserError(f"--inject-delay {text}: cannot read {path} ({exc.__class__.__name__})") from None
         vals, wts = [], []

@@ -49,7 +49,9 @@ def _port(text: str) -> int:
 def add_record_arguments(p: argparse.ArgumentParser) -> None:
     from telemetry.zenoh_session import add_cli_options
 
-    p.add_argument("--out", metavar="FILE.rrd", help="save the recording to this .rrd file")
+    p.add_argument("--out", metavar="FILE.rrd", help="save the recording to this .rrd file (an existing file is "
+                                                     "refused: --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="--out may replace an existing recording")
     p.add_argument("--serve", action="store_true",
                    help="serve a live web viewer on 127.0.0.1 (prints its address)")
     p.add_argument("--web-port", type=_port, default=None, metavar="PORT",
@@ -78,12 +80,14 @@ def cmd_record(args) -> int:
     from telemetry.recorder import Recorder, format_report, install_signal_handlers
     from telemetry.zenoh_session import open_session, session_kwargs_from_args
 
+    from hdd_core.files import output_file, writing
+
     if not (args.out or args.serve or args.spawn):
         raise UserError("record: nothing to do: give --out FILE.rrd, --serve or --spawn")
     if args.out:
-        d = os.path.dirname(os.path.abspath(args.out))
-        if not os.path.isdir(d):
-            raise UserError(f"--out {args.out}: directory {d} does not exist")
+        output_file(args.out, "--out", suffixes=(".rrd",), overwrite=args.overwrite, what="recording")
+    if args.report:
+        output_file(args.report, "--report", what="report")
     if args.expect is not None and args.expect < 1:
         raise UserError(f"--expect {args.expect}: expected a number of streams >= 1")
     from telemetry import layout
@@ -119,13 +123,15 @@ def cmd_record(args) -> int:
         if rec is not None:
             rec.close()
         session.close()
-    if args.report:
-        with open(args.report + ".tmp", "w") as f:
-            json.dump(report, f, indent=1)
-        os.replace(args.report + ".tmp", args.report)
     if args.json:
         from hdd_core.output import print_json
         print_json(report)
     else:
         print(format_report(report))
+    if args.report:                     # after the report is out: a failed write is one line
+        sys.stdout.flush()
+        with writing("--report", args.report):
+            with open(args.report + ".tmp", "w") as f:
+                json.dump(report, f, indent=1)
+            os.replace(args.report + ".tmp", args.report)
     return 0

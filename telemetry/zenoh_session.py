@@ -92,10 +92,13 @@ def read_auth_file(path: str) -> tuple[str, str, str]:
     import os
     import stat
 
+    from hdd_core.files import open_regular
+
     try:
         st = os.stat(path)
-        with open(path, encoding="utf-8") as f:
-            lines = [ln.strip() for ln in f.read(1 << 16).splitlines() if ln.strip() and not ln.startswith("#")]
+        with open_regular(path, "--zenoh-auth") as f:
+            lines = [ln.strip() for ln in f.read(1 << 16).decode("utf-8").splitlines()
+                     if ln.strip() and not ln.startswith("#")]
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"--zenoh-auth {path}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
     if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
@@ -126,6 +129,9 @@ def load_config_file(path: str, mode: str = "peer"):
     own format); the endpoints it names (None where it names none).  :class:`UserError`."""
     import zenoh
 
+    from hdd_core.files import regular_file
+
+    regular_file(path, "zenoh config")         # a FIFO would block zenoh's reader forever
     try:
         cfg = zenoh.Config.from_file(str(path))
     except zenoh.ZError as exc:
