@@ -101,9 +101,9 @@ def load_recording(path, rig: str | None = None) -> dict[str, RigData]:
     """The telemetry of ``path`` per rig, read through ``rr.server.Server``."""
     from .viewer import analytics_off_in_process
 
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"{path}: no such recording")
+    from hdd_core.files import regular_file
+
+    p = regular_file(path)                             # a FIFO or a device: one line, never a blocked read
     try:
         with open(p, "rb") as f:
             head = f.read(4)
@@ -112,14 +112,33 @@ def load_recording(path, rig: str | None = None) -> dict[str, RigData]:
     if len(head) < 4 or not head.startswith(b"RRF"):    # rerun's RRD stream header ("RRF2" for 0.2x .. 0.46)
         raise UserError(f"{path}: not a rerun recording (no RRD header: {'empty' if not head else repr(head)})")
     os.environ.setdefault("RUST_LOG", "error")         # rerun's own warnings about a damaged file: our one line
+    # rerun's and pyarrow's allocator (mimalloc) reserves address space in 1 GiB arenas: under a
+    # 4 GB address-space limit (ulimit -v) the server could start no thread and its client waited
+    # forever; 64 MiB arenas keep a review within 2 GB (read before the libraries load)
+    os.environ.setdefault("MIMALLOC_ARENA_RESERVE", "64MiB")
     analytics_off_in_process()
-    import rerun as rr
+    from hdd_core.waits import bounded
 
     rigs: dict[str, RigData] = {}
-    try:
-        server = rr.server.Server(host="127.0.0.1", datasets={"recording": [str(p)]})
-    except Exception as exc:             # not an .rrd, or an unreadable one
-        raise UserError(f"{path}: not a readable rerun recording: {exc}") from None
+    # every wait on the server is bounded and says what it waited for: a minute, and a
+    # second more per MB of recording
+    with bounded(f"{path}: reading it through rerun's recording server (in this process, on 127.0.0.1)",
+                 60.0 + p.stat().st_size / 1e6):
+        import rerun as rr
+
+        try:
+            server = rr.server.Server(host="127.0.0.1", datasets={"recording": [str(p)]})
+        except Exception as exc:             # not an .rrd, or an unreadable one
+            raise UserError(f"{path}: not a readable rerun recording: {exc}") from None
+        _read_with(server, path, rig, rigs)
+    if rig is not None and rig not in rigs:
+        raise UserError(f"{path}: no rig {rig!r} in this recording")
+    if not rigs:
+        raise UserError(f"{path}: no hdd-hil telemetry in this recording")
+    return rigs
+
+
+def _read_with(server, path, rig, rigs) -> None:
     try:
         with server:
             _read_rigs(server, rig, rigs)
@@ -129,11 +148,6 @@ def load_recording(path, rig: str | None = None) -> dict[str, RigData]:
         text = " ".join(str(exc).split())[:160]
         raise UserError(f"{path}: no hdd-hil telemetry readable in this recording ({type(exc).__name__}: {text})") \
             from None
-    if rig is not None and rig not in rigs:
-        raise UserError(f"{path}: no rig {rig!r} in this recording")
-    if not rigs:
-        raise UserError(f"{path}: no hdd-hil telemetry in this recording")
-    return rigs
 
 
 def _read_rigs(server, rig: str | None, rigs: dict) -> None:
@@ -301,6 +315,29 @@ def _gaps(rd: RigData) -> list:
     return gaps
 
 
+def _truncated(rd: RigData, meta: dict) -> list:
+    """A recording cut short (no recorder report: the recorder writes it last): per stream
+    the samples missing at its end, against its end marker's count, else the run's length
+    (``duration_s`` x ``rate_hz`` of the metadata); [] when nothing is missing."""
+    if rd.recorder is not None:
+        return []                        # the recorder's own gaps say what is missing
+    n_run = None
+    if meta.get("duration_s") and meta.get("rate_hz"):
+        n_run = int(round(float(meta["duration_s"]) * float(meta["rate_hz"])))
+    out = []
+    for (node, group), sd in sorted(rd.streams.items()):
+        expected = sd.doc.get("samples") if "samples" in sd.doc else n_run
+        have = int(sd.k[-1]) + 1 if len(sd.k) else 0
+        if expected is not None and have < int(expected):
+            out.append({"stream": f"{node}/{group}", "from_sample": have, "to_sample": int(expected),
+                        "missing_samples": int(expected) - have, "missing_blocks": None, "at_end": True,
+                        "source": "truncated"})
+    if not out and any("samples" not in sd.doc for sd in rd.streams.values()) and n_run is None:
+        out.append({"stream": "?", "from_sample": None, "to_sample": None, "missing_samples": None,
+                    "missing_blocks": None, "at_end": True, "source": "truncated"})
+    return out
+
+
 def _scenario(meta: dict):
     """The run's scenario: the TOML files it loaded (``scenario_source``, ``plant_source``)
     when they are still there, else the shipped scenario of that name."""
@@ -405,6 +442,15 @@ def analyze(rd: RigData, recording: str = "") -> dict:
     doc.setdefault("units", units)
     doc["samples"] = _samples(rd)
     doc["gaps"] = _gaps(rd)
+    cut = _truncated(rd, meta)
+    doc["truncated"] = bool(cut)
+    if cut:                              # a recording cut short has no verdict: it says so (exit 3)
+        doc["gaps"] += cut
+        known = [g for g in cut if g["missing_samples"] is not None]
+        doc["verdict"] = "incomplete"
+        doc["reason"] = ("truncated: the recording ends before the run did (no recorder report)"
+                         + (": " + ", ".join(f"{g['stream']} ends at sample {g['from_sample']} of {g['to_sample']}"
+                                             for g in known) if known else ""))
     doc["timing"] = timing_stats(rd)
     levels: dict = {}
     for _, lv, _t in rd.events:
@@ -564,6 +610,8 @@ def _settle_text(d: dict) -> str:
 
 
 def _verdict_text(d: dict) -> str:
+    if d.get("verdict") == "incomplete":
+        return f"INCOMPLETE: {d.get('reason')}"
     return "pass" if d.get("verdict") == "pass" else f"FAIL: {d.get('reason') or 'not stable'}"
 
 
@@ -638,8 +686,10 @@ def markdown(docs: list, figures: list) -> str:
         out.append(f"- {_label(d)}: {tot_rx} channel-samples received"
                    + (f" of {tot_exp} expected" if tot_exp is not None else "") + f"; {len(d['gaps'])} gap(s)")
         for g in d["gaps"][:20]:
+            what = ("the recording ends here" if g.get("source") == "truncated" else
+                    f"{g.get('missing_blocks')} block(s)" if g.get("missing_blocks") is not None else "index hole")
             out.append(f"  - gap in {g['stream']}: samples {g.get('from_sample')}..{g.get('to_sample')}, "
-                       f"{g.get('missing_blocks')} block(s), {g.get('missing_samples')} sample(s)")
+                       f"{what}, {g.get('missing_samples')} sample(s)")
         if d["events"]["count"]:
             out.append(f"  - {d['events']['count']} event(s): "
                        + ", ".join(f"{k} {v}" for k, v in sorted(d["events"]["by_level"].items())))
@@ -665,20 +715,34 @@ def write_report(docs: list, rds: list, out_dir) -> list:
 
 
 def review_main(args) -> int:
+    import sys
+
+    from hdd_core.files import output_dir, writing
     from hdd_core.output import print_json
 
+    if args.out_dir:
+        output_dir(args.out_dir, "--out-dir")          # before reading: a bad place loses nothing
     doc_a, rd_a = review_file(args.file, args.rig)
     docs, rds = [doc_a], [rd_a]
     if args.vs:
         doc_b, rd_b = review_file(args.vs, args.rig)
         docs.append(doc_b)
         rds.append(rd_b)
-    files = write_report(docs, rds, args.out_dir) if args.out_dir else []
-    status = 0 if all(d.get("verdict") == "pass" for d in docs) else 4     # a run that fails its verdict
+    verdicts = {d.get("verdict") for d in docs}
+    # 4: a run that fails its verdict; 3: a recording cut short (no verdict: the run's end is missing)
+    status = 0 if verdicts == {"pass"} else 3 if "incomplete" in verdicts else 4
+
+    def write() -> list:                               # after the result is out (a failed write: one line)
+        if not args.out_dir:
+            return []
+        sys.stdout.flush()
+        with writing("--out-dir", args.out_dir):
+            return write_report(docs, rds, args.out_dir)
     if args.json:
         print_json({"a": docs[0], "b": docs[1], "b_minus_a": diff_docs(docs[0], docs[1])} if args.vs else docs[0])
+        write()
         return status
     print(markdown(docs, []).rstrip())
-    for f in files:
+    for f in write():
         print(f"written: {f}")
     return status
