@@ -22,26 +22,20 @@ and hysteresis read them; a float of each, so the Python around it stays on plai
 There is one body, :func:`_run`, for run j of the state; :func:`step_one` calls it for a
 single plant (the real-time loop, ``simulate``) and :func:`step_batch` for every run of a
 batch (the robust run, ``tolerance``): one implementation of the math, compiled by numba
-(``cache=True``: compiled once per machine, then loaded from ``__pycache__``). Layout:
+(``cache=True``: compiled once per machine, then loaded from ``__pycache__``, or where
+:mod:`hdd_core.jit` finds a writable place). Layout:
 ``C[row, b, j]`` the coefficients (rows below), ``X[0 | 1, b, j]`` the state; a single
 plant is the batch of one (j = 0).
 """
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 
-if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
-    # numba's own switch for "run the plain Python": then numba is not even imported (its
-    # import alone takes seconds in the emulated VM guest of the SocketCAN tests)
-    def njit(*args, **_kw):
-        if len(args) == 1 and callable(args[0]):
-            return args[0]
-        return lambda f: f
-else:
-    from numba import njit
+# the project's numba (hdd_core.jit): NUMBA_DISABLE_JIT runs the plain Python without importing
+# numba; the compile cache finds a writable place (a read-only checkout of another user too)
+from hdd_core.jit import njit
 
 # rows of the coefficient array C[row, section, run]
 P11, P12, P21, P22, G1, G2, H1, H2, N0, N1, RIGID, SIGMA, OMEGA, INV_A0, S_OVER_W, INV_W = range(16)

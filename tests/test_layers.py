@@ -128,3 +128,17 @@ def test_no_import_cycles(graph):
         if v not in index:
             visit(v)
     assert not circles
+
+
+def test_only_hdd_core_jit_imports_numba():
+    """Every numba kernel compiles through ``hdd_core.jit.njit`` (the compile cache's one place,
+    issue 23: a read-only checkout of another user), so no other module imports numba."""
+    files = module_files()
+    users = []
+    for m, f in files.items():
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            if any(n == "numba" or n.startswith("numba.") for n in names):
+                users.append(m)
+    assert sorted(set(users)) == ["hdd_core.jit"], users
