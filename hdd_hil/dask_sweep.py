@@ -56,9 +56,28 @@ def parse_scheduler(text: str) -> tuple[str, object]:
                     "or local:N for a LocalCluster of N workers on this machine")
 
 
+@contextlib.contextmanager
 def local_cluster(n_workers: int, **kw):
     """A LocalCluster of ``n_workers`` worker processes (one thread each: the batch is numpy
-    arrays stepped in one thread), everything on 127.0.0.1, no dashboard."""
+    arrays stepped in one thread), everything on 127.0.0.1, no dashboard; a context manager.
+    The workers' scratch space (``dask-scratch-space/``) is a temporary directory of this
+    cluster's own, removed with it: nothing is left in the temporary directory (issue 23)."""
+    import shutil
+    import tempfile
+
+    if "local_directory" in kw:                     # the caller's own: the caller's to remove
+        with _local_cluster(n_workers, **kw) as cluster:
+            yield cluster
+        return
+    scratch = tempfile.mkdtemp(prefix="hdd-hil-dask-")
+    try:
+        with _local_cluster(n_workers, local_directory=scratch, **kw) as cluster:
+            yield cluster
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _local_cluster(n_workers: int, **kw):
     distributed = require_distributed()
     import dask
 
@@ -86,12 +105,8 @@ def client_for(text: str, **kw):
     kind, what = parse_scheduler(text)
     distributed = require_distributed()
     if kind == "local":
-        cluster = local_cluster(what, **kw)
-        try:
-            with distributed.Client(cluster) as client:
-                yield client
-        finally:
-            cluster.close()
+        with local_cluster(what, **kw) as cluster, distributed.Client(cluster) as client:
+            yield client
         return
     try:
         client = distributed.Client(what, timeout=10)
@@ -137,7 +152,11 @@ def sweep_dask(client, sweep, size: int | None = None, progress=None, on_submitt
 
     workers = len(client.scheduler_info()["workers"])
     if workers == 0:
-        client.wait_for_workers(1, timeout=30)
+        try:
+            client.wait_for_workers(1, timeout=30)
+        except (TimeoutError, OSError) as exc:        # every wait on a server bounded, saying what it waited for
+            raise UserError(f"--dask {client.scheduler.address}: no worker joined the scheduler within 30 s "
+                            f"({type(exc).__name__})") from None
         workers = len(client.scheduler_info()["workers"])
     size = size or batch_runs(sweep, workers, memory_per_worker(client))
     bl = batches(sweep.runs, size)

@@ -17,7 +17,11 @@ recording (static ``/hdd/<rig>/meta/recorder`` document) for ``hdd-hil review``.
 Stopping: when every stream that started has sent its END marker and nothing new
 arrived for ``linger_s`` (and at least ``expect_streams`` streams ended, when
 given); or after ``duration_s``; or when nothing arrived for ``timeout_s``; or on
-SIGINT / SIGTERM.
+SIGINT / SIGTERM, after draining what the run sent (issue 23: Ctrl-C reaches the whole
+process group, the recorder with the nodes, and the nodes still publish their last blocks
+and end markers while they stop): the recorder goes on until every stream that started
+has ended, or nothing arrived for :data:`DRAIN_IDLE_S`, at most :data:`DRAIN_MAX_S`; a
+second SIGINT stops it at once.
 """
 from __future__ import annotations
 
@@ -40,6 +44,10 @@ HIST_EDGES_US = np.append(np.arange(0.0, 505.0, 5.0), np.inf)   # 5 us bins to 5
 HIST_CENTERS_US = np.append(HIST_EDGES_US[:-2] + 2.5, 502.5)
 MAX_EVENTS_PER_FLUSH = 20
 FIFO_CAPACITY = 1 << 16          # messages (blocks) buffered between zenoh and the recorder
+#: after a signal: stop once nothing arrived for this long (or every stream ended) ...
+DRAIN_IDLE_S = 1.0
+#: ... and at the latest this long after it
+DRAIN_MAX_S = 10.0
 
 
 @dataclass
@@ -128,6 +136,8 @@ class Recorder:
         self.rigs: list[str] = []
         self._wake = threading.Event()
         self._stop = threading.Event()
+        self._drain_since: float | None = None    # a signal arrived: drain, then stop
+        self._drain_said = False
         self._last_rx = None
         self._last_change = None
         self.web = None
@@ -178,6 +188,14 @@ class Recorder:
         self._stop.set()
         self._wake.set()
 
+    def stop_after_drain(self) -> None:
+        """Stop once what the run sent has arrived (module doc); at once if asked twice."""
+        if self._drain_since is None:
+            self._drain_since = time.monotonic()
+            self._wake.set()
+        else:
+            self.stop()
+
     # ------------------------------------------------------------ main loop
     def run(self, *, duration_s: float | None = None, timeout_s: float | None = 10.0,
             expect_streams: int | None = None, linger_s: float = 0.5, ready=None) -> dict:
@@ -197,6 +215,16 @@ class Recorder:
             if self._stop.is_set():
                 reason = "signal"
                 break
+            if self._drain_since is not None:
+                if not self._drain_said:
+                    self._drain_said = True
+                    self.log("recorder: signal: recording what the run still sends, then stopping "
+                             "(SIGINT again: stop now)")
+                ended_all = bool(self.streams) and all(s.end is not None for s in self.streams.values())
+                quiet = now - max(self._drain_since, self._last_rx or 0.0) >= DRAIN_IDLE_S
+                if ended_all or quiet or now - self._drain_since >= DRAIN_MAX_S:
+                    reason = "signal"
+                    break
             if duration_s is not None and now - t_start >= duration_s:
                 reason = "duration"
                 break
@@ -519,8 +547,11 @@ def format_report(report: dict) -> str:
 
 
 def install_signal_handlers(recorder: Recorder) -> None:
+    """SIGINT / SIGTERM: drain, then stop (module doc); a second SIGINT: stop at once."""
     def _h(signum, frame):
-        recorder.stop()
+        if signum == signal.SIGTERM and recorder._drain_since is not None:
+            return                      # already draining (the launcher's SIGTERM after Ctrl-C)
+        recorder.stop_after_drain()
     for s in (signal.SIGINT, signal.SIGTERM):
         try:
             signal.signal(s, _h)
@@ -536,6 +567,8 @@ class RecorderProcess:
     :class:`~telemetry.Publisher` with ``wait_s`` > 0 then also waits for the
     subscription), then :meth:`wait` for the report: the recorder stops by itself
     when every stream sent its end marker (``expect_streams`` of them, if given).
+    Its ready and report files live in a temporary directory (in ``workdir``, else the
+    system's), removed once the report is read (:meth:`wait`, :meth:`stop`).
     """
 
     def __init__(self, out=None, *, serve: bool = False, spawn: bool = False, rig: str | None = None,
@@ -567,7 +600,12 @@ class RecorderProcess:
             cmd += ["--duration", str(duration_s)]
         cmd += list(zenoh_args) + list(extra_args)
         self.cmd = cmd
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr, env=env)
+        self._report: dict | None = None
+        try:
+            self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr, env=env)
+        except BaseException:
+            self._cleanup()
+            raise
 
     def wait_ready(self, timeout_s: float = 30.0) -> dict:
         """Wait until the recorder is subscribed; returns its ready document
@@ -591,8 +629,8 @@ class RecorderProcess:
         try:
             self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            self.stop()
-        return self.report()
+            return self.stop()
+        return self._final_report()
 
     def stop(self, timeout_s: float = 20.0) -> dict | None:
         """SIGTERM: the recorder flushes, closes the .rrd, writes the report."""
@@ -605,11 +643,24 @@ class RecorderProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-        return self.report()
+        return self._final_report()
 
     def report(self) -> dict | None:
+        if self._report is not None:
+            return self._report
         try:
             with open(self.report_file) as f:
                 return json.load(f)
         except (OSError, ValueError):
             return None
+
+    def _final_report(self) -> dict | None:
+        """The report of the finished recorder; its temporary directory removed."""
+        self._report = self.report()
+        self._cleanup()
+        return self._report
+
+    def _cleanup(self) -> None:
+        import shutil
+
+        shutil.rmtree(self._tmp, ignore_errors=True)

@@ -232,6 +232,10 @@ def main(argv=None) -> int:
     from hdd_core.rt import die_with_parent
 
     die_with_parent()                   # a sidecar never outlives its node
+    # Ctrl-C reaches the whole process group: the node stops on it and closes the hook, the
+    # sidecar then publishes the tail and the end markers (issue 23); it must not die first
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     argv = sys.argv[1:] if argv is None else argv
     cfg = json.loads(argv[0])
     if cfg["session"].get("auth_file"):
