@@ -517,6 +517,9 @@ class HostLocalMulticastBus(can.BusABC):
             self._close()
             raise can.CanInitializationError(f"udp_multicast {group}:{port} on loopback: {exc}") from exc
         self.channel_info = f"udp_multicast {group}:{port} (loopback, TTL 0){' ' + node if node else ''}"
+        # a received frame's channel is one word, as bridge.buslog.channel_name writes it: a
+        # candump line of python -m can.logger must stay parseable (cantools decode, issue 23)
+        self._rx_channel = f"udp_multicast:{group}:{port}"
         self._port = self._own[1]
         self._hdr: dict[int, bytes] = {}
         super().__init__(channel=f"{group}:{port}", can_filters=can_filters, **kwargs)
@@ -562,7 +565,7 @@ class HostLocalMulticastBus(can.BusABC):
                         if (ids is None or (fid & ID_MASK in ids and not fid & FLAG_EFF)) and (
                             self._fd or not fid & FLAG_FD
                         ):
-                            return (message_of(fid, data[_RAW_HDR.size:], ts or time(), self.channel_info),
+                            return (message_of(fid, data[_RAW_HDR.size:], ts or time(), self._rx_channel),
                                     already_filtered)
                 else:
                     self.malformed += 1

@@ -260,8 +260,10 @@ class Loop:
         gcs = [refine(lambda x: math.log(abs(self.L(np.array([x]))[0])), f[i], f[i + 1]) for i in cross]
         pms = []
         for fc in gcs:
+            # the angle from -1 of L on the unit circle (python-control's |PM|): a resonance that
+            # crosses near +1 is 176 deg away from -1, not a margin of -176 deg (issue 23)
             ph = math.degrees(np.angle(self.L(np.array([fc]))[0]))
-            pms.append(180.0 + ph if ph <= 0 else ph - 180.0)
+            pms.append(180.0 - abs(ph))
         # phase crossovers: L crosses the negative real axis
         im = L.imag
         pcs = []
