@@ -437,7 +437,7 @@ def _timing(kind: str, nominal: int, data: int | None, f_clock: int | None) -> A
             return can.BitTimingFd.from_sample_point(f_clock=clk, nom_bitrate=nominal,
                                                      nom_sample_point=SAMPLE_POINT_PCT, data_bitrate=data,
                                                      data_sample_point=SAMPLE_POINT_PCT)
-        except ValueError:
+        except (ValueError, OverflowError, ZeroDivisionError):   # no timing for it (an absurd rate or clock)
             continue
     return None
 

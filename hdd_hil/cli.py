@@ -308,8 +308,8 @@ def cmd_demo(args) -> int:
     runout) over ``--bus`` (default auto)."""
     from pathlib import Path
 
+    from .cli_run import check_specs, telemetry_options
     from .cli_run import cmd_demo as run_demo
-    from .cli_run import telemetry_options
 
     from rt_controller.scenario import load_scenario
 
@@ -317,6 +317,7 @@ def cmd_demo(args) -> int:
     from .cli_run import DEMO_CONTROLLER, DEMO_SCENARIO
 
     telemetry = telemetry_options(args)    # a telemetry usage error before any work
+    check_specs(args)
     out = output_dir(args.out_dir, "--out-dir")
     with writing("--out-dir", args.out_dir):
         out.mkdir(parents=True, exist_ok=True)
@@ -487,6 +488,17 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _empty_values(ap, args) -> None:
+    """An option (or argument) given as an empty string is a mistake, not "not given": one
+    line (``--dask ''`` ran a local sweep of 1000 plants, ``--gains ''`` the design's gains)."""
+    sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
+    for a in sub.choices[args.command]._actions:
+        v = getattr(args, a.dest, None)
+        if v == "" or (isinstance(v, list) and "" in v):
+            name = a.option_strings[0] if a.option_strings else a.metavar or a.dest
+            raise UserError(f"{name}: an empty value; give one, or leave the option out")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
@@ -494,6 +506,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.print_help()
         return 2
     try:
+        _empty_values(ap, args)
         return int(args.func(args) or 0)
     except UserError as exc:
         for line in str(exc).splitlines() or [""]:      # several mistakes of a file: one line each

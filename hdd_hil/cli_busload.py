@@ -40,7 +40,10 @@ def register(sub) -> None:
     p.add_argument("--rate", type=_positive, required=True, metavar="HZ", help="servo rate (samples per second)")
     p.add_argument("--wire", required=True, metavar="SPEC",
                    help="can:BITRATE (classic, e.g. can:1000000) or canfd:NOMINAL:DATA (e.g. canfd:1000000:8000000)")
-    p.add_argument("--f-clock", type=int, metavar="HZ",
+    from hdd_core.limits import Range, option
+
+    p.add_argument("--f-clock", type=option(Range(1_000_000, 1_000_000_000, "Hz", "a CAN controller's clock",
+                                                  integer=True)), metavar="HZ",
                    help="CAN controller clock for python-can's bit timing (default: the first of 80, 40, 20, "
                         "16, 24, 8 MHz that has one); the frame times do not depend on it")
     p.add_argument("--samples", type=_count, metavar="N",

@@ -128,7 +128,7 @@ def telemetry_options(args):
 
     from .launcher import TelemetryOptions
 
-    named = bool(args.zenoh_connect or args.zenoh_listen or args.zenoh_port is not None or args.rig
+    named = bool(args.zenoh_connect or args.zenoh_listen or args.zenoh_port is not None or args.rig is not None
                  or args.telemetry_inline or args.zenoh_auth or args.zenoh_config)
     want = bool(args.record or args.serve or args.spawn or args.telemetry)
     if args.overwrite and not args.record:
@@ -142,7 +142,7 @@ def telemetry_options(args):
         raise UserError("--web-port needs --serve")
     if not 0 <= args.telemetry_wait <= 600:
         raise UserError(f"--telemetry-wait {args.telemetry_wait:g}: expected 0 .. 600 s")
-    opts = TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=args.rig or DEFAULT_RIG,
+    opts = TelemetryOptions(record=args.record, serve=args.serve, spawn=args.spawn, rig=DEFAULT_RIG if args.rig is None else args.rig,
                             connect=list(args.zenoh_connect or []), listen=list(args.zenoh_listen or []),
                             port=args.zenoh_port, mode=args.zenoh_mode, web_port=args.web_port, auth=args.zenoh_auth,
                             config=args.zenoh_config, overwrite=args.overwrite,
@@ -152,6 +152,20 @@ def telemetry_options(args):
     return opts
 
 
+def check_specs(args) -> None:
+    """``--bus`` (and ``--wire``, ``--inject-delay`` where the command has them) parsed: a
+    mistake is one line before any work (they are used only when the processes start)."""
+    from bridge.bus import parse_bus_spec
+
+    parse_bus_spec(getattr(args, "bus", None) or "auto")
+    if getattr(args, "wire", None):
+        from bridge.wire import parse_wire
+        parse_wire(args.wire)
+    if getattr(args, "inject_delay", None):
+        from rt_controller.inject import parse_delay
+        parse_delay(args.inject_delay)
+
+
 def _request(args):
     from rt_controller.scenario import load_scenario
 
@@ -159,6 +173,7 @@ def _request(args):
     from .launcher import RunRequest
 
     telemetry = telemetry_options(args)
+    check_specs(args)                                  # the bus, wire and delay specs: before any work
     if args.bus_log:                                   # every output path before any work
         from bridge.buslog import log_format
         from hdd_core.files import output_file

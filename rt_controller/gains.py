@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,6 +49,8 @@ KEYS = {"adaptive": {"k1", "k_s", "gamma", "theta0", "velocity", "robust", "k2",
         "filters": {"designed", "lowpass_hz", "notch"}}
 NOTCH_KEYS = {"f_hz", "width_hz", "depth_db"}
 
+#: the gains that are arrays (of 4: theta = [J, B, A_f, d_n]); every other gain is a number
+ARRAYS = ("adaptive.gamma", "adaptive.theta0")
 _POS = dict(lo_open=True)
 #: The physical range of every number a gains file may give (issue 23), checked where the
 #: file is read (:func:`load_gains_file`): generous (about 1e3 beyond any designed or printed
@@ -84,7 +87,7 @@ def load_gains_file(name_or_path: str) -> Table:
     p = Path(name_or_path)
     if p.suffix != ".toml" and "/" not in name_or_path:
         cand = GAINS_DIR / f"{name_or_path}.toml"
-        if not cand.exists():
+        if not os.path.exists(cand):
             raise UserError(f"--gains {name_or_path!r}: no such file or shipped gains set "
                             f"(shipped: {', '.join(gains_names())})")
         p = cand
@@ -105,10 +108,10 @@ def load_gains_file(name_or_path: str) -> Table:
                     raise n.error(key, f"unknown key: a notch has {', '.join(sorted(NOTCH_KEYS))}")
     t.with_ranges(RANGES)               # the notches' numbers are read (and ranged) by _filters
     for sec, body in t.data.items():    # every number here: its type, finiteness and range
-        for key, v in body.items():
+        for key in body:
             if f"{sec}.{key}" in RANGES:
                 tbl = t.table(sec)
-                tbl.floats(key) if isinstance(v, list) else tbl.float(key)
+                tbl.floats(key, length=4) if f"{sec}.{key}" in ARRAYS else tbl.float(key)
     return t
 
 

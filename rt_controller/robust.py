@@ -31,6 +31,7 @@ batches, in one process or on Dask, is hdd_hil.sweep (docs/robust-dask.md).
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -165,7 +166,7 @@ def resolve_perturbation_path(name_or_path: str) -> Path:
     if p.suffix == ".toml" or "/" in name_or_path:
         return p
     cand = PERTURB_DIR / f"{name_or_path}.toml"
-    if not cand.exists():
+    if not os.path.exists(cand):
         shipped = ", ".join(sorted(q.stem for q in PERTURB_DIR.glob("*.toml")))
         raise UserError(f"perturbation {name_or_path!r}: no such file or shipped perturbation file (shipped: {shipped})")
     return cand

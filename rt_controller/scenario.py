@@ -23,6 +23,7 @@ a fraction 3.5486160397445e-4 is the 0.5 mA of Set 2 there exactly (docs/decisio
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -134,7 +135,7 @@ def resolve_scenario_path(name_or_path: str) -> Path:
     if p.suffix == ".toml" or "/" in name_or_path:
         return p
     cand = SCENARIO_DIR / f"{name_or_path}.toml"
-    if not cand.exists():
+    if not os.path.exists(cand):          # os.path: False for a name too long, not OSError
         raise UserError(f"scenario {name_or_path!r}: no such file or shipped scenario "
                         f"(shipped: {', '.join(scenario_names())})")
     return cand

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import cmath
 import math
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -335,7 +336,7 @@ class PlantSpec:
 def resolve_plant_path(name_or_path: str | Path) -> Path:
     """A path as given, or the name of a shipped plant (``idcarc_paper``)."""
     p = Path(name_or_path)
-    if p.exists() or p.suffix == ".toml" or "/" in str(name_or_path):
+    if os.path.exists(p) or p.suffix == ".toml" or "/" in str(name_or_path):
         return p
     return PLANT_DIR / f"{name_or_path}.toml"
 
@@ -534,7 +535,9 @@ def _modal_blocks(lin: Table, unit_gain: float):
         f = m.float("freq_hz", nonnegative=True)
         z = m.float("zeta", ranged=False)
         kappa = m.float("kappa")
-        if z < 0:
+        if m.was_bad("freq_hz") or m.was_bad("zeta"):
+            pass                          # reported; the stand-ins would only contradict each other
+        elif z < 0 and f > 0:
             m.problem("zeta", f"negative damping {z:g}: the mode would be unstable")
         elif f > 0 and z == 0:
             m.problem("zeta", "undamped resonance: a mode with freq_hz > 0 needs zeta > 0")
@@ -542,7 +545,7 @@ def _modal_blocks(lin: Table, unit_gain: float):
             m.problem("zeta", f"zeta = {z:g}: an overdamped mode (two real poles) is not supported; 0 < zeta < 1")
         elif f > 0 and not m.in_range("zeta", z):
             z = ZETA.clip(z)
-        if f == 0 and z != 0:
+        elif f == 0 and z != 0:
             m.problem("zeta", "the rigid-body mode (freq_hz = 0) takes zeta = 0 (a viscous pole: [friction] viscous)")
         if f == 0:
             n_rigid += 1
@@ -756,8 +759,8 @@ def _design_model(d: Table, given: dict, blocks, friction: Friction, current_lim
     if not theta_min[0] > 0:
         d.problem("theta_min", "theta_min[0] (J) must be > 0: the projection must keep J^ positive")
     for i, (v, what) in enumerate(((J, "J"), (B, "B"), (0.0, "A_f^(0) = 0"), (0.0, "d_n^(0) = 0"))):
-        if what in ("J", "B") and what not in vals or theta_min[i] > theta_max[i]:
-            continue                                   # not known, or the bounds wrong already
+        if what in ("J", "B") and (what not in vals or d.was_bad(what)) or theta_min[i] > theta_max[i]:
+            continue                                   # not known, wrong (reported), or the bounds wrong already
         if not theta_min[i] <= v <= theta_max[i]:
             src = "fitted" if what in fitted else "given"
             d.problem("theta_min" if v < theta_min[i] else "theta_max",

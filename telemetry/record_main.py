@@ -91,7 +91,7 @@ def cmd_record(args) -> int:
     if args.expect is not None and args.expect < 1:
         raise UserError(f"--expect {args.expect}: expected a number of streams >= 1")
     from telemetry import layout
-    if args.rig:
+    if args.rig is not None:
         try:
             layout.check_name("rig", args.rig)
         except ValueError as exc:

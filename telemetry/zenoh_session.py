@@ -242,13 +242,16 @@ def close_session(session, linger_s: float = 0.2) -> None:
 
 def add_cli_options(parser) -> None:
     """``--zenoh-connect``, ``--zenoh-listen``, ``--zenoh-port``, ``--zenoh-mode``."""
+    from hdd_core.limits import Range, option
+
     g = parser.add_argument_group("zenoh (telemetry network; loopback only unless you name endpoints)")
     g.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append",
                    help="connect to this endpoint (repeatable), e.g. tcp/192.0.2.7:7447; replaces the default "
                         f"tcp/127.0.0.1:{DEFAULT_PORT}")
     g.add_argument("--zenoh-listen", metavar="ENDPOINT", action="append",
                    help="listen on this endpoint (repeatable); replaces the loopback default")
-    g.add_argument("--zenoh-port", metavar="PORT", type=int, default=DEFAULT_PORT,
+    g.add_argument("--zenoh-port", metavar="PORT", type=option(Range(1, 65535, "", "a TCP port", integer=True)),
+                   default=DEFAULT_PORT,
                    help=f"the local hub port of the loopback defaults (default {DEFAULT_PORT})")
     g.add_argument("--zenoh-mode", choices=MODES, default="peer", help="zenoh session mode (default peer)")
     g.add_argument("--zenoh-auth", metavar="FILE", default=None,
