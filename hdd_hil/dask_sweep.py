@@ -91,11 +91,14 @@ def _local_cluster(n_workers: int, **kw):
     # the global one, so a ``dask.config.set`` block would be gone by the first restart).
     with dask.config.set(WORKER_CONFIG):
         worker_config = {"distributed": copy.deepcopy(dask.config.get("distributed"))}
-    return distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                                    host="127.0.0.1", scheduler_port=0, dashboard_address=None,
-                                    worker_dashboard_address=None, protocol="tcp://",
-                                    scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
-                                    config=worker_config, **kw)
+    # the scheduler's scratch space too (it takes dask's temporary-directory, not local_directory)
+    tmp = {"temporary-directory": kw["local_directory"]} if kw.get("local_directory") else {}
+    with dask.config.set(tmp):
+        return distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                                        host="127.0.0.1", scheduler_port=0, dashboard_address=None,
+                                        worker_dashboard_address=None, protocol="tcp://",
+                                        scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
+                                        config=worker_config, **kw)
 
 
 @contextlib.contextmanager

@@ -106,10 +106,11 @@ def _open(session, session_kwargs):
 class PlantHook(_BlockHook):
     """Publishes ``plant`` and ``timing`` from ``rt_plant.emulator.PlantRecords``."""
 
-    def __init__(self, rec, node_meta: dict, *, session, own_session, rig, scenario, block, meta, wait_s):
+    def __init__(self, rec, node_meta: dict, *, session, own_session, rig, scenario, block, meta, wait_s,
+                 block_when_full: bool = False):
         self.rec = rec
         pub = Publisher(session, rig, "plant", {"plant": None, "timing": None}, block=block,
-                        period=scenario.dt, meta=_meta(scenario, meta), wait_s=wait_s)
+                        period=scenario.dt, meta=_meta(scenario, meta), wait_s=wait_s, block_when_full=block_when_full)
         super().__init__(session, own_session, pub)
         self.w_plant, self.w_timing = pub.writer("plant"), pub.writer("timing")
         self.misses = 0.0
@@ -152,13 +153,14 @@ class ControllerHook(_BlockHook):
     receive; ``tick_lateness``, ``round_trip`` and ``deadline_misses`` are the
     plant's to measure (NaN here)."""
 
-    def __init__(self, rec, node_meta: dict, *, session, own_session, rig, scenario, block, meta, wait_s):
+    def __init__(self, rec, node_meta: dict, *, session, own_session, rig, scenario, block, meta, wait_s,
+                 block_when_full: bool = False):
         self.rec = rec
         m = dict(meta or {})
         if node_meta.get("controller"):
             m.setdefault("controller", node_meta["controller"])
         pub = Publisher(session, rig, "controller", {"controller": None, "timing": None}, block=block,
-                        period=scenario.dt, meta=_meta(scenario, m), wait_s=wait_s)
+                        period=scenario.dt, meta=_meta(scenario, m), wait_s=wait_s, block_when_full=block_when_full)
         super().__init__(session, own_session, pub)
         self.w_ctrl, self.w_timing = pub.writer("controller"), pub.writer("timing")
         traj, dt, n = scenario.trajectory(), scenario.dt, rec.n

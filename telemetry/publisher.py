@@ -27,7 +27,8 @@ consecutive within a block: when ``k`` is not the previous ``k + 1`` the
 partial block is sent first and a new one starts at ``k``.  A zenoh error is
 counted (``put_errors``), never raised into the loop; zenoh's congestion
 control is DROP, so a slow network loses blocks (the recorder reports them as
-gaps) instead of blocking the loop.
+gaps) instead of blocking the loop (a sidecar, which no loop waits for, publishes
+with BLOCK: ``block_when_full``).
 
 Cost accounting: each ``record`` call adds its own duration (two reads of the
 project clock, ``time.monotonic_ns``, included) to ``GroupWriter.ns``, the
@@ -216,11 +217,14 @@ class Publisher:
     accepted (standard groups).  ``period``: the servo period [s].  ``block``:
     samples per message (default: about 5 ms of samples).  ``wait_s``: wait up
     to this long for a subscriber on every group before sending the START
-    messages (0: do not wait).
+    messages (0: do not wait).  ``block_when_full``: zenoh's congestion control BLOCK for
+    the blocks too (a sidecar, which no servo loop waits for: its burst of blocks at the
+    end of a run must not be dropped); the default DROP never blocks the loop that sends.
     """
 
     def __init__(self, session, rig: str, node: str, groups, block: int | None = None, *,
-                 period: float, meta: dict | None = None, wait_s: float = 0.0, measure: bool = True):
+                 period: float, meta: dict | None = None, wait_s: float = 0.0, measure: bool = True,
+                 block_when_full: bool = False):
         self.rig = layout.check_name("rig", rig)
         self.node = layout.check_name("node", node)
         if not (period > 0):
@@ -255,7 +259,8 @@ class Publisher:
             if session is not None:
                 import zenoh
                 zp = session.declare_publisher(layout.key_expr(self.rig, self.node, name),
-                                               congestion_control=zenoh.CongestionControl.DROP,
+                                               congestion_control=zenoh.CongestionControl.BLOCK
+                                               if block_when_full else zenoh.CongestionControl.DROP,
                                                encoding=layout.zenoh_encoding())
                 self._zpubs.append(zp)
             self._writers[name] = GroupWriter(self, name, chans, units, gid, self.block, self.period, zp, measure)

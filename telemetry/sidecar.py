@@ -267,7 +267,8 @@ def main(argv=None) -> int:
     session, own = _open(None, cfg["session"])
     hook = cls(rec, dict(cfg.get("node_meta") or {}), session=session, own_session=own, rig=cfg["rig"],
                scenario=scn, block=cfg.get("block") or default_block(scn.rate_hz), meta=cfg.get("meta") or {},
-               wait_s=float(cfg.get("wait_s") or 0.0))
+               wait_s=float(cfg.get("wait_s") or 0.0),
+               block_when_full=True)       # no loop waits for the sidecar: its blocks are never dropped
     out = sys.stdout
     out.write(json.dumps({"ready": {"matched": hook.pub.matched, "pid": os.getpid(), "nice": os.nice(0),
                                     "cpus": sorted(os.sched_getaffinity(0)), "block": hook.block}}) + "\n")

@@ -289,17 +289,23 @@ def test_review_options(recording, opts, says) -> None:
 def test_another_user_of_a_read_only_checkout_runs_a_plant(tmp_path) -> None:
     """nobody, no home: numba can write neither the checkout's __pycache__ nor ~/.cache; the
     kernels' cache goes to $TMPDIR/hdd-hil-numba-<uid> (it died in `cannot cache function`)."""
-    tmp = tmp_path / "tmp"
-    tmp.mkdir()
-    tmp.chmod(0o777)
-    env = {"PATH": "/usr/bin:/bin", "HOME": "/nonexistent", "TMPDIR": str(tmp), "LANG": "C.UTF-8"}
-    r = subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"] + HDD_HIL
-                       + ["simulate", "--controller", "arc", "--scenario", "set1", "--duration", "0.005", "--json"],
-                       capture_output=True, text=True, timeout=600, env=env)
-    assert r.returncode in (0, 4) and "Traceback" not in r.stderr, r.stderr[-3000:]
-    cache = tmp / "hdd-hil-numba-65534"
-    assert cache.is_dir() and (cache.stat().st_mode & 0o777) == 0o700
-    assert list(cache.rglob("*.nbi")), list(cache.rglob("*"))
+    import tempfile
+
+    from conftest import SYSTEM_TMP
+
+    tmp = Path(tempfile.mkdtemp(prefix="hdd-hil-nobody-", dir=SYSTEM_TMP))   # pytest's own are root's alone
+    try:
+        tmp.chmod(0o777)
+        env = {"PATH": "/usr/bin:/bin", "HOME": "/nonexistent", "TMPDIR": str(tmp), "LANG": "C.UTF-8"}
+        r = subprocess.run(["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"] + HDD_HIL
+                           + ["simulate", "--controller", "arc", "--scenario", "set1", "--duration", "0.005", "--json"],
+                           capture_output=True, text=True, timeout=600, env=env)
+        assert r.returncode in (0, 4) and "Traceback" not in r.stderr, r.stderr[-3000:]
+        cache = tmp / "hdd-hil-numba-65534"
+        assert cache.is_dir() and (cache.stat().st_mode & 0o777) == 0o700
+        assert list(cache.rglob("*.nbi")), list(cache.rglob("*"))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def test_no_writable_numba_cache_says_which_directory(monkeypatch) -> None:
@@ -334,7 +340,7 @@ def test_ctrl_c_to_the_process_group_keeps_every_recorded_sample(tmp_path) -> No
             break                                # a loaded machine: the nodes were still warming up
     assert rc == 3 and doc["outcome"]["status"] == "interrupted" and "SIGINT" in doc["outcome"]["reason"], doc["outcome"]
     tm = doc["telemetry"]
-    assert tm["complete"] is True and tm["gaps"] == 0, tm["streams"]
+    assert tm["complete"] is True and tm["gaps"] == 0, (tm["complete"], tm["gaps"], tm["recorder"], tm["streams"])
     for key, st in tm["streams"].items():
         assert st["received_samples"] == st["expected_samples"] > 0, (key, st)
     from telemetry.review import load_recording
