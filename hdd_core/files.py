@@ -45,7 +45,7 @@ def regular_file(path, what: str | None = None) -> Path:
     try:
         st = os.stat(p)
     except FileNotFoundError:
-        raise UserError(f"{_label(path, what)}: file not found") from None
+        raise UserError(f"{_label(path, what)}: cannot read: file not found") from None
     except OSError as exc:
         raise UserError(f"{_label(path, what)}: cannot read: {exc.strerror or exc}") from None
     if not stat.S_ISREG(st.st_mode):
@@ -61,7 +61,7 @@ def open_regular(path, what: str | None = None):
     try:
         fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
-        raise UserError(f"{_label(path, what)}: file not found") from None
+        raise UserError(f"{_label(path, what)}: cannot read: file not found") from None
     except IsADirectoryError:
         raise UserError(f"{_label(path, what)}: is a directory, expected a regular file") from None
     except OSError as exc:

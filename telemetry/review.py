@@ -103,6 +103,8 @@ def load_recording(path, rig: str | None = None) -> dict[str, RigData]:
 
     from hdd_core.files import regular_file
 
+    if not os.path.exists(path):
+        raise UserError(f"{path}: no such recording")
     p = regular_file(path)                             # a FIFO or a device: one line, never a blocked read
     try:
         with open(p, "rb") as f:

@@ -72,8 +72,10 @@ def test_margins_equal_python_control(setups, key):
     low = [20 * np.log10(g) for g in gm if np.isfinite(g) and 0 < g < 1]
     if low:
         assert m.lower_gain_margin_db == pytest.approx(max(low), abs=0.1)
-    # the phase margin: the smallest over the gain crossovers
-    pms = [((p + 180) % 360) - 180 for p in pm if np.isfinite(p)]
+    # the phase margin: the smallest over the gain crossovers of the angle from -1, python-control's
+    # |PM| (its margin() takes "the smallest in the absolute sense"; issue 23: a crossing at +69 deg
+    # of the stable paper-500hz IDCARC loop is 111 deg from -1, not a margin of -111 deg)
+    pms = [abs(((p + 180) % 360) - 180) for p in pm if np.isfinite(p)]
     assert m.phase_margin_deg == pytest.approx(min(pms), abs=0.5)
     assert m.crossover_hz == pytest.approx(min(wgc), rel=2e-3)
     # the stability margin: min |1 + L| = 1 / |S|max
