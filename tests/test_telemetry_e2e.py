@@ -139,7 +139,7 @@ def test_dropped_blocks_are_reported_as_gaps(tmp_path):
 REVIEW_KEYS = {"controller", "scenario", "plant", "verdict", "stable", "reason", "diverged_at_s", "checks", "seed",
                "rate_hz", "clamps", "indices", "pes", "settle_time_s",
                "units", "samples", "samples_analysed", "gaps", "timing", "events", "analysis", "recording", "rig",
-               "complete"}
+               "complete", "truncated"}
 
 
 def test_review_json_keys_are_stable(runs):
