@@ -1,5 +1,6 @@
-"""Shared by the issue-23 tests (tests/test_edges.py, tests/test_edges_fuzz.py): the CLI in
-this process under an alarm, the one-line-exit-2 check, a bus log, places of every wrong
+"""Shared by the tests of bad input (tests/test_edges.py, tests/test_edges_fuzz.py,
+tests/test_strict_input.py, tests/test_run_record.py): the CLI in this process under an
+alarm, the one-line-exit-2 check, a file with one edit, a bus log, places of every wrong
 kind, free loopback ports."""
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import io
 import re
 import signal
 import socket
+import sys
 import time
 from pathlib import Path
 
@@ -15,6 +17,18 @@ from hdd_hil.cli import main
 
 #: a call that has not returned by then hangs (the alarm fails it)
 LIMIT_S = 30.0
+_SCRIPT = Path(sys.executable).parent / "hdd-hil"
+#: the command as a user runs it (a process of its own)
+HDD_HIL = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "hdd_hil"]
+
+
+def edited(tmp_path: Path, src: Path, old: str, new: str, name: str | None = None) -> Path:
+    """``src`` with one textual edit (``old`` must occur once), written into ``tmp_path``."""
+    text = src.read_text()
+    assert text.count(old) == 1, f"fixture out of date: {old!r}"
+    out = tmp_path / (name or src.name)
+    out.write_text(text.replace(old, new))
+    return out
 
 
 class Hung(Exception):

@@ -6,7 +6,6 @@ limit, leftovers in the temporary directory.
 from __future__ import annotations
 
 import json
-import math
 import os
 import resource
 import shutil
@@ -24,19 +23,9 @@ from hdd_core.errors import UserError
 from rt_plant.spec import PLANT_DIR
 from rt_controller.scenario import SCENARIO_DIR
 
-from edge_support import _bus_log, cli, free_port, own_bus, refused
+from edge_support import HDD_HIL, _bus_log, cli, edited, free_port, own_bus, refused
 
 TESTS = Path(__file__).resolve().parent
-_SCRIPT = Path(sys.executable).parent / "hdd-hil"
-HDD_HIL = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "hdd_hil"]
-
-
-def edited(tmp_path: Path, src: Path, old: str, new: str, name: str | None = None) -> Path:
-    text = src.read_text()
-    assert text.count(old) == 1, f"fixture out of date: {old!r}"
-    out = tmp_path / (name or src.name)
-    out.write_text(text.replace(old, new))
-    return out
 
 
 # ----------------------------------------------------------------------------- the examples

@@ -12,15 +12,10 @@ the work prints the result first, then one line.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import errno
-import io
 import json
 import math
 import os
-import re
-import signal
-import time
 import tomllib
 from pathlib import Path
 
@@ -28,7 +23,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from edge_support import LIMIT_S, WRONG_KINDS, _bus_log, cli, refused, wrong_kind
+from edge_support import WRONG_KINDS, _bus_log, cli, refused, wrong_kind
 from hdd_core.limits import Range
 from hdd_hil.cli import build_parser
 from rt_controller import gains as gains_mod

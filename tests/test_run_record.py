@@ -26,19 +26,12 @@ from telemetry import layout
 from telemetry.recorder import RecorderProcess
 from telemetry.review import INDEX_KEYS, PES_KEYS, load_recording, review_file
 
-GROUP = "239.74.163.2"
 STREAMS = ["controller/controller", "controller/timing", "plant/plant", "plant/timing"]
 N_SIGNALS = sum(len(layout.GROUPS[g][1]) for g in ("plant", "controller")) + 2 * len(layout.GROUPS["timing"][1])
 
 
-def _free_port(kind=socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _bus() -> str:
-    return f"udp_multicast:{GROUP}:{_free_port()}"
+from edge_support import free_port as _free_port  # noqa: E402
+from edge_support import own_bus as _bus  # noqa: E402
 
 
 def _zport() -> str:

@@ -17,16 +17,7 @@ from rt_controller.gains import GAINS_DIR, load_gains_file as load_gains
 from rt_controller.scenario import SCENARIO_DIR, load_scenario
 from rt_plant.spec import PLANT_DIR, load_plant
 
-_SCRIPT = Path(sys.executable).parent / "hdd-hil"
-HDD_HIL = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "hdd_hil"]
-
-
-def edited(tmp_path: Path, src: Path, old: str, new: str, name: str | None = None) -> Path:
-    text = src.read_text()
-    assert text.count(old) == 1, f"fixture out of date: {old!r}"
-    out = tmp_path / (name or src.name)
-    out.write_text(text.replace(old, new))
-    return out
+from edge_support import HDD_HIL, edited  # noqa: E402
 
 
 def one_line_exit_2(args: list[str]) -> str:
