@@ -68,7 +68,7 @@ RANGES = {
     "idcarc.k": Range(0.0, 1e6, "s"),
     "msc.alpha": Range(0.0, 1.0, "", **_POS, hi_open=True),
     "msc.accel_fraction": Range(0.0, 1.0, "", "a fraction of the current limit", **_POS),
-    "msc.w_n": Range(0.0, 1e6, "rad/s", **_POS),
+    "msc.w_n": Range(1.0, 1e6, "rad/s", "the linear region's natural frequency"),
     "msc.k_s": Range(0.0, 1e6, "A/(m/s)", **_POS),
     "msc.k1": Range(0.0, 1e7, "1/s", **_POS),
     "msc.k_i": Range(0.0, 1e7, "1/s"),
