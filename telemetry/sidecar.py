@@ -232,6 +232,10 @@ def main(argv=None) -> int:
     from hdd_core.rt import die_with_parent
 
     die_with_parent()                   # a sidecar never outlives its node
+    # Ctrl-C reaches the whole process group: the node stops on it and closes the hook, the
+    # sidecar then publishes the tail and the end markers (issue 23); it must not die first
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     argv = sys.argv[1:] if argv is None else argv
     cfg = json.loads(argv[0])
     if cfg["session"].get("auth_file"):
@@ -263,7 +267,8 @@ def main(argv=None) -> int:
     session, own = _open(None, cfg["session"])
     hook = cls(rec, dict(cfg.get("node_meta") or {}), session=session, own_session=own, rig=cfg["rig"],
                scenario=scn, block=cfg.get("block") or default_block(scn.rate_hz), meta=cfg.get("meta") or {},
-               wait_s=float(cfg.get("wait_s") or 0.0))
+               wait_s=float(cfg.get("wait_s") or 0.0),
+               block_when_full=True)       # no loop waits for the sidecar: its blocks are never dropped
     out = sys.stdout
     out.write(json.dumps({"ready": {"matched": hook.pub.matched, "pid": os.getpid(), "nice": os.nice(0),
                                     "cpus": sorted(os.sched_getaffinity(0)), "block": hook.block}}) + "\n")

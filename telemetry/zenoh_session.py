@@ -92,10 +92,13 @@ def read_auth_file(path: str) -> tuple[str, str, str]:
     import os
     import stat
 
+    from hdd_core.files import open_regular
+
     try:
         st = os.stat(path)
-        with open(path, encoding="utf-8") as f:
-            lines = [ln.strip() for ln in f.read(1 << 16).splitlines() if ln.strip() and not ln.startswith("#")]
+        with open_regular(path, "--zenoh-auth") as f:
+            lines = [ln.strip() for ln in f.read(1 << 16).decode("utf-8").splitlines()
+                     if ln.strip() and not ln.startswith("#")]
     except (OSError, UnicodeDecodeError) as exc:
         raise UserError(f"--zenoh-auth {path}: cannot read: {getattr(exc, 'strerror', None) or exc}") from None
     if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
@@ -126,6 +129,9 @@ def load_config_file(path: str, mode: str = "peer"):
     own format); the endpoints it names (None where it names none).  :class:`UserError`."""
     import zenoh
 
+    from hdd_core.files import regular_file
+
+    regular_file(path, "zenoh config")         # a FIFO would block zenoh's reader forever
     try:
         cfg = zenoh.Config.from_file(str(path))
     except zenoh.ZError as exc:
@@ -236,13 +242,16 @@ def close_session(session, linger_s: float = 0.2) -> None:
 
 def add_cli_options(parser) -> None:
     """``--zenoh-connect``, ``--zenoh-listen``, ``--zenoh-port``, ``--zenoh-mode``."""
+    from hdd_core.limits import Range, option
+
     g = parser.add_argument_group("zenoh (telemetry network; loopback only unless you name endpoints)")
     g.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append",
                    help="connect to this endpoint (repeatable), e.g. tcp/192.0.2.7:7447; replaces the default "
                         f"tcp/127.0.0.1:{DEFAULT_PORT}")
     g.add_argument("--zenoh-listen", metavar="ENDPOINT", action="append",
                    help="listen on this endpoint (repeatable); replaces the loopback default")
-    g.add_argument("--zenoh-port", metavar="PORT", type=int, default=DEFAULT_PORT,
+    g.add_argument("--zenoh-port", metavar="PORT", type=option(Range(1, 65535, "", "a TCP port", integer=True)),
+                   default=DEFAULT_PORT,
                    help=f"the local hub port of the loopback defaults (default {DEFAULT_PORT})")
     g.add_argument("--zenoh-mode", choices=MODES, default="peer", help="zenoh session mode (default peer)")
     g.add_argument("--zenoh-auth", metavar="FILE", default=None,
