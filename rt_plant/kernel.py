@@ -25,6 +25,12 @@ batch (the robust run, ``tolerance``): one implementation of the math, compiled 
 (``cache=True``: compiled once per machine, then loaded from ``__pycache__``). Layout:
 ``C[row, b, j]`` the coefficients (rows below), ``X[0 | 1, b, j]`` the state; a single
 plant is the batch of one (j = 0).
+
+The whole period of :meth:`rt_plant.plant.Plant.step` (the forces, the friction and
+hysteresis, this update, the measurement) is compiled too, as the per-run body
+:func:`_plant_run` / :func:`_measure` with the entry points :func:`plant_step` (one plant)
+and :func:`plant_step_batch` (every run of a batch); the fused closed loop
+(:mod:`rt_controller.fused`) steps the same body.
 """
 from __future__ import annotations
 
@@ -171,3 +177,191 @@ def nrro_block(CN, Z, noise, base, out):
                     Z[1, i, j] = c
                 acc = acc + CN[i, 6] * a + CN[i, 7] * c
             out[t, j] = acc
+
+
+# ----------------------------------------------------------------------------- the whole step
+# :meth:`rt_plant.plant.Plant.step` compiled: the forces at the tick (force events and noise,
+# hysteresis, viscous and Coulomb friction with the Karnopp stick band, a pivot spring's
+# hold), the linear update (:func:`_run`), the Dahl update and the measurement of the next
+# tick. The equations are :mod:`rt_plant.plant`'s (its module doc); this is their one
+# implementation, for one plant, a batch and the fused closed loop of
+# :mod:`rt_controller.fused`.
+#
+# Per-run rows of W[row, run] (parameters, then the state the step carries):
+VISC, COUL, VBAND, RV, RV1, KSPR, HFC, HNSIG, ILIM, U_OLD, F_HYS, Y, Y_R, STUCK = range(14)
+W_ROWS = 14
+# G[...]: what every run shares (flags 0.0 / 1.0, the tick, tables at the offsets given)
+(G_DT, G_TAU, G_TAUC, G_RB, G_SPRING, G_RV1_ON, G_HYST, G_RUNOUT, G_K, G_T, G_HORIZON, G_NRRO_BASE,
+ G_ROW_SENSOR, G_ROW_FORCE, G_ROW_NRRO, G_RRO_N, G_RRO_OFF, G_N_HARM, G_HARM_OFF, G_W_S, G_N_EV,
+ G_EV_OFF) = range(22)
+G_HEAD = 22
+
+
+@njit(cache=True, inline="always")
+def _force_at(G, t):
+    """The force events' sum at t (rt_plant.disturbance.force_at): rows (t_on, amplitude, t_off)."""
+    d = 0.0
+    o = int(G[G_EV_OFF])
+    for i in range(int(G[G_N_EV])):
+        if G[o + 3 * i] <= t < G[o + 3 * i + 2]:
+            d += G[o + 3 * i + 1]
+    return d
+
+
+@njit(cache=True, inline="always")
+def _rro_at(G, k, t):
+    """The RRO at tick k (time t): the tabulated revolution, or the harmonics' sum."""
+    n = int(G[G_RRO_N])
+    if n > 0:
+        return G[int(G[G_RRO_OFF]) + k % n]
+    rro = 0.0
+    o = int(G[G_HARM_OFF])
+    w_s = G[G_W_S]
+    for i in range(int(G[G_N_HARM])):
+        rro += G[o + 3 * i + 1] * math.sin(G[o + 3 * i] * w_s * t + G[o + 3 * i + 2])
+    return rro
+
+
+@njit(cache=True, inline="always")
+def _plant_run(C, X, W, G, j, u, tau, tau_c, split, f_d):
+    """Run j's period: ``u`` (clipped to the amplifier limit here) switching at ``tau``
+    (``tau_c`` = 1 - tau; ``split``: H from the poles at (1 - tau) T, else the table's), the
+    force disturbance ``f_d`` held over it. Returns the true position after the period."""
+    dt = G[G_DT]
+    rb = int(G[G_RB])
+    ilim = W[ILIM, j]
+    u_new = -ilim if u < -ilim else ilim if u > ilim else u
+    u_old = W[U_OLD, j]
+    x1r = X[0, rb, j]
+    v = W[RV, j] * X[1, rb, j]                                  # the rigid-body velocity
+    if G[G_RV1_ON] != 0.0:
+        v = v + W[RV1, j] * x1r
+    F_hys = W[F_HYS, j]
+    F_v = W[VISC, j] * v
+    applied = u_old * tau + u_new * tau_c + f_d - F_hys - F_v
+    A_f = W[COUL, j]
+    slow = abs(v) < W[VBAND, j]
+    if G[G_SPRING] != 0.0:      # a pivot spring: its force -alpha0 x1 acts on the pivot too
+        hold = W[KSPR, j] * x1r
+        net = applied - hold
+        stuck = slow and abs(net) <= A_f                        # Karnopp: the pivot sticks
+        F_c = A_f * math.copysign(1.0, net if slow else v)
+        on = 0.0 if stuck else 1.0
+        w = (u_old + f_d - F_hys - F_v - F_c) * on + hold * (1.0 if stuck else 0.0)
+    else:
+        stuck = slow and abs(applied) <= A_f                    # Karnopp: the pivot sticks
+        F_c = A_f * math.copysign(1.0, applied if slow else v)  # A_f Sign(y'), eq. (1)
+        on = 0.0 if stuck else 1.0
+        w = (u_old + f_d - F_hys - F_v - F_c) * on              # eq. (1) input, A
+    du = (u_new - u_old) * on
+    y, y_r, _ = _run(C, X, j, w, du, on, rb, tau_c * dt, split)
+    if G[G_HYST] != 0.0:        # Dahl model, exact over this period's rigid-body displacement
+        fc = W[HFC, j]
+        dx = y_r - W[Y_R, j]
+        s_fc = math.copysign(fc, dx)
+        W[F_HYS, j] = s_fc + (F_hys - s_fc) * math.exp(W[HNSIG, j] * abs(dx) / fc)
+        W[Y_R, j] = y_r
+    W[STUCK, j] = 1.0 if stuck else 0.0
+    W[Y, j] = y
+    W[U_OLD, j] = u_new
+    return y
+
+
+@njit(cache=True, inline="always")
+def _measure(N, G, j, k, t, y):
+    """(y_m, rro, nrro, noise) at tick k (time t) for the true position y: y_m = y + RRO +
+    NRRO + sensor noise (the NRRO from its table, row ``G_ROW_NRRO``, from tick G_NRRO_BASE)."""
+    rro = _rro_at(G, k, t)
+    nrro = 0.0
+    r = int(G[G_ROW_NRRO])
+    if r >= 0:
+        nrro = N[r, k - int(G[G_NRRO_BASE]), j]
+    noise = 0.0
+    r = int(G[G_ROW_SENSOR])
+    if r >= 0:
+        noise = N[r, k % int(G[G_HORIZON]), j]
+    if G[G_RUNOUT] != 0.0:
+        return y + rro + nrro + noise, rro, nrro, noise
+    return y + noise, rro, nrro, noise
+
+
+@njit(cache=True, inline="always")
+def _force(N, G, j, k, t):
+    """F_d over period k: the force events at its tick plus the force noise of the period."""
+    f_d = _force_at(G, t) if G[G_N_EV] > 0 else 0.0
+    r = int(G[G_ROW_FORCE])
+    if r >= 0:
+        f_d = f_d + N[r, k % int(G[G_HORIZON]), j]
+    return f_d
+
+
+@njit(cache=True)
+def plant_step(C, X, W, N, G, u, tau):
+    """One plant (run 0): the period of tick G[G_K] with the command ``u`` arriving at
+    ``tau`` (NaN: the fixed fraction, H from the table); advances the tick and returns the
+    sample of the next one, (y, y_m, rro, nrro, f_d, noise)."""
+    k = int(G[G_K])
+    t = G[G_T]
+    f_d = _force(N, G, 0, k, t)
+    if tau != tau or tau == G[G_TAU]:
+        y = _plant_run(C, X, W, G, 0, u, G[G_TAU], G[G_TAUC], False, f_d)
+    else:
+        y = _plant_run(C, X, W, G, 0, u, tau, 1.0 - tau, True, f_d)
+    k += 1
+    t = k * G[G_DT]
+    G[G_K] = k
+    G[G_T] = t
+    y_m, rro, nrro, noise = _measure(N, G, 0, k, t, y)
+    return y, y_m, rro, nrro, f_d, noise
+
+
+@njit(cache=True)
+def plant_step_batch(C, X, W, N, G, u, tau, split, out):
+    """Every run j of a batch: ``u[j]`` at ``tau[j]`` (``split`` False: every run at the fixed
+    fraction, ``tau`` unused); writes out[0..4, j] = y, y_m, nrro, f_d, noise of the next tick
+    and returns its RRO (the same for every run)."""
+    k = int(G[G_K])
+    t = G[G_T]
+    k1 = k + 1
+    t1 = k1 * G[G_DT]
+    rro = 0.0
+    for j in range(X.shape[2]):
+        f_d = _force(N, G, j, k, t)
+        if split:
+            y = _plant_run(C, X, W, G, j, u[j], tau[j], 1.0 - tau[j], True, f_d)
+        else:
+            y = _plant_run(C, X, W, G, j, u[j], G[G_TAU], G[G_TAUC], False, f_d)
+        y_m, rro, nrro, noise = _measure(N, G, j, k1, t1, y)
+        out[0, j] = y
+        out[1, j] = y_m
+        out[2, j] = nrro
+        out[3, j] = f_d
+        out[4, j] = noise
+    G[G_K] = k1
+    G[G_T] = t1
+    return rro
+
+
+@njit(cache=True)
+def measure_one(N, G, y):
+    """The sample (y_m, rro, nrro, noise) of one plant at tick G[G_K] for the position y."""
+    k = int(G[G_K])
+    return _measure(N, G, 0, k, G[G_T], y)
+
+
+@njit(cache=True)
+def measure_batch(N, G, y, out):
+    """The sample of every run at tick G[G_K]: out[0..4, j] = y, y_m, nrro, f_d (0), noise;
+    returns the RRO."""
+    k = int(G[G_K])
+    rro = 0.0
+    for j in range(out.shape[1]):
+        y_m, rro, nrro, noise = _measure(N, G, j, k, G[G_T], y[j])
+        out[0, j] = y[j]
+        out[1, j] = y_m
+        out[2, j] = nrro
+        out[3, j] = 0.0
+        out[4, j] = noise
+    if out.shape[1] == 0:
+        rro = _rro_at(G, k, G[G_T])
+    return rro

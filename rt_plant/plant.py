@@ -37,15 +37,17 @@ Mathematics (eq. (1) of the paper, the linear part replaced by the identified mo
   -alpha0 x1 (current-equivalent) and a stuck pivot gets the input alpha0 x1 that holds
   it (x1'' = 0), which is 0 for a rigid body (docs/decisions.md D17).
 
-Generic over its numeric state. The same :meth:`Plant.step` runs on plain floats (one
-plant, for the real-time loop) and on numpy arrays of shape (n_runs,) (a batch of
-perturbed plants stepped together, for the robust verification and the tolerance
-curves): the numeric operations come from ``self._ops`` (:mod:`hdd_core.ops`); there is no
-second, batched copy of the math. The linear update (every section, the split-period
-term, the outputs) is one compiled kernel, :mod:`rt_plant.kernel`, whose per-run body
-serves the single plant (run 0 of a batch of one) and every run of a batch. State layout:
-``x1``, ``x2`` are (sections,) arrays for one plant, (sections, runs) for a batch (views
-of the kernel's state ``X``).
+Generic over its numeric state. The same :meth:`Plant.step` serves one plant (plain
+floats in and out, for the real-time loop) and a batch of perturbed plants stepped
+together (numpy arrays of shape (n_runs,), for the robust verification and the tolerance
+curves). The whole period (the forces, the linear update of every section with the
+split-period term, the Dahl update, the measurement) is one compiled function,
+:func:`rt_plant.kernel.plant_step` (one plant) and :func:`rt_plant.kernel.plant_step_batch`
+(every run), both the same per-run body that the fused closed loop of
+:mod:`rt_controller.fused` steps: there is no second copy of the math. State layout
+(:mod:`rt_plant.kernel`): ``x1``, ``x2`` are (sections,) arrays for one plant, (sections,
+runs) for a batch (views of the kernel's state ``X``); the per-run parameters and scalar
+state are the rows of ``W`` (``u_old``, ``F_hys``, ``y``, ``y_r``, ``stuck`` read them).
 
 The arrival fraction ``tau`` of :meth:`Plant.step`: ``None`` (the fixed
 ``delay_fraction``: H from the table), a float (one plant: H evaluated for it), or for a
@@ -55,7 +57,6 @@ stepped with that run's value.
 from __future__ import annotations
 
 import math
-from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,7 +65,7 @@ from hdd_core.ops import ARRAY_OPS, FLOAT_OPS
 
 from . import kernel
 from .delay import CommandDelay, split_delay
-from .disturbance import Disturbance, force_at, nrro_filters
+from .disturbance import Disturbance, nrro_filters
 from .linear import gamma, zoh
 from .spec import PlantSpec, pivot_index
 
@@ -161,7 +162,7 @@ class Plant:
         H1, H2 = gamma(a0, a1, (1.0 - self._tau_fixed) * self.dt)
         conv = self._convert
         self._P = (P11, P12, P21, P22)
-        self._G = (G1, G2)
+        self._Gam = (G1, G2)
         self._c = [(conv(np.broadcast_to(p.n0[b], self._shape())),
                     conv(np.broadcast_to(p.n1[b], self._shape()))) for b in range(nb)]
         # the kernel's coefficients C[row, section, run] and state X[0|1, section, run]
@@ -171,33 +172,31 @@ class Plant:
         n0s = np.array([np.broadcast_to(v, self._shape()) for v in p.n0], float)
         n1s = np.array([np.broadcast_to(v, self._shape()) for v in p.n1], float)
         self._C = kernel.coefficients(col(a0), col(a1), col(n0s), col(n1s), [col(v) for v in self._P],
-                                      [col(v) for v in self._G], [col(H1), col(H2)])
+                                      [col(v) for v in self._Gam], [col(H1), col(H2)])
         self._X = np.zeros((2, nb, runs))
-        # constant operands of step() (ops.const: 0-d arrays for a batch, see hdd_core.ops)
-        c = self._ops.const
-        self._tau = (c(self._tau_fixed), c(1.0 - self._tau_fixed))
-        self._zero, self._one = c(0.0), c(1.0)
-        self._ilim_neg = -p.current_limit
-        self._neg_sigma = -p.hyst_sigma
         rb = p.rigid
         n0r, n1r = self._c[rb]
         # rigid-body velocity y_r' = n0 x2 + n1 x2', x2' = -alpha1 x2 (+ w, not counted);
-        # a pivot spring: x2' = -alpha0 x1 - alpha1 x2 + w, its -n1 alpha0 x1 part in _rv1
+        # a pivot spring: x2' = -alpha0 x1 - alpha1 x2 + w, its -n1 alpha0 x1 part in rv1
         self._rv = n0r - n1r * conv(np.broadcast_to(p.alpha1[rb], self._shape()))
         a0r = conv(np.broadcast_to(p.alpha0[rb], self._shape()))
         self._spring = bool(np.any(np.asarray(p.alpha0[rb]) != 0.0))
-        self._k_spring = a0r                       # alpha0 of the pivot: its force is -alpha0 x1
-        self._rv1 = -n1r * a0r
-        self._rv1_on = self._spring and bool(np.any(np.asarray(n1r) != 0.0))
+        rv1 = -n1r * a0r
+        rv1_on = self._spring and bool(np.any(np.asarray(n1r) != 0.0))
         # Karnopp stick band: at least the velocity change that A_f makes in one period
         # (|n0_r| A_f T), else a plain Sign(v) would reverse v every sample (chatter).
-        self._v_band = np.maximum(p.stick_velocity, np.abs(n0r) * np.asarray(p.coulomb) * self.dt)
-        self._v_band = float(self._v_band) if self.n_runs is None else np.broadcast_to(self._v_band, self._shape()).copy()
+        v_band = np.maximum(p.stick_velocity, np.abs(n0r) * np.asarray(p.coulomb) * self.dt)
+        # the per-run rows of the compiled step (kernel.W_ROWS: parameters, then its state)
+        W = np.zeros((kernel.W_ROWS, runs))
+        for row, v in ((kernel.VISC, p.viscous), (kernel.COUL, p.coulomb), (kernel.VBAND, v_band),
+                       (kernel.RV, self._rv), (kernel.RV1, rv1), (kernel.KSPR, a0r), (kernel.HFC, p.hyst_fc),
+                       (kernel.HNSIG, -np.asarray(p.hyst_sigma, float)), (kernel.ILIM, p.current_limit)):
+            W[row] = np.broadcast_to(np.asarray(v, float), (runs,))
+        self._W = W
         # NRRO shaping filters (kernel.nrro_block): their output does not depend on the
         # plant, so it is computed for a horizon of ticks at reset (and on for the next one)
         self._nrro = nrro_filters(self.dist.nrro, self.dt)
         self._CN = np.array(self._nrro, float).reshape(len(self._nrro), 8)
-        self._force = self.dist.force
         self._hyst = bool(np.any(np.asarray(p.hyst_fc) > 0))
         if self._hyst and not np.all(np.asarray(p.hyst_fc) > 0):
             raise ValueError("hysteresis f_c must be > 0 for every plant of a batch, or 0 for all")
@@ -207,10 +206,26 @@ class Plant:
         # one revolution is tabulated (same formula, phase k mod N), else evaluated per sample.
         spr = 1.0 / (spec.spindle_hz * self.dt)
         self._rro_n = int(round(spr)) if self._rro and abs(spr - round(spr)) < 1e-9 else 0
-        self._rro_table = array("d", [sum(a * math.sin(h * 2.0 * math.pi * j / self._rro_n + ph)
-                                          for h, a, ph in self._rro) for j in range(self._rro_n)]) \
-            if self._rro_n else None
+        self._rro_table = [sum(a * math.sin(h * 2.0 * math.pi * j / self._rro_n + ph) for h, a, ph in self._rro)
+                           for j in range(self._rro_n)]
         self._runout = bool(self._rro or self._nrro)      # else rro = nrro = 0 in y_m
+        # what every run shares (kernel.G_*): flags, the tick, the RRO and the force events
+        ev = [v for e in self.dist.force for v in (e.t_on, e.amplitude_a, e.t_off)]
+        harm = [v for h in self._rro for v in h]
+        G = np.zeros(kernel.G_HEAD + len(self._rro_table) + len(harm) + len(ev))
+        G[kernel.G_DT], G[kernel.G_TAU], G[kernel.G_TAUC] = self.dt, self._tau_fixed, 1.0 - self._tau_fixed
+        G[kernel.G_RB], G[kernel.G_SPRING], G[kernel.G_RV1_ON] = rb, self._spring, rv1_on
+        G[kernel.G_HYST], G[kernel.G_RUNOUT], G[kernel.G_HORIZON] = self._hyst, self._runout, self.horizon
+        o = kernel.G_HEAD
+        G[kernel.G_RRO_N], G[kernel.G_RRO_OFF] = self._rro_n, o
+        G[o:o + self._rro_n] = self._rro_table
+        o += self._rro_n
+        G[kernel.G_N_HARM], G[kernel.G_HARM_OFF], G[kernel.G_W_S] = len(self._rro), o, self._w_s
+        G[o:o + len(harm)] = harm
+        o += len(harm)
+        G[kernel.G_N_EV], G[kernel.G_EV_OFF] = len(self.dist.force), o
+        G[o:o + len(ev)] = ev
+        self._G = G
         self.reset(0)
 
     # ------------------------------------------------------------------ helpers
@@ -220,20 +235,17 @@ class Plant:
     def _convert(self, v):
         return float(v) if self.n_runs is None else np.array(v, dtype=float)
 
-    def _zeros(self):
-        return 0.0 if self.n_runs is None else np.zeros(self.n_runs)
-
-    def _normals(self, seeds, scale: float | None = None) -> object:
-        """Normals (times ``scale``) for k = 0 .. horizon-1: an ``array('d')`` or a
-        (horizon, n) array."""
+    def _normals(self, seeds, out, scale: float | None = None) -> None:
+        """Normals (times ``scale``) for k = 0 .. horizon-1 into ``out`` (horizon, runs)."""
         if self.n_runs is None:
             v = np.random.default_rng(seeds).standard_normal(self.horizon)
-            return array("d", v if scale is None else scale * v)
+            out[:, 0] = v if scale is None else scale * v
+            return
         cols = [np.random.default_rng(s).standard_normal(self.horizon) for s in seeds]
         v = np.stack(cols, axis=1)
         if scale is not None:
             v *= scale
-        return v
+        out[...] = v
 
     # ------------------------------------------------------------------ public
     def reset(self, seed=0):
@@ -250,143 +262,105 @@ class Plant:
             if len(seeds) != self.n_runs:
                 raise ValueError(f"{len(seeds)} seeds for {self.n_runs} runs")
             seeds_of = lambda i: [np.random.SeedSequence([int(s), i]) for s in seeds]  # noqa: E731
-        sigma_n = self.dist.sensor_noise_m
-        # sensor noise n[k] = sigma_n * (unit normal k), m
-        self.noise_sensor = None if sigma_n <= 0 else \
-            self._normals(seeds_of(0), scale=sigma_n)
-        # force noise f_n[k] = sigma_f * (unit normal k), A: stream 1000 (independent of
-        # the number of NRRO filters)
-        sigma_f = self.dist.force_noise_a
-        self.noise_force = None if sigma_f <= 0 else self._normals(seeds_of(FORCE_NOISE_STREAM), scale=sigma_f)
         runs = 1 if self.n_runs is None else self.n_runs
         nf = len(self._nrro)
+        sigma_n = self.dist.sensor_noise_m
+        sigma_f = self.dist.force_noise_a
+        # the per-tick tables of the compiled step, N[row, tick, run]: the sensor noise, the
+        # force noise and the NRRO, those present (a row index of -1 in G: absent)
+        rows = [r for r, on in (("sensor", sigma_n > 0), ("force", sigma_f > 0), ("nrro", nf > 0)) if on]
+        G = self._G
+        for name, g in (("sensor", kernel.G_ROW_SENSOR), ("force", kernel.G_ROW_FORCE), ("nrro", kernel.G_ROW_NRRO)):
+            G[g] = rows.index(name) if name in rows else -1
+        self._N = N = np.zeros((len(rows), self.horizon, runs))
+        # sensor noise n[k] = sigma_n * (unit normal k), m
+        if sigma_n > 0:
+            self._normals(seeds_of(0), N[rows.index("sensor")], scale=sigma_n)
+        # force noise f_n[k] = sigma_f * (unit normal k), A: stream 1000 (independent of
+        # the number of NRRO filters)
+        if sigma_f > 0:
+            self._normals(seeds_of(FORCE_NOISE_STREAM), N[rows.index("force")], scale=sigma_f)
         self.noise_nrro = np.empty((nf, self.horizon, runs))
         for i in range(nf):
-            self.noise_nrro[i] = np.asarray(self._normals(seeds_of(1 + i))).reshape(self.horizon, runs)
+            self._normals(seeds_of(1 + i), self.noise_nrro[i])
         self._nrro_Z = np.zeros((2, nf, runs))
         self._nrro_base = 0
-        self._nrro_out = np.zeros((self.horizon if nf else 0, runs))
+        G[kernel.G_NRRO_BASE] = 0
         if nf:
+            self._nrro_out = N[rows.index("nrro")]
             kernel.nrro_block(self._CN, self._nrro_Z, self.noise_nrro, 0, self._nrro_out)
-        # one plant: a memoryview reads plain floats out of the table
-        self._nrro_tab = memoryview(self._nrro_out.reshape(-1)) if self.n_runs is None else self._nrro_out
-        z = self._zeros
         self._X[...] = 0.0
         if self.n_runs is None:      # views of the kernel's state: section b is x1[b]
             self.x1, self.x2 = self._X[0, :, 0], self._X[1, :, 0]
         else:                        # sections stacked: row b is section b, a column per run
             self.x1, self.x2 = self._X[0], self._X[1]
-        self._x2r = z()              # the rigid-body section's velocity state (the kernel's x2_r)
-        self.u_old = z()
+        self._W[kernel.U_OLD:] = 0.0
         if self._fifo is not None:
             self._fifo.reset()
-        self.F_hys = z()
-        self.y = z()
-        self.y_r = z()
-        self.stuck = False if self.n_runs is None else np.zeros(self.n_runs, bool)
-        self.k = 0
-        self.t = 0.0
-        return self._measure(z())
+        G[kernel.G_K] = 0
+        G[kernel.G_T] = 0.0
+        if self.n_runs is None:
+            y_m, rro, nrro, noise = kernel.measure_one(N, G, 0.0)
+            return 0.0, y_m, rro, nrro, 0.0, noise
+        out = np.empty((5, runs))
+        rro = kernel.measure_batch(N, G, self._W[kernel.Y], out)
+        return out[0], out[1], rro, out[2], out[3], out[4]
 
-    def _measure(self, f_d):
-        """The measurement at the current tick: (y, y_m, rro, nrro, f_d, noise)."""
-        t, k = self.t, self.k % self.horizon
-        if self._rro_table is not None:
-            rro = self._rro_table[self.k % self._rro_n]
-        else:
-            rro = 0.0
-            for h, a, ph in self._rro:
-                rro += a * math.sin(h * self._w_s * t + ph)
-        nrro = 0.0
-        if self._nrro:
-            i = self.k - self._nrro_base
-            if i >= self.horizon:           # past the table: the next horizon of ticks
-                self._nrro_base += self.horizon
-                kernel.nrro_block(self._CN, self._nrro_Z, self.noise_nrro, self._nrro_base, self._nrro_out)
-                i -= self.horizon
-            nrro = self._nrro_tab[i]
-            if self.n_runs is not None:
-                nrro = nrro.copy()          # the table is reused for the next horizon
-        noise = self.noise_sensor[k] if self.noise_sensor is not None else 0.0
-        y = self.y
-        if self._runout:
-            return y, y + rro + nrro + noise, rro, nrro, f_d, noise
-        return y, y + noise, rro, nrro, f_d, noise          # rro = nrro = 0: the same y_m
+    # the tick, the time and the state the compiled step carries (kernel.W rows)
+    @property
+    def k(self) -> int:
+        return int(self._G[kernel.G_K])
+
+    @property
+    def t(self) -> float:
+        return float(self._G[kernel.G_T])
+
+    def _row(self, row: int):
+        return float(self._W[row, 0]) if self.n_runs is None else self._W[row].copy()
+
+    u_old = property(lambda self: self._row(kernel.U_OLD), doc="the command in force [A]")
+    F_hys = property(lambda self: self._row(kernel.F_HYS), doc="the pivot hysteresis force [A]")
+    y = property(lambda self: self._row(kernel.Y), doc="the true head position [m]")
+    y_r = property(lambda self: self._row(kernel.Y_R), doc="the rigid body's position at the last Dahl update")
+
+    @property
+    def stuck(self):
+        """Whether the pivot stuck in the last period (a bool per run for a batch)."""
+        s = self._W[kernel.STUCK] != 0.0
+        return bool(s[0]) if self.n_runs is None else s
+
+    def _next_nrro_block(self) -> None:
+        """Past the NRRO table: the next horizon of ticks (the filters' state carries on)."""
+        if self._nrro and self.k + 1 - self._nrro_base >= self.horizon:
+            self._nrro_base += self.horizon
+            self._G[kernel.G_NRRO_BASE] = self._nrro_base
+            kernel.nrro_block(self._CN, self._nrro_Z, self.noise_nrro, self._nrro_base, self._nrro_out)
 
     def step(self, u, tau=None):
-        """Advance one period; ``u`` arrives at ``tau * dt`` after the tick. See class doc."""
-        ops = self._ops
-        p = self.params
-        dt = self.dt
+        """Advance one period; ``u`` arrives at ``tau * dt`` after the tick. See class doc.
+
+        The whole period is one compiled call (:func:`rt_plant.kernel.plant_step`: the
+        equations of the module doc); a plant with an input delay files the command in its
+        ring first (:mod:`rt_plant.delay`) and steps with the switch of this period."""
         fifo = self._fifo
         if fifo is not None:        # the input delay: the switch of this period, and when
-            fifo.push(self.k, ops.clip(u, self._ilim_neg, p.current_limit), tau)
-            u, tau = fifo.pop(self.k)
+            lim = self.params.current_limit
+            k = self.k
+            fifo.push(k, self._ops.clip(u, -lim, lim), tau)
+            u, tau = fifo.pop(k)
             if u is None:           # nothing switches in this period: hold
                 u, tau = self.u_old, None
-        if tau is None or (tau == self._tau_fixed if self.n_runs is None
-                           else bool(np.all(tau == self._tau_fixed))):
-            tau, tau_c = self._tau                                  # tau, 1 - tau
-            split, s_h = False, self._zero                          # H(delay_fraction): the table's
-        else:                   # H((1 - tau) T) for this step's arrival (per run in a batch)
-            if self.n_runs is not None:
-                tau = np.broadcast_to(np.asarray(tau, float), (self.n_runs,))
-            tau_c = 1.0 - tau
-            split, s_h = True, tau_c * dt
-        u_new = ops.clip(u, self._ilim_neg, p.current_limit)
-        u_old = self.u_old
-        f_d = force_at(self._force, self.t) if self._force else 0.0
-        if self.noise_force is not None:
-            f_d = f_d + self.noise_force[self.k % self.horizon]
-        rb = p.rigid
-        # forces at the tick, held over the period; v = rigid-body velocity
-        x1 = self.x1
-        v = self._rv * self._x2r
-        if self._rv1_on:
-            v = v + self._rv1 * x1[rb]
-        F_hys = self.F_hys
-        F_v = p.viscous * v
-        applied = u_old * tau + u_new * tau_c + f_d - F_hys - F_v
-        A_f = p.coulomb
-        slow = abs(v) < self._v_band
-        if self._spring:            # a pivot spring: its force -alpha0 x1 acts on the pivot too
-            hold = self._k_spring * x1[rb]
-            net = applied - hold
-            stuck = slow & (abs(net) <= A_f)                        # Karnopp: pivot sticks
-            F_c = A_f * ops.copysign(self._one, ops.where(slow, net, v))
-            on = self._one - stuck
-            w = (u_old + f_d - F_hys - F_v - F_c) * on + hold * stuck   # stuck: the input that holds it
-        else:
-            stuck = slow & (abs(applied) <= A_f)                    # Karnopp: pivot sticks
-            F_c = A_f * ops.copysign(self._one, ops.where(slow, applied, v))   # A_f Sign(y'), eq. (1)
-            on = self._one - stuck
-            w = (u_old + f_d - F_hys - F_v - F_c) * on              # eq. (1) input, A
-        du = (u_new - u_old) * on
-        self.stuck = stuck
-        # exact ZOH update of every section with the split-period term (kernel.py, after
-        # the stuck reset x2_r *= on); y = the sum of the sections' outputs n0 x1 + n1 x2,
-        # y_r the rigid-body section's
+        if self._nrro:
+            self._next_nrro_block()
         if self.n_runs is None:
-            y, y_r, self._x2r = kernel.step_one(self._C, self._X, w, du, on, rb, s_h, split)
-        else:
-            n = self.n_runs
-            y, y_r = np.empty(n), np.empty(n)
-            arr = _run_array
-            kernel.step_batch(self._C, self._X, arr(w, n), arr(du, n), arr(on, n), rb,
-                              arr(s_h, n) if split else y, split, y, y_r)
-            self._x2r = self._X[1, rb]
-        if self._hyst:   # Dahl model, exact over this period's rigid-body displacement dx
-            fc = p.hyst_fc
-            dx = y_r - self.y_r
-            # F <- s f_c + (F - s f_c) exp(-sigma |dx| / f_c), s = sgn(dx)
-            s_fc = ops.copysign(fc, dx)
-            self.F_hys = s_fc + (F_hys - s_fc) * ops.exp(self._neg_sigma * abs(dx) / fc)
-            self.y_r = y_r
-        self.y = y
-        self.u_old = u_new
-        self.k += 1
-        self.t = self.k * dt
-        return self._measure(f_d)
+            return kernel.plant_step(self._C, self._X, self._W, self._N, self._G, u, math.nan if tau is None else tau)
+        n = self.n_runs
+        split = not (tau is None or bool(np.all(tau == self._tau_fixed)))
+        arr = _run_array
+        out = np.empty((5, n))
+        rro = kernel.plant_step_batch(self._C, self._X, self._W, self._N, self._G, arr(u, n),
+                                      arr(tau, n) if split else out[0], split, out)
+        return out[0], out[1], rro, out[2], out[3], out[4]
 
     # ------------------------------------------------------------------ analysis
     def discrete_response(self, f_hz) -> np.ndarray:
