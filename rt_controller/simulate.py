@@ -29,10 +29,10 @@ from bridge.codec import CURRENT_LSB_A, INT32_MAX, INT32_MIN, POSITION_LSB_M, qu
 from hdd_core.errors import UserError
 from rt_plant.plant import Plant, PlantParams
 
-from .arc import ARC, DCARC, IDCARC
 from .gains import controller_setup
 from .indices import pes_statistics, performance_indices
-from .msc import MSC
+from . import fused
+from .kernels import REF_YD, compiled, reference_controller
 from .scenario import Scenario
 from .verdict import RULES as VERDICT
 from .verdict import judge
@@ -69,18 +69,13 @@ def make_controller(name: str, scn: Scenario, trajectory, gains=None, n_runs: in
                     robust: str | None = None, setup=None):
     """The controller ``name`` for ``scn``, with the gains and command filter of
     :func:`rt_controller.gains.controller_setup` (designed for the scenario's nominal
-    plant; ``gains``: a gains file's overrides). ``setup``: an already made setup."""
-    st = setup or controller_setup(name, scn, gains)
-    spec = scn.plant
-    if st.controller == "msc":
-        return MSC(st.gains, spec.design, trajectory, scn.dt, spec.current_limit, spec.track_pitch_m,
-                   n_runs=n_runs, filters=st.sections)
-    g = st.gains
-    if robust:
-        g = type(g)(**{**g.__dict__, "robust": robust})
-    cls = {"arc": ARC, "dcarc": DCARC, "idcarc": IDCARC}[st.controller]
-    return cls(g, scn.nominal_plant.design, trajectory, scn.dt, spec.current_limit, n_runs=n_runs,
-               lead_s=st.lead_s, filters=st.sections)
+    plant; ``gains``: a gains file's overrides). ``setup``: an already made setup.
+
+    One loop (``n_runs`` None): the law compiled (:class:`rt_controller.kernels.CompiledLaw`,
+    what the real-time node and ``simulate`` step); a batch: the readable class on arrays."""
+    ref = reference_controller(name, scn, trajectory, n_runs=n_runs, robust=robust,
+                               setup=setup or controller_setup(name, scn, gains))
+    return ref if n_runs is not None else compiled(ref)
 
 
 def design_summary(dsg) -> dict:
@@ -122,15 +117,22 @@ class Record:
 
 def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, gains=None,
                     robust: str | None = None, params: PlantParams | None = None,
-                    seeds=None, progress=None, full_record: bool = True, setup=None, timing=None) -> Record:
+                    seeds=None, progress=None, full_record: bool = True, setup=None, timing=None,
+                    fused_loop: bool = True) -> Record:
     """Simulate ``controller`` on ``scn``; a batch when ``params.n_runs`` is set.
 
     ``full_record=False`` keeps only what the indices need (y_m, u; the other columns
-    are read-only zeros, allocating nothing): the robust run's choice, a third faster
-    for 1000 runs. ``timing``: a :class:`rt_controller.timing.Schedule` of the commands
-    (module doc), of the batch's shape, at least as long as the run.
+    are read-only zeros, allocating nothing): the robust run's choice. Such a batch runs in
+    the fused compiled loop (:mod:`rt_controller.fused`: every run bit for bit this loop's
+    single run of its plant and seed) unless ``fused_loop=False`` (the readable batch: the
+    classes of rt_controller.arc / msc on arrays, the batched ``Plant.step``). ``timing``: a
+    :class:`rt_controller.timing.Schedule` of the commands (module doc), of the batch's
+    shape, at least as long as the run.
     """
     n_runs = params.n_runs if params is not None else None
+    if n_runs is not None and not full_record and fused_loop and fused.supported(scn, timing):
+        return _run_fused(scn, controller, params, seeds, robust, setup or controller_setup(controller, scn, gains),
+                          timing, progress, scn.seed if seed is None else seed)
     traj = scn.trajectory()
     plant = Plant(scn.plant, scn.dt, scn.disturbance, params=params, delay_fraction=scn.delay_fraction,
                   horizon=scn.n_steps + 2)
@@ -228,6 +230,29 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
                   meta={"controller": ctrl.name, "scenario": scn.name, "seed": seed,
                         "rate_hz": scn.rate_hz, "delay_fraction": scn.delay_fraction,
                         "trajectory_end_s": traj.end_s, "design": design_summary(setup.design)})
+
+
+def _run_fused(scn: Scenario, controller: str, params: PlantParams, seeds, robust, setup, timing, progress,
+               seed) -> Record:
+    """The batch in the fused loop (rt_controller.fused); its Record as the readable path's
+    with ``full_record=False`` (y_m and u are (n, runs) views of the runs-major arrays)."""
+    n_runs, n = params.n_runs, scn.n_steps
+    if timing is not None and (timing.n < n or timing.runs != n_runs):
+        raise UserError(f"command timing ({timing.source}): {timing.n} periods x {timing.runs or 1} runs, "
+                        f"the run needs {n} x {n_runs}")
+    seeds = list(seeds) if seeds is not None else [int(seed) + j for j in range(n_runs)]
+    fb = fused.FusedBatch(scn, controller, params, seeds, setup, robust=robust, timing=timing)
+    with np.errstate(all="ignore"):
+        fb.run(progress)
+    zeros = np.broadcast_to(0.0, (n, n_runs))
+    traj = scn.trajectory()
+    return Record(dt=scn.dt, t=np.arange(n) * scn.dt, y=zeros, y_m=fb.y_m.T, y_d=fb.REF[:, REF_YD].copy(),
+                  target=np.array([traj.target_at(k * scn.dt) for k in range(n)]), u=fb.u.T,
+                  theta=np.broadcast_to(0.0, (n, 4, n_runs)), p=zeros, mode=zeros, rro=zeros, nrro=zeros,
+                  f_d=zeros, n_valid=n, diverged=fb.diverged, clamps=fb.clamps,
+                  meta={"controller": fb.name, "scenario": scn.name, "seed": seed, "rate_hz": scn.rate_hz,
+                        "delay_fraction": scn.delay_fraction, "trajectory_end_s": traj.end_s,
+                        "design": design_summary(setup.design), "fused": True})
 
 
 def saturated_oscillation(rec: Record, i_max: float):

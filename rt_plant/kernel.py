@@ -168,15 +168,25 @@ def nrro_block(CN, Z, noise, base, out):
             k = base + t
             acc = 0.0
             for i in range(nf):
-                a = Z[0, i, j]
-                c = Z[1, i, j]
                 if k > 0:
-                    n = noise[i, (k - 1) % H, j]
-                    a, c = CN[i, 0] * a + CN[i, 1] * c + CN[i, 4] * n, CN[i, 2] * a + CN[i, 3] * c + CN[i, 5] * n
-                    Z[0, i, j] = a
-                    Z[1, i, j] = c
-                acc = acc + CN[i, 6] * a + CN[i, 7] * c
+                    nrro_update(CN, Z, i, j, noise[i, (k - 1) % H, j])
+                acc = nrro_output(CN, Z, i, j, acc)
             out[t, j] = acc
+
+
+@njit(cache=True, inline="always")
+def nrro_update(CN, Z, i, j, n):
+    """NRRO filter i of run j, one period of its held white noise n: z <- P z + G n."""
+    a = Z[0, i, j]
+    c = Z[1, i, j]
+    Z[0, i, j] = CN[i, 0] * a + CN[i, 1] * c + CN[i, 4] * n
+    Z[1, i, j] = CN[i, 2] * a + CN[i, 3] * c + CN[i, 5] * n
+
+
+@njit(cache=True, inline="always")
+def nrro_output(CN, Z, i, j, acc):
+    """acc + the output c1 z1 + c2 z2 of NRRO filter i (the NRRO is the filters' sum)."""
+    return acc + CN[i, 6] * Z[0, i, j] + CN[i, 7] * Z[1, i, j]
 
 
 # ----------------------------------------------------------------------------- the whole step
@@ -209,7 +219,7 @@ def _force_at(G, t):
 
 
 @njit(cache=True, inline="always")
-def _rro_at(G, k, t):
+def rro_at(G, k, t):
     """The RRO at tick k (time t): the tabulated revolution, or the harmonics' sum."""
     n = int(G[G_RRO_N])
     if n > 0:
@@ -223,7 +233,7 @@ def _rro_at(G, k, t):
 
 
 @njit(cache=True, inline="always")
-def _plant_run(C, X, W, G, j, u, tau, tau_c, split, f_d):
+def plant_run(C, X, W, G, j, u, tau, tau_c, split, f_d):
     """Run j's period: ``u`` (clipped to the amplifier limit here) switching at ``tau``
     (``tau_c`` = 1 - tau; ``split``: H from the poles at (1 - tau) T, else the table's), the
     force disturbance ``f_d`` held over it. Returns the true position after the period."""
@@ -268,10 +278,18 @@ def _plant_run(C, X, W, G, j, u, tau, tau_c, split, f_d):
 
 
 @njit(cache=True, inline="always")
+def measured(G, y, rro, nrro, noise):
+    """y_m = y + RRO + NRRO + sensor noise (rro = nrro = 0 without runout: y + noise)."""
+    if G[G_RUNOUT] != 0.0:
+        return y + rro + nrro + noise
+    return y + noise
+
+
+@njit(cache=True, inline="always")
 def _measure(N, G, j, k, t, y):
-    """(y_m, rro, nrro, noise) at tick k (time t) for the true position y: y_m = y + RRO +
-    NRRO + sensor noise (the NRRO from its table, row ``G_ROW_NRRO``, from tick G_NRRO_BASE)."""
-    rro = _rro_at(G, k, t)
+    """(y_m, rro, nrro, noise) at tick k (time t) for the true position y (the NRRO from its
+    table, row ``G_ROW_NRRO``, from tick G_NRRO_BASE; the noise from row ``G_ROW_SENSOR``)."""
+    rro = rro_at(G, k, t)
     nrro = 0.0
     r = int(G[G_ROW_NRRO])
     if r >= 0:
@@ -280,15 +298,19 @@ def _measure(N, G, j, k, t, y):
     r = int(G[G_ROW_SENSOR])
     if r >= 0:
         noise = N[r, k % int(G[G_HORIZON]), j]
-    if G[G_RUNOUT] != 0.0:
-        return y + rro + nrro + noise, rro, nrro, noise
-    return y + noise, rro, nrro, noise
+    return measured(G, y, rro, nrro, noise), rro, nrro, noise
+
+
+@njit(cache=True, inline="always")
+def force_events(G, t):
+    """The force events' part of F_d at the tick t (0 without events)."""
+    return _force_at(G, t) if G[G_N_EV] > 0 else 0.0
 
 
 @njit(cache=True, inline="always")
 def _force(N, G, j, k, t):
     """F_d over period k: the force events at its tick plus the force noise of the period."""
-    f_d = _force_at(G, t) if G[G_N_EV] > 0 else 0.0
+    f_d = force_events(G, t)
     r = int(G[G_ROW_FORCE])
     if r >= 0:
         f_d = f_d + N[r, k % int(G[G_HORIZON]), j]
@@ -304,9 +326,9 @@ def plant_step(C, X, W, N, G, u, tau):
     t = G[G_T]
     f_d = _force(N, G, 0, k, t)
     if tau != tau or tau == G[G_TAU]:
-        y = _plant_run(C, X, W, G, 0, u, G[G_TAU], G[G_TAUC], False, f_d)
+        y = plant_run(C, X, W, G, 0, u, G[G_TAU], G[G_TAUC], False, f_d)
     else:
-        y = _plant_run(C, X, W, G, 0, u, tau, 1.0 - tau, True, f_d)
+        y = plant_run(C, X, W, G, 0, u, tau, 1.0 - tau, True, f_d)
     k += 1
     t = k * G[G_DT]
     G[G_K] = k
@@ -328,9 +350,9 @@ def plant_step_batch(C, X, W, N, G, u, tau, split, out):
     for j in range(X.shape[2]):
         f_d = _force(N, G, j, k, t)
         if split:
-            y = _plant_run(C, X, W, G, j, u[j], tau[j], 1.0 - tau[j], True, f_d)
+            y = plant_run(C, X, W, G, j, u[j], tau[j], 1.0 - tau[j], True, f_d)
         else:
-            y = _plant_run(C, X, W, G, j, u[j], G[G_TAU], G[G_TAUC], False, f_d)
+            y = plant_run(C, X, W, G, j, u[j], G[G_TAU], G[G_TAUC], False, f_d)
         y_m, rro, nrro, noise = _measure(N, G, j, k1, t1, y)
         out[0, j] = y
         out[1, j] = y_m
@@ -363,5 +385,5 @@ def measure_batch(N, G, y, out):
         out[3, j] = 0.0
         out[4, j] = noise
     if out.shape[1] == 0:
-        rro = _rro_at(G, k, G[G_T])
+        rro = rro_at(G, k, G[G_T])
     return rro

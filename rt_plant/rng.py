@@ -107,7 +107,7 @@ def next_uint64(R, i):
 
 @njit(cache=True, inline="always")
 def next_double(R, i):
-    return np.float64(next_uint64(R, i) >> _S11) * _TWO53_INV
+    return np.float64(np.int64(next_uint64(R, i) >> _S11)) * _TWO53_INV    # < 2^53: exact as int64
 
 
 @njit(cache=True, inline="always")
@@ -119,9 +119,9 @@ def standard_normal(R, i):
         r >>= np.uint64(8)
         sign = r & _ONE
         rabs = (r >> _ONE) & np.uint64(0x000FFFFFFFFFFFFF)
-        x = np.float64(rabs) * _WI[idx]
-        if sign & _ONE:
-            x = -x
+        # x = +/- rabs wi[idx] (rabs < 2^52: exact as int64); the sign as a factor of -1 or 1,
+        # an exact negation without a branch on a random bit (a mispredicted branch per normal)
+        x = np.float64(np.int64(rabs)) * _WI[idx] * (1.0 - 2.0 * np.float64(np.int64(sign)))
         if rabs < _KI[idx]:
             return x
         if idx == 0:
