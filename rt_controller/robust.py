@@ -44,6 +44,8 @@ from rt_plant.plant import PlantParams
 from .indices import performance_indices
 from .scenario import Scenario
 from .simulate import DIVERGE_M, Record, following_windows, pes_statistics_of, run_closed_loop
+from . import runstats as rs
+from .verdict import RULES as VERDICT
 from .verdict import judge
 
 PERTURB_DIR = Path(__file__).parent / "perturbations"
@@ -370,6 +372,68 @@ def run_verdicts(scn: Scenario, rec: Record) -> list[dict]:
     return out
 
 
+def batch_figures(scn: Scenario, rec: Record, rules=VERDICT) -> dict:
+    """The verdict, settle time, settled PES and indices of every run of a batch as columns,
+    computed in one compiled pass over the runs (:mod:`rt_controller.runstats`, the same
+    numbers as :func:`run_verdicts`, :func:`rt_controller.simulate.pes_statistics_of` and
+    :func:`batch_indices` per run); the rare runs that fail otherwise than by diverging are
+    judged by :func:`rt_controller.verdict.judge` itself."""
+    YM = np.ascontiguousarray(np.asarray(rec.y_m, float).T)     # runs-major (a fused record's: no copy)
+    U = np.ascontiguousarray(np.asarray(rec.u, float).T)
+    runs, n = YM.shape
+    dt = rec.dt
+    wins, starts = following_windows(scn, n, dt)
+    W = np.array(wins, np.int64).reshape(-1, 2)
+    t_seek = np.array([math.nan if s is None else s for s in starts], float)
+    has_seek = np.array([s is not None for s in starts], np.bool_)
+    pitch = scn.plant.track_pitch_m
+    hold = max(1, int(round(rules.settle_hold_s / dt)))
+    n_f = min(n, int(math.floor(1e-3 / dt + 1e-9)) + 1)           # performance_indices' last 1 ms
+    ST = np.zeros(runs, np.int64)
+    F = np.empty((runs, rs.F_W))
+    SETTLED = np.empty((runs, len(W)), np.int64)
+    y_d = np.ascontiguousarray(rec.y_d, float)
+    target = np.ascontiguousarray(rec.target, float)
+    with np.errstate(all="ignore"):
+        rs.figures(YM, U, y_d, target, W, t_seek, has_seek, dt, float(scn.plant.current_limit), pitch,
+                   rules.diverge_m, rules.settle_band * pitch, hold, rules.saturation_share, rules.growth_windows,
+                   rules.growth_floor, rules.growth_factor, rules.growth_min_s, rules.offtrack, n_f, ST, F, SETTLED)
+    verdict = np.full(runs, "pass", dtype=object)
+    reason = np.full(runs, "", dtype=object)
+    stable = np.ones(runs, bool)
+    diverged_at = np.full(runs, math.nan)
+    settle = F[:, rs.F_SETTLE].copy()
+    pes_um = 3.0 * F[:, rs.F_PES_SIGMA] * 1e6                   # indices.pes_statistics: 3 sigma um, % track
+    pes_pct = 300.0 * F[:, rs.F_PES_SIGMA] / pitch
+    pes_n = np.where(F[:, rs.F_PES_N] >= 2, F[:, rs.F_PES_N], 0).astype(np.int64)
+    pes_um[pes_n == 0] = math.nan
+    pes_pct[pes_n == 0] = math.nan
+    for j in np.flatnonzero(ST == rs.ST_DIVERGED):
+        nv = int(F[j, rs.F_NVALID])
+        verdict[j], stable[j], diverged_at[j], settle[j] = "fail", False, nv * dt, math.nan
+        reason[j] = (f"diverged: |e| > {rules.diverge_m * 1e3:g} mm or non-finite at t = {nv * dt * 1e3:.2f} ms")
+    for j in np.flatnonzero(ST == rs.ST_JUDGE):
+        ym = YM[j]
+        v = judge(e=ym - y_d, pes=target - ym, u=U[j], dt=dt, i_max=scn.plant.current_limit, pitch=pitch, windows=wins,
+                  seek_starts=starts, diverged=False, n_valid=n, rules=rules)
+        verdict[j], stable[j], reason[j] = v["verdict"], v["stable"], v["reason"]
+        diverged_at[j] = v["diverged_at_s"]
+        settle[j] = math.nan if v["settle_time_s"] is None else v["settle_time_s"]
+        d = pes_statistics_of(scn, target - ym, v["settled"]) if v["stable"] else {}
+        pes_um[j], pes_pct[j] = d.get("three_sigma_um", math.nan), d.get("three_sigma_pct_track", math.nan)
+        pes_n[j] = d.get("samples", 0)
+    met = np.where(stable, pes_pct < 10.0, False)
+    for c in (pes_um, pes_pct):
+        c[~stable] = math.nan
+    pes_n[~stable] = 0
+    cols = {"verdict": verdict, "stable": stable, "reason": reason, "diverged_at_s": diverged_at,
+            "settle_time_s": settle, "pes_three_sigma_um": pes_um, "pes_three_sigma_pct_track": pes_pct,
+            "pes_guideline_met": met, "pes_samples": pes_n}
+    for k, c in zip(INDEX_KEYS, (rs.F_L2_E, rs.F_E_M, rs.F_E_F, rs.F_L2_U, rs.F_L2_DU, rs.F_C_U)):
+        cols[k] = np.where(stable, F[:, c], math.nan)
+    return cols
+
+
 def batch_indices(rec: Record, unstable=None) -> dict:
     """Per-run indices (arrays over runs); NaN for unstable runs (``unstable``: a bool per
     run; default: the diverged ones)."""
@@ -485,9 +549,8 @@ def run_table(scn: Scenario, rec: Record, params: PlantParams | None = None, *, 
     plant (:data:`MARGIN_COLUMNS`, ``failures`` joined by "; "). Every figure of a row
     depends on that run alone (the reductions run along each run's own samples:
     rt_controller.indices), so a row is the same bit for bit whichever batch it ran in."""
-    verdicts = run_verdicts(scn, rec)
-    n = len(verdicts)
-    stable = np.array([v["stable"] for v in verdicts], bool)
+    fig = batch_figures(scn, rec)
+    n = len(fig["verdict"])
     t = {"run": np.arange(first_run, first_run + n, dtype=np.int64)}
     if seeds is not None:
         t["seed"] = np.asarray(seeds, np.int64)
@@ -495,22 +558,7 @@ def run_table(scn: Scenario, rec: Record, params: PlantParams | None = None, *, 
         t["case"] = np.array(list(names), dtype=object)
     if params is not None:
         t.update(params_columns(params))
-    t["verdict"] = np.array([v["verdict"] for v in verdicts], dtype=object)
-    t["stable"] = stable
-    t["reason"] = np.array([v["reason"] for v in verdicts], dtype=object)
-    fl = lambda x: math.nan if x is None else float(x)  # noqa: E731
-    t["diverged_at_s"] = np.array([fl(v["diverged_at_s"]) for v in verdicts])
-    t["settle_time_s"] = np.array([fl(v["settle_time_s"]) for v in verdicts])
-    pes = {c: [] for c in PES_COLUMNS}
-    for j, v in enumerate(verdicts):
-        d = pes_statistics_of(scn, rec.target - rec.y_m[:, j], v["settled"]) if v["stable"] else {}
-        for c, k in PES_COLUMNS.items():
-            pes[c].append(d.get(k, math.nan if k.startswith("three") else 0))
-    t["pes_three_sigma_um"] = np.array(pes["pes_three_sigma_um"], float)
-    t["pes_three_sigma_pct_track"] = np.array(pes["pes_three_sigma_pct_track"], float)
-    t["pes_guideline_met"] = np.array(pes["pes_guideline_met"], bool)
-    t["pes_samples"] = np.array(pes["pes_samples"], np.int64)
-    t.update(batch_indices(rec, ~stable))
+    t.update(fig)
     if setup is not None and params is not None:
         ms = [case_margins(scn, setup, params, j) for j in range(n)]
         for k in MARGIN_COLUMNS:
