@@ -50,6 +50,8 @@ else:
 CHUNK = 512
 #: runs stepped together by one thread (their states stay in L1: about 1 kB a run)
 BLOCK = 16
+#: periods of noise drawn ahead, stream by stream (a block's normals: BLOCK x streams x SUB)
+SUB = 32
 #: the constants of the loop, handed in (a compiled global would be frozen into the cache):
 #: the bus's LSBs and int32 range, the divergence limit
 Q_LSB_P, Q_LSB_C, Q_LO, Q_HI, Q_DIVERGE = range(5)
@@ -60,7 +62,7 @@ CONSTANTS = np.array([POSITION_LSB_M, CURRENT_LSB_A, float(INT32_MIN), float(INT
 # are the ones it was written against; after an edit of one of them tests/test_fused.py says
 # which digest to record here, and until then the loop compiles in every process.
 DEPENDS_ON = ("rt_plant/rng.py", "rt_plant/kernel.py", "rt_controller/kernels.py")
-DEPENDS_SHA256 = "daeb3e15977de9d392a6eb635465dc4ccae770fb6994e7c5302dfd6481c405f2"
+DEPENDS_SHA256 = "512401b8851606ecad88715feec8944bf5a1206740eba3a8d945d36349d455e2"
 
 
 def sources_digest() -> str:
@@ -117,72 +119,76 @@ def _block(j0, j1, k0, k1, P, LS, REF, C, X, W, G, CN, Z, R, seeds, streams, sig
     timed = src.shape[0] > 0
     dt = G[pk.G_DT]
     tau0, tauc0 = G[pk.G_TAU], G[pk.G_TAUC]
-    if True:
-        NZ = np.zeros((j1 - j0, ns))             # this period's normals of the block's runs
-        UQ = np.zeros(j1 - j0)                   # this period's commands
-        if k0 == 0:                              # seed the runs' streams, measure tick 0
+    scale = np.ones(ns)                      # the streams' scales: sensor noise, NRRO (unit), force
+    scale[0], scale[s_force] = sig_n, sig_f
+    NZ = np.zeros((j1 - j0, ns, SUB))        # the block's normals of SUB periods, each stream drawn in a row
+    UQ = np.zeros(j1 - j0)                   # this period's commands
+    if k0 == 0:                              # seed the runs' streams, measure tick 0
+        for j in range(j0, j1):
+            for i in range(ns):
+                if streams[i] >= 0:
+                    rng.seed(R[j], i, seeds[j], np.uint64(streams[i]))
+            noise = sig_n * rng.standard_normal(R[j], 0) if streams[0] >= 0 else 0.0
+            YM[j] = _quantize(pk.measured(G, 0.0, pk.rro_at(G, 0, 0.0), 0.0, noise), Q[Q_LSB_P], Q)
+            Y[j] = 0.0
+    for k in range(k0, k1):
+        t_sub = (k - k0) % SUB
+        if t_sub == 0:                       # the noise of periods k .. k + SUB - 1 (ticks k + 1 ..)
+            m = min(SUB, k1 - k)
             for j in range(j0, j1):
                 for i in range(ns):
                     if streams[i] >= 0:
-                        rng.seed(R[j], i, seeds[j], np.uint64(streams[i]))
-                noise = sig_n * rng.standard_normal(R[j], 0) if streams[0] >= 0 else 0.0
-                YM[j] = _quantize(pk.measured(G, 0.0, pk.rro_at(G, 0, 0.0), 0.0, noise), Q[Q_LSB_P], Q)
-                Y[j] = 0.0
-        for k in range(k0, k1):
-            Rk = REF[k]
-            yd = Rk[lk.REF_YD]
-            for j in range(j0, j1):              # the noise of period k and of tick k + 1
-                for i in range(ns):
-                    if streams[i] >= 0:
-                        NZ[j - j0, i] = rng.standard_normal(R[j], i)
-            for j in range(j0, j1):              # the law: sample k -> command k
-                y_m = YM[j]
-                u = _quantize(lk.law_body(P, LS[j], Rk, y_m, k), Q[Q_LSB_C], Q)
-                REC_YM[j, k] = y_m
-                REC_U[j, k] = u
-                if DIV[j] == 0.0 and not (abs(y_m - yd) <= Q[Q_DIVERGE]):   # also NaN
-                    DIV[j] = 1.0
-                UQ[j - j0] = 0.0 if DIV[j] != 0.0 else u     # frozen: no overflow into the others
-            t = k * dt
-            fe = pk.force_events(G, t)
-            for j in range(j0, j1):              # the plant: period k
-                Cj, Xj, Wj = C[j], X[j], W[j]
-                u = UQ[j - j0]
-                f_d = fe
-                if streams[s_force] >= 0:
-                    f_d = f_d + sig_f * NZ[j - j0, s_force]
-                if timed:                        # the schedule's command of this period, at its arrival
-                    UC[j, k] = u
-                    s = src[k, j]
-                    if s >= 0:
-                        u_in, tau = UC[j, s], tau_s[k, j]
-                    else:
-                        u_in, tau = (0.0 if s == -2 else Wj[pk.U_OLD, 0]), tau0
-                    if DIV[j] != 0.0:
-                        u_in = 0.0
-                    if tau == tau0:
-                        Y[j] = pk.plant_run(Cj, Xj, Wj, G, 0, u_in, tau0, tauc0, False, f_d)
-                    else:
-                        Y[j] = pk.plant_run(Cj, Xj, Wj, G, 0, u_in, tau, 1.0 - tau, True, f_d)
-                    REC_U[j, k] = Wj[pk.U_OLD, 0]        # the current in force after the switch
-                elif n_delay > 0:                # the input delay: command k - n switches now
-                    m = ring.shape[1]
-                    ring[j, (k + n_delay) % m] = u
-                    u_in = ring[j, k % m] if k >= n_delay else Wj[pk.U_OLD, 0]
+                        rng.fill(R[j], i, NZ[j - j0, i, :m], scale[i])
+        Rk = REF[k]
+        yd = Rk[lk.REF_YD]
+        for j in range(j0, j1):              # the law: sample k -> command k
+            y_m = YM[j]
+            u = _quantize(lk.law_body(P, LS[j], Rk, y_m, k), Q[Q_LSB_C], Q)
+            REC_YM[j, k] = y_m
+            REC_U[j, k] = u
+            if DIV[j] == 0.0 and not (abs(y_m - yd) <= Q[Q_DIVERGE]):   # also NaN
+                DIV[j] = 1.0
+            UQ[j - j0] = 0.0 if DIV[j] != 0.0 else u     # frozen: no overflow into the others
+        t = k * dt
+        fe = pk.force_events(G, t)
+        for j in range(j0, j1):              # the plant: period k
+            Cj, Xj, Wj = C[j], X[j], W[j]
+            u = UQ[j - j0]
+            f_d = fe
+            if streams[s_force] >= 0:
+                f_d = f_d + NZ[j - j0, s_force, t_sub]
+            if timed:                        # the schedule's command of this period, at its arrival
+                UC[j, k] = u
+                s = src[k, j]
+                if s >= 0:
+                    u_in, tau = UC[j, s], tau_s[k, j]
+                else:
+                    u_in, tau = (0.0 if s == -2 else Wj[pk.U_OLD, 0]), tau0
+                if DIV[j] != 0.0:
+                    u_in = 0.0
+                if tau == tau0:
                     Y[j] = pk.plant_run(Cj, Xj, Wj, G, 0, u_in, tau0, tauc0, False, f_d)
                 else:
-                    Y[j] = pk.plant_run(Cj, Xj, Wj, G, 0, u, tau0, tauc0, False, f_d)
-            kn = k + 1
-            rro = pk.rro_at(G, kn, kn * dt)
-            for j in range(j0, j1):              # the sample of tick k + 1
-                Zj = Z[j]
-                acc = 0.0
-                for i in range(nf):
-                    pk.nrro_update(CN, Zj, i, 0, NZ[j - j0, 1 + i])
-                    acc = pk.nrro_output(CN, Zj, i, 0, acc)
-                noise = sig_n * NZ[j - j0, 0] if streams[0] >= 0 else 0.0
-                y_m = _quantize(pk.measured(G, Y[j], rro, acc, noise), Q[Q_LSB_P], Q)
-                YM[j] = yd if DIV[j] != 0.0 else y_m
+                    Y[j] = pk.plant_run(Cj, Xj, Wj, G, 0, u_in, tau, 1.0 - tau, True, f_d)
+                REC_U[j, k] = Wj[pk.U_OLD, 0]        # the current in force after the switch
+            elif n_delay > 0:                # the input delay: command k - n switches now
+                mr = ring.shape[1]
+                ring[j, (k + n_delay) % mr] = u
+                u_in = ring[j, k % mr] if k >= n_delay else Wj[pk.U_OLD, 0]
+                Y[j] = pk.plant_run(Cj, Xj, Wj, G, 0, u_in, tau0, tauc0, False, f_d)
+            else:
+                Y[j] = pk.plant_run(Cj, Xj, Wj, G, 0, u, tau0, tauc0, False, f_d)
+        kn = k + 1
+        rro = pk.rro_at(G, kn, kn * dt)
+        for j in range(j0, j1):              # the sample of tick k + 1
+            Zj = Z[j]
+            acc = 0.0
+            for i in range(nf):
+                pk.nrro_update(CN, Zj, i, 0, NZ[j - j0, 1 + i, t_sub])
+                acc = pk.nrro_output(CN, Zj, i, 0, acc)
+            noise = NZ[j - j0, 0, t_sub] if streams[0] >= 0 else 0.0
+            y_m = _quantize(pk.measured(G, Y[j], rro, acc, noise), Q[Q_LSB_P], Q)
+            YM[j] = yd if DIV[j] != 0.0 else y_m
 
 
 class FusedBatch:
@@ -201,13 +207,12 @@ class FusedBatch:
         self.REF = np.empty((self.steps, lk.REF_W))
         lk.reference_table(self.P, S0.copy(), 0, self.REF)
         plant = Plant(scn.plant, scn.dt, scn.disturbance, params=params, delay_fraction=scn.delay_fraction,
-                      horizon=1)
+                      horizon=1, reset=False)
         if timing is not None and plant._fifo is not None:
             raise ValueError("a command schedule on a plant with an input delay is not supported")
         self.C = np.ascontiguousarray(plant._C.transpose(2, 0, 1)[..., None])
         self.X = np.zeros((n, 2, plant.nb, 1))
-        self.W = np.ascontiguousarray(plant._W.T[..., None])
-        self.W[:, pk.U_OLD:] = 0.0
+        self.W = np.ascontiguousarray(plant._W.T[..., None])         # the state rows are zero
         self.G = plant._G.copy()
         self.CN = plant._CN
         nf = len(self.CN)
@@ -236,13 +241,13 @@ class FusedBatch:
         self.y_m = np.empty((n, self.steps))
         self.u = np.empty((n, self.steps))
 
-    def run(self, progress=None) -> None:
+    def run(self, progress=None, block: int = BLOCK) -> None:
         """Every period, in chunks of :data:`CHUNK` (``progress(k)`` after each)."""
         for k0 in range(0, self.steps, CHUNK):
             k1 = min(self.steps, k0 + CHUNK)
             _loop(k0, k1, self.P, self.LS, self.REF, self.C, self.X, self.W, self.G, self.CN, self.Z, self.R,
                   self.seeds, self.streams, self.sig_n, self.sig_f, self.n_delay, self.ring, self.src, self.tau_s,
-                  self.UC, self.Y, self.YM, self.DIV, self.y_m, self.u, BLOCK, CONSTANTS)
+                  self.UC, self.Y, self.YM, self.DIV, self.y_m, self.u, block, CONSTANTS)
             if progress is not None:
                 progress(k1 - 1)
 

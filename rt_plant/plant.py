@@ -139,7 +139,7 @@ class Plant:
 
     def __init__(self, spec: PlantSpec, dt: float, disturbance: Disturbance | None = None, *,
                  params: PlantParams | None = None, delay_fraction: float = 0.0,
-                 horizon: int = 1 << 20):
+                 horizon: int = 1 << 20, reset: bool = True):
         if not 0.0 <= delay_fraction < 1.0:
             raise ValueError(f"delay_fraction must be in [0, 1), got {delay_fraction}")
         self.spec, self.dt = spec, float(dt)
@@ -226,7 +226,8 @@ class Plant:
         G[kernel.G_N_EV], G[kernel.G_EV_OFF] = len(self.dist.force), o
         G[o:o + len(ev)] = ev
         self._G = G
-        self.reset(0)
+        if reset:                   # (False: the coefficients alone, for rt_controller.fused, which
+            self.reset(0)           # draws the noise itself; step() needs a reset first)
 
     # ------------------------------------------------------------------ helpers
     def _shape(self):

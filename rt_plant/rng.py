@@ -84,37 +84,32 @@ else:
 
 
 @njit(cache=True, inline="always")
-def _step(R, i):
-    """PCG64's state' = state x M + inc (mod 2^128) of the stream in row i."""
-    hi, lo, ihi, ilo = R[i, 0], R[i, 1], R[i, 2], R[i, 3]
+def _next(hi, lo, ihi, ilo):
+    """PCG64: (state', the next 64 bits): state' = state x M + inc (mod 2^128), then XSL-RR
+    rotr64(hi ^ lo, hi >> 58) of state' (pcg64_next64). The state is passed, not stored, so that
+    a loop of draws keeps it in registers."""
     nhi = _mulhi(lo, _M_LO) + lo * _M_HI + hi * _M_LO
     nlo = lo * _M_LO
     slo = nlo + ilo
     carry = np.uint64(1) if slo < nlo else np.uint64(0)
-    R[i, 0] = nhi + ihi + carry
-    R[i, 1] = slo
-
-
-@njit(cache=True, inline="always")
-def next_uint64(R, i):
-    """The next 64 bits of the stream in row i (pcg64_next64: step, then XSL-RR)."""
-    _step(R, i)
-    hi = R[i, 0]
-    x = hi ^ R[i, 1]
+    hi = nhi + ihi + carry
+    x = hi ^ slo
     rot = hi >> _S58
-    return (x >> rot) | (x << ((np.uint64(64) - rot) & _MASK6))
+    return hi, slo, (x >> rot) | (x << ((np.uint64(64) - rot) & _MASK6))
 
 
 @njit(cache=True, inline="always")
-def next_double(R, i):
-    return np.float64(np.int64(next_uint64(R, i) >> _S11)) * _TWO53_INV    # < 2^53: exact as int64
+def _double(hi, lo, ihi, ilo):
+    """(state', next_double): the top 53 bits over 2^53 (< 2^53: exact as int64)."""
+    hi, lo, r = _next(hi, lo, ihi, ilo)
+    return hi, lo, np.float64(np.int64(r >> _S11)) * _TWO53_INV
 
 
 @njit(cache=True, inline="always")
-def standard_normal(R, i):
-    """numpy's random_standard_normal (the ziggurat) on the stream in row i."""
+def _normal(hi, lo, ihi, ilo):
+    """(state', x): numpy's random_standard_normal, the ziggurat."""
     while True:
-        r = next_uint64(R, i)
+        hi, lo, r = _next(hi, lo, ihi, ilo)
         idx = r & np.uint64(0xFF)
         r >>= np.uint64(8)
         sign = r & _ONE
@@ -123,19 +118,49 @@ def standard_normal(R, i):
         # an exact negation without a branch on a random bit (a mispredicted branch per normal)
         x = np.float64(np.int64(rabs)) * _WI[idx] * (1.0 - 2.0 * np.float64(np.int64(sign)))
         if rabs < _KI[idx]:
-            return x
+            return hi, lo, x
         if idx == 0:
             while True:
-                xx = -ziggurat_nor_inv_r * np.log1p(-next_double(R, i))
-                yy = -np.log1p(-next_double(R, i))
+                hi, lo, d = _double(hi, lo, ihi, ilo)
+                xx = -ziggurat_nor_inv_r * np.log1p(-d)
+                hi, lo, d = _double(hi, lo, ihi, ilo)
+                yy = -np.log1p(-d)
                 if yy + yy > xx * xx:
                     if (rabs >> np.uint64(8)) & _ONE:
-                        return -(ziggurat_nor_r + xx)
-                    return ziggurat_nor_r + xx
+                        return hi, lo, -(ziggurat_nor_r + xx)
+                    return hi, lo, ziggurat_nor_r + xx
         else:
             ii = np.int64(idx)
-            if (_FI[ii - 1] - _FI[ii]) * next_double(R, i) + _FI[ii] < np.exp(-0.5 * x * x):
-                return x
+            hi, lo, d = _double(hi, lo, ihi, ilo)
+            if (_FI[ii - 1] - _FI[ii]) * d + _FI[ii] < np.exp(-0.5 * x * x):
+                return hi, lo, x
+
+
+@njit(cache=True, inline="always")
+def _step(R, i):
+    """PCG64's state' = state x M + inc of the stream in row i (its output unused)."""
+    R[i, 0], R[i, 1], _ = _next(R[i, 0], R[i, 1], R[i, 2], R[i, 3])
+
+
+@njit(cache=True, inline="always")
+def standard_normal(R, i):
+    """numpy's random_standard_normal (the ziggurat) on the stream in row i."""
+    hi, lo, x = _normal(R[i, 0], R[i, 1], R[i, 2], R[i, 3])
+    R[i, 0] = hi
+    R[i, 1] = lo
+    return x
+
+
+@njit(cache=True, inline="always")
+def fill(R, i, out, scale):
+    """out[:] = the next len(out) normals of the stream in row i, times ``scale`` (one stream's
+    draws in a row: its state stays in registers)."""
+    hi, lo, ihi, ilo = R[i, 0], R[i, 1], R[i, 2], R[i, 3]
+    for t in range(out.shape[0]):
+        hi, lo, x = _normal(hi, lo, ihi, ilo)
+        out[t] = scale * x
+    R[i, 0] = hi
+    R[i, 1] = lo
 
 
 @njit(cache=True, inline="always")
@@ -191,8 +216,7 @@ def normals(s, stream, out):
     """out[:] = the first len(out) normals of ``default_rng(SeedSequence([s, stream]))``."""
     R = np.zeros((1, 4), np.uint64)
     seed(R, 0, np.uint64(s), np.uint64(stream))
-    for k in range(out.shape[0]):
-        out[k] = standard_normal(R, 0)
+    fill(R, 0, out, 1.0)
 
 
 @njit(cache=True)
