@@ -143,12 +143,14 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
     batch = n_runs is not None
     shape = (n, n_runs) if batch else (n,)
     kept = ("y_m", "u") if not full_record else ("y", "y_m", "u", "p", "mode", "rro", "nrro", "f_d")
-    rec = {k: np.zeros(shape) if k in kept else np.broadcast_to(0.0, shape)
+    # one loop records into lists (a list item is set in a third of the time of an array's)
+    new = (lambda: np.zeros(shape)) if batch else (lambda: [0.0] * n)  # noqa: E731
+    rec = {k: new() if k in kept else np.broadcast_to(0.0, shape)
            for k in ("y", "y_m", "u", "p", "mode", "rro", "nrro", "f_d")}
     theta_shape = (n, 4, n_runs) if batch else (n, 4)
-    theta = np.zeros(theta_shape) if full_record else np.broadcast_to(0.0, theta_shape)
-    y_d = np.zeros(n)
-    target = np.zeros(n)
+    theta = (np.zeros(theta_shape) if batch else [None] * n) if full_record else np.broadcast_to(0.0, theta_shape)
+    y_d = np.zeros(n) if batch else [0.0] * n
+    target = np.zeros(n) if batch else [0.0] * n
     qp = quantize_position_array if batch else quantize_position
     qc = quantize_current_array if batch else quantize_current
     s = plant.reset(seeds if (batch and seeds is not None) else seed)
@@ -189,7 +191,7 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
                     for i in range(4):
                         theta[k, i] = ctrl.theta_hat[i]
                 else:
-                    theta[k] = ctrl.theta_hat
+                    theta[k] = tuple(ctrl.theta_hat)
             if batch:
                 diverged |= ~(np.abs(y_m - yd) <= diverge_m)     # as below: also NaN
                 any_diverged = diverged.any()
@@ -223,6 +225,11 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
                 progress(k)
     t = np.arange(n) * dt
     sl = slice(0, n_valid)
+    if not batch:
+        rec = {k: np.array(v, float) if isinstance(v, list) else v for k, v in rec.items()}
+        y_d, target = np.array(y_d), np.array(target)
+        if full_record:
+            theta = np.array([row if row is not None else (0.0,) * 4 for row in theta], float).reshape(n, 4)
     return Record(dt=dt, t=t[sl], y=rec["y"][sl], y_m=rec["y_m"][sl], y_d=y_d[sl], target=target[sl],
                   u=rec["u"][sl], theta=theta[sl], p=rec["p"][sl], mode=rec["mode"][sl],
                   rro=rec["rro"][sl], nrro=rec["nrro"][sl], f_d=rec["f_d"][sl], n_valid=n_valid,

@@ -16,6 +16,7 @@ period, each scaled so that its stationary standard deviation is ``sigma_m``.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, replace
 
@@ -71,7 +72,14 @@ def nrro_filters(components: tuple[NrroComponent, ...], dt: float):
 
     The output y = c1 z1 + c2 z2 has stationary std ``sigma_m`` for unit-variance white
     input held over each period (discrete Lyapunov equation of the exact ZOH model).
+    Memoised per (components, dt): the variance's sum takes ~6 ms a filter, and every plant
+    a process builds (the study builds 64) has the same ones.
     """
+    return list(_nrro_filters(tuple(components), float(dt)))
+
+
+@functools.lru_cache(maxsize=64)
+def _nrro_filters(components: tuple[NrroComponent, ...], dt: float) -> tuple:
     out = []
     for c in components:
         w = 2 * math.pi * c.freq_hz
@@ -81,7 +89,7 @@ def nrro_filters(components: tuple[NrroComponent, ...], dt: float):
         std = math.sqrt(_output_variance((P11, P12, P21, P22), (G1, G2), (n0, n1)))
         scale = c.sigma_m / std if std > 0 else 0.0
         out.append((P11, P12, P21, P22, G1, G2, n0 * scale, n1 * scale))
-    return out
+    return tuple(out)
 
 
 def _output_variance(P, G, c, rtol: float = 1e-15, max_terms: int = 10_000_000) -> float:

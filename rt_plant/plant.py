@@ -286,6 +286,8 @@ class Plant:
             self._normals(seeds_of(1 + i), self.noise_nrro[i])
         self._nrro_Z = np.zeros((2, nf, runs))
         self._nrro_base = 0
+        self._tick = 0
+        self._refresh_at = self.horizon - 1 if nf else 1 << 62      # the tick whose step needs the next table
         G[kernel.G_NRRO_BASE] = 0
         if nf:
             self._nrro_out = N[rows.index("nrro")]
@@ -332,10 +334,10 @@ class Plant:
 
     def _next_nrro_block(self) -> None:
         """Past the NRRO table: the next horizon of ticks (the filters' state carries on)."""
-        if self._nrro and self.k + 1 - self._nrro_base >= self.horizon:
-            self._nrro_base += self.horizon
-            self._G[kernel.G_NRRO_BASE] = self._nrro_base
-            kernel.nrro_block(self._CN, self._nrro_Z, self.noise_nrro, self._nrro_base, self._nrro_out)
+        self._nrro_base += self.horizon
+        self._G[kernel.G_NRRO_BASE] = self._nrro_base
+        kernel.nrro_block(self._CN, self._nrro_Z, self.noise_nrro, self._nrro_base, self._nrro_out)
+        self._refresh_at = self._nrro_base + self.horizon - 1
 
     def step(self, u, tau=None):
         """Advance one period; ``u`` arrives at ``tau * dt`` after the tick. See class doc.
@@ -344,15 +346,16 @@ class Plant:
         equations of the module doc); a plant with an input delay files the command in its
         ring first (:mod:`rt_plant.delay`) and steps with the switch of this period."""
         fifo = self._fifo
+        k = self._tick              # the tick (a Python int beside the kernel's, read by nothing else)
         if fifo is not None:        # the input delay: the switch of this period, and when
             lim = self.params.current_limit
-            k = self.k
             fifo.push(k, self._ops.clip(u, -lim, lim), tau)
             u, tau = fifo.pop(k)
             if u is None:           # nothing switches in this period: hold
                 u, tau = self.u_old, None
-        if self._nrro:
+        if k >= self._refresh_at:   # the next sample is past the NRRO table
             self._next_nrro_block()
+        self._tick = k + 1
         if self.n_runs is None:
             return kernel.plant_step(self._C, self._X, self._W, self._N, self._G, u, math.nan if tau is None else tau)
         n = self.n_runs
