@@ -60,6 +60,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hdd_core.roots import brentq_many
+
 from hdd_core.config import Table, load_toml
 from hdd_core.errors import UserError
 from rt_plant.discrete import DiscretePlant, section_zeros
@@ -248,26 +250,26 @@ class Loop:
         mag = np.abs(L)
 
         def refine(fun, a, b):
-            from scipy.optimize import brentq
-            try:
-                return brentq(fun, a, b, xtol=1e-9 * max(a, 1.0), maxiter=200)
-            except ValueError:
-                return 0.5 * (a + b)
+            """Each crossing [a_i, b_i] refined by scipy's brentq (xtol 1e-9 max(a, 1)), all at
+            once (:func:`brentq_many`), the midpoint where brentq raises ValueError."""
+            a, b = np.asarray(a, float), np.asarray(b, float)
+            x, ok = brentq_many(fun, a, b, 1e-9 * np.maximum(a, 1.0), maxiter=200)
+            return [float(v) if k else 0.5 * (p + q) for v, k, p, q in zip(x, ok, a, b)]
 
         # gain crossovers |L| = 1
         lm = np.log(mag)
         cross = np.nonzero(np.sign(lm[:-1]) != np.sign(lm[1:]))[0]
-        gcs = [refine(lambda x: math.log(abs(self.L(np.array([x]))[0])), f[i], f[i + 1]) for i in cross]
+        gcs = refine(lambda x: [math.log(abs(v)) for v in self.L(x)], f[cross], f[cross + 1])
         pms = []
-        for fc in gcs:
-            ph = math.degrees(np.angle(self.L(np.array([fc]))[0]))
+        for Lc in self.L(np.array(gcs, float)) if gcs else ():
+            ph = math.degrees(np.angle(Lc))
             pms.append(180.0 + ph if ph <= 0 else ph - 180.0)
         # phase crossovers: L crosses the negative real axis
         im = L.imag
         pcs = []
-        for i in np.nonzero((np.sign(im[:-1]) != np.sign(im[1:])) & (L.real[:-1] + L.real[1:] < 0))[0]:
-            fp = refine(lambda x: self.L(np.array([x]))[0].imag, f[i], f[i + 1])
-            Lp = self.L(np.array([fp]))[0]
+        cross = np.nonzero((np.sign(im[:-1]) != np.sign(im[1:])) & (L.real[:-1] + L.real[1:] < 0))[0]
+        fps = refine(lambda x: self.L(x).imag, f[cross], f[cross + 1])
+        for fp, Lp in zip(fps, self.L(np.array(fps, float)) if fps else ()):
             if Lp.real < 0:
                 pcs.append((fp, -20.0 * math.log10(abs(Lp))))
         upper = [(g, fp) for fp, g in pcs if g > 0]
@@ -437,6 +439,7 @@ class _Search:
         self.f = self.base.grid()
         self.zg = self.base.z(self.f)
         self.G = plant.response_u(self.zg)
+        self._g_at: dict = {}
         zi = 1.0 / self.zg
         self.D = (1.0 - zi) / plant.dt                  # the laws' operators on the grid, once
         self.I = plant.dt * zi / (1.0 - zi)
@@ -454,7 +457,10 @@ class _Search:
         """k_s with |L(j w_c)| = 1, in closed form: L = k_s A + B (B: ARC's fixed kd term)."""
         fc = np.array([f_c])
         z = self.base.z(fc)
-        G = self.plant.response_u(z) * chain_response(sections, fc, self.fs)
+        Gp = self._g_at.get(f_c)
+        if Gp is None:                  # the plant at f_c: the same for every structure tried there
+            Gp = self._g_at[f_c] = self.plant.response_u(z)
+        G = Gp * chain_response(sections, fc, self.fs)
         B = self.law_of(0.0, k1, w_i).response(z, self.plant.dt)[0] * G[0]
         A = self.law_of(1.0, k1, w_i).response(z, self.plant.dt)[0] * G[0] - B
         a, b, c = abs(A) ** 2, 2 * (A * B.conjugate()).real, abs(B) ** 2 - 1.0

@@ -338,8 +338,12 @@ def shortest_duration(distance_m: float, J: float, B: float, i_max: float,
     elif f(hi) >= 0.0:
         t = hi
     else:
-        from scipy.optimize import brentq
-        t = brentq(f, lo, hi, xtol=1e-300, rtol=4.0 * np.finfo(float).eps, maxiter=200)
+        from hdd_core.roots import brentq_many       # scipy's brentq, without importing scipy.optimize
+        r, ok = brentq_many(lambda x: [f(float(v)) for v in x], [lo], [hi], [1e-300],
+                            rtol=4.0 * np.finfo(float).eps, maxiter=200)
+        if not ok[0]:
+            raise ValueError("f(a) and f(b) must have different signs")
+        t = float(r[0])
     for _ in range(16):
         if f(t) <= 0.0:
             break

@@ -310,3 +310,31 @@ def test_the_disk_cache_returns_the_same_design(tmp_path, monkeypatch):
     monkeypatch.setattr(dz, "_CACHE", {})
     c = dz.cached_design(spec, "arc", 19926.5, 0.2)
     assert c.params == a.params
+
+
+def test_brentq_many_is_scipys_brentq_bit_for_bit():
+    """hdd_core.roots.brentq_many (the margins' and the seek time's root finder, many brackets at
+    once) returns scipy's brentq root for each bracket, or fails where brentq raises ValueError."""
+    from scipy.optimize import brentq
+
+    from hdd_core.roots import brentq_many
+
+    def f(x):
+        return math.sin(3.0 * x) + 0.2 * x * math.cos(x) + 0.05 * math.tanh(7.0 * (x - 1.3))
+
+    rng = np.random.default_rng(0)
+    a = np.sort(rng.uniform(-20, 20, 400))
+    b = a + rng.uniform(0.05, 1.5, 400)
+    xtol = 1e-9 * np.maximum(a, 1.0)
+    got, ok = brentq_many(lambda x: [f(float(v)) for v in x], a, b, xtol, maxiter=200)
+    n_ok = 0
+    for i in range(len(a)):
+        try:
+            want = brentq(f, a[i], b[i], xtol=xtol[i], maxiter=200)
+        except ValueError:
+            assert not ok[i], i
+            continue
+        assert ok[i] and got[i] == want, i
+        n_ok += 1
+    assert 50 < n_ok < len(a)
+    assert brentq_many(lambda x: [v - 1.0 for v in x], [1.0], [2.0], [1e-9])[0][0] == 1.0
