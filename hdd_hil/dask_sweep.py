@@ -144,7 +144,8 @@ def sweep_dask(client, sweep, size: int | None = None, progress=None, on_submitt
     removed0 = client.run_on_scheduler(_removed)
     t0 = time.perf_counter()
     [sweep_f] = client.scatter([sweep], broadcast=True, hash=False)
-    futs = [client.submit(run_batch, sweep_f, lo, hi, retries=RETRIES, pure=False) for lo, hi in bl]
+    # one compiled-loop thread a task: a worker runs one task a thread, the cluster's cores are its workers
+    futs = [client.submit(run_batch, sweep_f, lo, hi, threads=1, retries=RETRIES, pure=False) for lo, hi in bl]
     if on_submitted is not None:
         on_submitted(futs)
     tables, steps = [], 0

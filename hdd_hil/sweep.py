@@ -13,11 +13,14 @@ cluster, is the same bit for bit (tests/test_dask.py), and equals ``simulate`` o
 run's plant (``PlantParams`` from its row) with its seed to 1e-9 (the float and the
 array code paths round differently: tests/test_controllers.py).
 
-Batches are sized for memory (:func:`batch_runs`): a run's record and noise tables take
-``bytes_per_run`` (about 8 B x steps x (12 + NRRO filters)), and a batch is given at most
-a quarter of a worker's memory, at most :data:`MAX_BATCH` runs, and at least
-``PER_WORKER`` batches per worker so that a lost worker costs little and the last batch
-does not leave the others idle.
+A batch steps in the fused compiled loop (rt_controller/fused.py: parallel over the
+runs on the process's cores; on a Dask worker on one, :func:`run_batch` with ``threads=1``,
+the cluster's parallelism being its workers) and its table comes from one compiled pass
+(rt_controller/runstats.py). Batches are sized for memory (:func:`batch_runs`): a run's
+record takes ``bytes_per_run`` (8 B x steps x 4: y_m and u, and the figures' per-run
+temporaries), and a batch is given at most a quarter of a worker's memory, at most
+:data:`MAX_BATCH` runs, and at least ``PER_WORKER`` batches per worker so that a lost
+worker costs little and the last batch does not leave the others idle.
 """
 from __future__ import annotations
 
@@ -58,10 +61,9 @@ class Sweep:
 
 
 def bytes_per_run(scn) -> int:
-    """What one run of a batch holds (the record's y_m and u, the plant's noise tables, the
-    verdict's temporaries): 8 B per step for each of about 12 + NRRO-filter arrays."""
-    nf = len(getattr(scn.disturbance, "nrro", ()) or ())
-    return 8 * (scn.n_steps + 2) * (12 + nf)
+    """What one run of a batch holds (the record's y_m and u, the figures' temporaries; the
+    fused loop draws its noise as it goes): 8 B per step for each of 4 arrays."""
+    return 8 * (scn.n_steps + 2) * 4
 
 
 def batch_runs(sweep: Sweep, workers: int = 1, memory_bytes: int | None = None) -> int:
@@ -93,13 +95,18 @@ def sweep_params(sweep: Sweep) -> PlantParams:
     return perturbed_params(sweep.scn, sweep.model, sweep.runs, sweep.seed)
 
 
-def run_batch(sweep: Sweep, lo: int, hi: int, progress=None, params: PlantParams | None = None) -> dict:
+def run_batch(sweep: Sweep, lo: int, hi: int, progress=None, params: PlantParams | None = None,
+              threads: int | None = None) -> dict:
     """The per-run table of runs ``lo .. hi - 1`` of ``sweep`` (module doc). ``params``: the
-    sweep's plants if already drawn (else drawn here: what a cluster task does). The table
-    carries the worker's facts (pid, wall and CPU seconds) under the key ``"_meta"``."""
+    sweep's plants if already drawn (else drawn here: what a cluster task does); ``threads``:
+    the compiled loop's threads (None: every core). The table carries the worker's facts
+    (pid, wall and CPU seconds) under the key ``"_meta"``."""
     from rt_controller.robust import run_seeds, run_table
     from rt_controller.simulate import run_closed_loop
 
+    if threads is not None:
+        import numba
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
     t0, c0 = time.perf_counter(), time.process_time()
     scn = sweep.scn
     p = params_slice(params if params is not None else sweep_params(sweep), lo, hi)

@@ -203,7 +203,7 @@ class FusedBatch:
         self.P = lk.parameters(ref)
         S0 = np.zeros(lk.state_size(self.P))
         lk.law_reset(self.P, S0)
-        self.LS = np.ascontiguousarray(np.broadcast_to(S0, (n, len(S0))))
+        self.LS = np.array(np.broadcast_to(S0, (n, len(S0))))          # a copy (one run: still writable)
         self.REF = np.empty((self.steps, lk.REF_W))
         lk.reference_table(self.P, S0.copy(), 0, self.REF)
         plant = Plant(scn.plant, scn.dt, scn.disturbance, params=params, delay_fraction=scn.delay_fraction,

@@ -110,7 +110,9 @@ def test_cases_with_margins_distributed_equal_local(cluster):
 
 def test_a_worker_killed_mid_sweep_is_survived(cluster):
     c, client = cluster
-    scn = load_scenario("set2", duration_s=0.06)
+    # batches long enough to be caught running: the fused loop steps ~5 M run-steps/s a worker,
+    # so a batch of 4 runs of 20 s (1.6 M run-steps) runs ~0.3 s
+    scn = load_scenario("set2", duration_s=20.0)
     sw = Sweep(scn, "arc", controller_setup("arc", scn, None), load_perturbation("default"), 40, seed=1)
     local, _ = sweep_local(sw, sw.runs)
     killed = {}
@@ -123,7 +125,7 @@ def test_a_worker_killed_mid_sweep_is_survived(cluster):
             if busy:
                 break
             time.sleep(0.02)
-        time.sleep(0.3)
+        time.sleep(0.05)
         busy = [w for w, keys in client.processing().items() if keys]
         addr = busy[0]
         pid = client.run(os.getpid, workers=[addr])[addr]

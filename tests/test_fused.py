@@ -173,3 +173,12 @@ def test_the_fused_loops_cache_knows_its_sources():
         f"rt_plant/rng.py, rt_plant/kernel.py or rt_controller/kernels.py changed: set DEPENDS_SHA256 in "
         f"rt_controller/fused.py to {fused.sources_digest()!r} (until then the fused loop is not cached)")
     assert fused.CACHE
+
+
+def test_a_batch_of_one_run():
+    """One run: the state arrays are still the loop's own (a broadcast of one row is no copy)."""
+    scn = load_scenario("set1", duration_s=0.01)
+    params = sample_params(scn, 1, seed=3)
+    rec = run_closed_loop(scn, "idcarc", params=params, seeds=[7], full_record=False)
+    assert rec.meta.get("fused")
+    assert_runs_are_simulate(scn, "idcarc", rec, params, [7])
