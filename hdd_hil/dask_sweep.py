@@ -57,8 +57,9 @@ def parse_scheduler(text: str) -> tuple[str, object]:
 
 
 def local_cluster(n_workers: int, **kw):
-    """A LocalCluster of ``n_workers`` worker processes (one thread each: the batch is numpy
-    arrays stepped in one thread), everything on 127.0.0.1, no dashboard."""
+    """A LocalCluster of ``n_workers`` worker processes (one thread each, and each task's fused
+    loop on one thread: the cluster's cores are its workers), everything on 127.0.0.1, no
+    dashboard."""
     distributed = require_distributed()
     import dask
 

@@ -62,7 +62,7 @@ CONSTANTS = np.array([POSITION_LSB_M, CURRENT_LSB_A, float(INT32_MIN), float(INT
 # are the ones it was written against; after an edit of one of them tests/test_fused.py says
 # which digest to record here, and until then the loop compiles in every process.
 DEPENDS_ON = ("rt_plant/rng.py", "rt_plant/kernel.py", "rt_controller/kernels.py")
-DEPENDS_SHA256 = "512401b8851606ecad88715feec8944bf5a1206740eba3a8d945d36349d455e2"
+DEPENDS_SHA256 = "3eafb66cf02ae14634d875d283ee4a583f1a47b9deb750ea901c176ac2f9712c"
 
 
 def sources_digest() -> str:
@@ -243,6 +243,10 @@ class FusedBatch:
 
     def run(self, progress=None, block: int = BLOCK) -> None:
         """Every period, in chunks of :data:`CHUNK` (``progress(k)`` after each)."""
+        with _dynamic():
+            self._run(progress, block)
+
+    def _run(self, progress, block) -> None:
         for k0 in range(0, self.steps, CHUNK):
             k1 = min(self.steps, k0 + CHUNK)
             _loop(k0, k1, self.P, self.LS, self.REF, self.C, self.X, self.W, self.G, self.CN, self.Z, self.R,
@@ -260,8 +264,24 @@ class FusedBatch:
         return self.LS[:, lk.S_CLAMPS].astype(np.int64)
 
 
+def _dynamic():
+    """The blocks handed to the threads one at a time (numba's default schedule is static: on a
+    machine whose other work takes a core now and then, the thread that lost it would hold up the
+    others at every chunk's end)."""
+    import contextlib
+    try:
+        from numba import parallel_chunksize
+    except ImportError:
+        return contextlib.nullcontext()
+    return parallel_chunksize(1)
+
+
 def supported(scn, timing=None) -> bool:
-    """Whether the fused loop runs this batch (else the readable batch path does)."""
+    """Whether the fused loop runs this batch (else the readable batch path does): not without
+    a compiler (NUMBA_DISABLE_JIT: as plain Python it would take hours), not a schedule on a
+    plant with an input delay (the readable batch takes neither either)."""
+    if not pk.JIT:
+        return False
     if timing is not None and scn.plant.input_delay_s:
         return False
     try:

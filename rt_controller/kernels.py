@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-from rt_plant.kernel import njit
+from rt_plant.kernel import JIT, njit
 
 from .arc import ARC, DCARC, IDCARC, MODE_FOLLOW, MODE_SEEK
 from .gains import controller_setup
@@ -491,7 +491,11 @@ def reference_controller(name: str, scn, trajectory, gains=None, n_runs: int | N
 
 def compiled(ref):
     """``ref`` compiled (:class:`CompiledLaw`), or ``ref`` itself where there is no compiled
-    form (a trajectory other than a seek, hold or workload)."""
+    form (a trajectory other than a seek, hold or workload) or no compiler
+    (``NUMBA_DISABLE_JIT``, the SocketCAN tests' VM: the kernels as plain Python on numpy
+    scalars take 4x the class's 5 us a step)."""
+    if not JIT:
+        return ref
     try:
         return CompiledLaw(ref)
     except TypeError:

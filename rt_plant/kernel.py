@@ -39,7 +39,10 @@ import os
 
 import numpy as np
 
-if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
+#: whether numba compiles (NUMBA_DISABLE_JIT unset): without it the kernels run as plain Python
+JIT = os.environ.get("NUMBA_DISABLE_JIT", "0") in ("", "0")
+
+if not JIT:
     # numba's own switch for "run the plain Python": then numba is not even imported (its
     # import alone takes seconds in the emulated VM guest of the SocketCAN tests)
     def njit(*args, **_kw):
