@@ -62,7 +62,7 @@ CONSTANTS = np.array([POSITION_LSB_M, CURRENT_LSB_A, float(INT32_MIN), float(INT
 # are the ones it was written against; after an edit of one of them tests/test_fused.py says
 # which digest to record here, and until then the loop compiles in every process.
 DEPENDS_ON = ("rt_plant/rng.py", "rt_plant/kernel.py", "rt_controller/kernels.py")
-DEPENDS_SHA256 = "3eafb66cf02ae14634d875d283ee4a583f1a47b9deb750ea901c176ac2f9712c"
+DEPENDS_SHA256 = "17ac698ef04f11708e2d8d95128a5066b3290a68e657698d006f6c017373eb4e"
 
 
 def sources_digest() -> str:

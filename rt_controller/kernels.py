@@ -324,20 +324,19 @@ def _parts(W):
 
 
 @njit(cache=True)
-def law_step(W, y, k):
-    """One sample for :class:`CompiledLaw` (W: :func:`_parts`); returns u."""
-    P, S, R = _parts(W)
-    reference(P, S, k, R)
-    return law_body(P, S, R, y, k)
-
-
-@njit(cache=True)
 def law_step_mc(W, y, k):
-    """:func:`law_step` returning (u, mode, clamps): what the node's command frame needs."""
+    """One sample for :class:`CompiledLaw` (W: :func:`_parts`): (u, mode, clamps), what the
+    node's command frame needs."""
     P, S, R = _parts(W)
     reference(P, S, k, R)
     u = law_body(P, S, R, y, k)
     return u, int(S[S_MODE]), int(S[S_CLAMPS])
+
+
+@njit(cache=True)
+def law_step(W, y, k):
+    """One sample: u (:func:`law_step_mc` called, not compiled in again: one compile of the law)."""
+    return law_step_mc(W, y, k)[0]
 
 
 @njit(cache=True)
