@@ -62,7 +62,7 @@ CONSTANTS = np.array([POSITION_LSB_M, CURRENT_LSB_A, float(INT32_MIN), float(INT
 # are the ones it was written against; after an edit of one of them tests/test_fused.py says
 # which digest to record here, and until then the loop compiles in every process.
 DEPENDS_ON = ("rt_plant/rng.py", "rt_plant/kernel.py", "rt_controller/kernels.py")
-DEPENDS_SHA256 = "17ac698ef04f11708e2d8d95128a5066b3290a68e657698d006f6c017373eb4e"
+DEPENDS_SHA256 = "0a91252ef58b29f8eed3d61ef94be665e3f28f568593a2aa86b770a81cb386bc"
 
 
 def sources_digest() -> str:

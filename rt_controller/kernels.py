@@ -431,29 +431,13 @@ class CompiledLaw:
     def theta_hat(self):
         return self._theta
 
-    @property
-    def p(self) -> float:
-        return float(self.S[S_P])
-
-    @property
-    def e(self) -> float:
-        return float(self.S[S_E])
-
-    @property
-    def u(self) -> float:
-        return float(self.S[S_U])
-
-    @property
-    def mode(self) -> int:
-        return int(self.S[S_MODE])
-
-    @property
-    def clamps(self) -> int:
-        return int(self.S[S_CLAMPS])
-
-    @property
-    def following(self) -> bool:
-        return bool(self.S[S_FOLLOW])
+    # the telemetry the classes keep as attributes, read from the state
+    p = property(lambda self: float(self.S[S_P]), doc="p = e' + k1 e (MSC: the remaining distance's negative)")
+    e = property(lambda self: float(self.S[S_E]), doc="e = y - y_d")
+    u = property(lambda self: float(self.S[S_U]), doc="the last command [A]")
+    mode = property(lambda self: int(self.S[S_MODE]), doc="MODE_SEEK / MODE_FOLLOW")
+    clamps = property(lambda self: int(self.S[S_CLAMPS]), doc="commands the amplifier limit clamped")
+    following = property(lambda self: bool(self.S[S_FOLLOW]), doc="MSC: in track following")
 
 
 def _bound(fn, W):

@@ -172,26 +172,13 @@ def _growth_candidate(pes, a, b, windows, floor, factor):
     if n < 8:
         return False
     first = last = 0.0
-    w = np.empty(n)
-    for r in (0, windows - 1):
-        for i in range(n):
-            x = pes[a + r * n + i]
-            w[i] = x * x
-        v = math.sqrt(add_reduce(w) / n)
+    for r in range(windows):
+        v = rms(pes[a + r * n:a + (r + 1) * n])
         if not (abs(v) < math.inf):
             return True
         if r == 0:
             first = v
-        else:
-            last = v
-    # the middle windows only matter for finiteness
-    for r in range(1, windows - 1):
-        for i in range(n):
-            x = pes[a + r * n + i]
-            w[i] = x * x
-        v = math.sqrt(add_reduce(w) / n)
-        if not (abs(v) < math.inf):
-            return True
+        last = v
     lo = max(floor, 1e-300)
     first = first if first > lo else lo
     last = last if last > lo else lo
