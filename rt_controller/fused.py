@@ -99,7 +99,7 @@ def _loop(k0, k1, P, LS, REF, C, X, W, G, CN, Z, R, seeds, streams, sig_n, sig_f
                sig_n, sig_f, n_delay, ring, src, tau_s, UC, Y, YM, DIV, REC_YM, REC_U, Q)
 
 
-@njit(cache=CACHE)
+@njit(cache=CACHE, error_model="numpy")
 def _block(j0, j1, k0, k1, P, LS, REF, C, X, W, G, CN, Z, R, seeds, streams, sig_n, sig_f, n_delay, ring,
            src, tau_s, UC, Y, YM, DIV, REC_YM, REC_U, Q):
     """Periods k0 .. k1 - 1 of every run (module doc). Per run j: the law's state LS[j], the
