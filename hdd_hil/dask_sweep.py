@@ -58,8 +58,9 @@ def parse_scheduler(text: str) -> tuple[str, object]:
 
 @contextlib.contextmanager
 def local_cluster(n_workers: int, **kw):
-    """A LocalCluster of ``n_workers`` worker processes (one thread each: the batch is numpy
-    arrays stepped in one thread), everything on 127.0.0.1, no dashboard; a context manager.
+    """A LocalCluster of ``n_workers`` worker processes (one thread each, and each task's fused
+    loop on one thread: the cluster's cores are its workers), everything on 127.0.0.1, no
+    dashboard; a context manager.
     The workers' scratch space (``dask-scratch-space/``) is a temporary directory of this
     cluster's own, removed with it: nothing is left in the temporary directory (issue 23)."""
     import shutil
@@ -166,7 +167,8 @@ def sweep_dask(client, sweep, size: int | None = None, progress=None, on_submitt
     removed0 = client.run_on_scheduler(_removed)
     t0 = time.perf_counter()
     [sweep_f] = client.scatter([sweep], broadcast=True, hash=False)
-    futs = [client.submit(run_batch, sweep_f, lo, hi, retries=RETRIES, pure=False) for lo, hi in bl]
+    # one compiled-loop thread a task: a worker runs one task a thread, the cluster's cores are its workers
+    futs = [client.submit(run_batch, sweep_f, lo, hi, threads=1, retries=RETRIES, pure=False) for lo, hi in bl]
     if on_submitted is not None:
         on_submitted(futs)
     tables, steps = [], 0
