@@ -276,7 +276,7 @@ def main() -> int:
           "  code with data-dependent branches (friction, projection, the ziggurat), so the CPU overlaps\n"
           "  a few runs at most and no SIMD lane is used; six exact numpy normals (PCG64 + ziggurat) cost\n"
           "  about a third of the run-step. Bit-for-bit equality with simulate rules out reassociation\n"
-          "  and reciprocal multiplies for the divisions (docs/decisions.md D28).")
+          "  and reciprocal multiplies for the divisions (docs/decisions.md D30).")
     return 0
 
 

@@ -79,3 +79,67 @@ def _compile(fn, kw: dict):
             raise
     _use_fallback(fn.__code__.co_filename)
     return numba_njit(**kw)(fn)
+
+
+#: whether numba compiles (``NUMBA_DISABLE_JIT`` unset); without it the kernels run as plain Python
+JIT = not DISABLED
+
+if DISABLED:
+    prange = range
+else:
+    from numba import prange  # noqa: E402  (numba's parallel range: the fused loop over runs)
+
+
+def parallel_chunksize(n: int):
+    """numba's ``parallel_chunksize(n)`` context (the blocks handed to the threads ``n`` at a
+    time); a context that does nothing without the compiler or in a numba without it."""
+    import contextlib
+
+    if DISABLED:
+        return contextlib.nullcontext()
+    try:
+        from numba import parallel_chunksize as pc
+    except ImportError:
+        return contextlib.nullcontext()
+    return pc(n)
+
+
+def set_num_threads(n: int) -> None:
+    """The compiled parallel loops' threads: ``n``, within numba's maximum (nothing without the compiler)."""
+    if DISABLED:
+        return
+    import numba
+
+    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+
+
+def mulhi_intrinsic():
+    """The high 64 bits of the 128-bit product of two uint64 as an LLVM intrinsic (one ``mul``
+    on x86-64), for compiled code; the plain-Python product without the compiler."""
+    if DISABLED:
+        import numpy as np
+
+        def _mulhi(a, b):
+            return np.uint64((int(a) * int(b)) >> 64)
+        return _mulhi
+    from llvmlite import ir
+    from numba import types
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def _mulhi(typingctx, a, b):
+        def codegen(context, builder, sig, args):
+            i128 = ir.IntType(128)
+            p = builder.mul(builder.zext(args[0], i128), builder.zext(args[1], i128))
+            return builder.trunc(builder.lshr(p, ir.Constant(i128, 64)), ir.IntType(64))
+        from numba import types as t
+        return t.uint64(t.uint64, t.uint64), codegen
+    return _mulhi
+
+
+def ziggurat_tables():
+    """numpy's ziggurat tables for the standard normal, as numba ships them:
+    ``(ki_double, wi_double, fi_double, r, 1/r)``."""
+    from numba.np.random._constants import fi_double, ki_double, wi_double, ziggurat_nor_inv_r, ziggurat_nor_r
+
+    return ki_double, wi_double, fi_double, ziggurat_nor_r, ziggurat_nor_inv_r

@@ -105,8 +105,8 @@ def run_batch(sweep: Sweep, lo: int, hi: int, progress=None, params: PlantParams
     from rt_controller.simulate import run_closed_loop
 
     if threads is not None:
-        import numba
-        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+        from hdd_core.jit import set_num_threads
+        set_num_threads(threads)
     t0, c0 = time.perf_counter(), time.process_time()
     scn = sweep.scn
     p = params_slice(params if params is not None else sweep_params(sweep), lo, hi)

@@ -27,7 +27,6 @@ full_record=True)``).
 from __future__ import annotations
 
 import hashlib
-import os
 from pathlib import Path
 
 import numpy as np
@@ -40,11 +39,7 @@ from rt_plant.plant import FORCE_NOISE_STREAM, Plant
 from . import kernels as lk
 from .verdict import RULES
 
-if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
-    from rt_plant.kernel import njit
-    prange = range
-else:
-    from numba import njit, prange
+from hdd_core.jit import JIT, njit, prange
 
 #: periods per compiled call (between two progress reports)
 CHUNK = 512
@@ -62,7 +57,7 @@ CONSTANTS = np.array([POSITION_LSB_M, CURRENT_LSB_A, float(INT32_MIN), float(INT
 # are the ones it was written against; after an edit of one of them tests/test_fused.py says
 # which digest to record here, and until then the loop compiles in every process.
 DEPENDS_ON = ("rt_plant/rng.py", "rt_plant/kernel.py", "rt_controller/kernels.py")
-DEPENDS_SHA256 = "0a91252ef58b29f8eed3d61ef94be665e3f28f568593a2aa86b770a81cb386bc"
+DEPENDS_SHA256 = "99b4544c20d4b1995f56c7bff5c6726f0fb5700ef41b2c05d6a1aa021c1d8866"
 
 
 def sources_digest() -> str:
@@ -268,11 +263,7 @@ def _dynamic():
     """The blocks handed to the threads one at a time (numba's default schedule is static: on a
     machine whose other work takes a core now and then, the thread that lost it would hold up the
     others at every chunk's end)."""
-    import contextlib
-    try:
-        from numba import parallel_chunksize
-    except ImportError:
-        return contextlib.nullcontext()
+    from hdd_core.jit import parallel_chunksize
     return parallel_chunksize(1)
 
 
@@ -280,7 +271,7 @@ def supported(scn, timing=None) -> bool:
     """Whether the fused loop runs this batch (else the readable batch path does): not without
     a compiler (NUMBA_DISABLE_JIT: as plain Python it would take hours), not a schedule on a
     plant with an input delay (the readable batch takes neither either)."""
-    if not pk.JIT:
+    if not JIT:
         return False
     if timing is not None and scn.plant.input_delay_s:
         return False

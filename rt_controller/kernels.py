@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-from rt_plant.kernel import JIT, njit
+from hdd_core.jit import JIT, njit
 
 from .arc import ARC, DCARC, IDCARC, MODE_FOLLOW, MODE_SEEK
 from .gains import controller_setup

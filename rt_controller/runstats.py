@@ -19,15 +19,10 @@ every run are exactly the readable path's.
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 
-if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
-    from rt_plant.kernel import njit
-    prange = range
-else:
-    from numba import njit, prange
+from hdd_core.jit import njit, prange
 
 ST_PASS, ST_DIVERGED, ST_JUDGE = 0, 1, 2
 #: the figures of a run (columns of ``F``)

@@ -22,16 +22,11 @@ piece equal to numpy's (tests/test_fused.py).
 """
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
-if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
-    from .kernel import njit
-else:
-    from numba import njit
+from hdd_core.jit import mulhi_intrinsic, njit, ziggurat_tables
 
-from numba.np.random._constants import fi_double, ki_double, wi_double, ziggurat_nor_inv_r, ziggurat_nor_r
+ki_double, wi_double, fi_double, ziggurat_nor_r, ziggurat_nor_inv_r = ziggurat_tables()
 
 U32 = np.uint64(0xFFFFFFFF)
 _INIT_A, _MULT_A = np.uint64(0x43B0D7E5), np.uint64(0x931E8875)
@@ -64,23 +59,8 @@ def _mix(x, y):
     return r
 
 
-if os.environ.get("NUMBA_DISABLE_JIT", "0") not in ("", "0"):
-    def _mulhi(a, b):
-        """The high 64 bits of the 128-bit product of two uint64."""
-        return np.uint64((int(a) * int(b)) >> 64)
-else:
-    from llvmlite import ir
-    from numba import types
-    from numba.extending import intrinsic
-
-    @intrinsic
-    def _mulhi(typingctx, a, b):
-        """The high 64 bits of the 128-bit product of two uint64 (one ``mul`` on x86-64)."""
-        def codegen(context, builder, sig, args):
-            i128 = ir.IntType(128)
-            p = builder.mul(builder.zext(args[0], i128), builder.zext(args[1], i128))
-            return builder.trunc(builder.lshr(p, ir.Constant(i128, 64)), ir.IntType(64))
-        return types.uint64(types.uint64, types.uint64), codegen
+#: the high 64 bits of the 128-bit product of two uint64 (one ``mul`` on x86-64 when compiled)
+_mulhi = mulhi_intrinsic()
 
 
 @njit(cache=True, inline="always")

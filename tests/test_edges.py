@@ -199,6 +199,28 @@ def test_candump_lines_of_the_host_local_bus_parse(tmp_path) -> None:
     assert len(parsed) == 5 and all(p.frame_id == codec.ID_POSITION_SAMPLE for p in parsed)
 
 
+def test_a_bus_log_that_cannot_be_written_after_the_run_keeps_the_summary(tmp_path, monkeypatch) -> None:
+    """The disk fills during the run: the summary is printed, then one line, exit 2 (the
+    bus log was written after the run and its OSError was a traceback that lost the run)."""
+    from hdd_hil import launcher
+
+    real, calls = launcher.open_bus_log, []
+
+    def full_disk(path, channel=None):
+        calls.append(path)
+        w = real(path, channel=channel)
+        if len(calls) > 1:                       # the second open: the log of the run, after it
+            w.on_message_received = lambda m: (_ for _ in ()).throw(OSError(28, "No space left on device"))
+        return w
+    monkeypatch.setattr(launcher, "open_bus_log", full_disk)
+    rc, out, err, _ = cli(["run", "--controller", "arc", "--scenario", "set1", "--mode", "lockstep", "--duration",
+                           "0.02", "--bus", own_bus(), "--bus-log", tmp_path / "b.log", "--json"], limit_s=180)
+    doc = json.loads(out)
+    assert rc == 2 and doc["verdict"] in ("pass", "fail") and doc["details"]["bus_log"]["error"], (rc, err)
+    lines = [ln for ln in err.splitlines() if ln.startswith("hdd-hil")]
+    assert lines == [f"hdd-hil: error: --bus-log {tmp_path / 'b.log'}: cannot write: No space left on device"], err
+
+
 # ----------------------------------------------------------------------------- hangs
 def test_a_fifo_is_refused_without_reading_it(tmp_path) -> None:
     fifo = tmp_path / "p.toml"
