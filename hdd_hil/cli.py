@@ -12,6 +12,7 @@ import math
 import sys
 
 from hdd_core.errors import EXIT_OK, EXIT_RUN_FAILED, EXIT_VERDICT, UserError
+from hdd_core.law import LawFailed
 from hdd_core.files import output_dir, output_file, plot_option, write_plot, writing
 from hdd_core.output import jsonable, print_json  # noqa: F401 (the commands' JSON)
 from hdd_core.limits import (OneLineParser, bounded_duration, bounded_freq, bounded_rate, bounded_runs,  # noqa: F401
@@ -187,7 +188,7 @@ def cmd_robust(args) -> int:
     from rt_controller.robust import (DEFAULT_PERTURBATION, load_perturbation, margins_wanted, perturbed_params,
                                       summary_from_table)
 
-    from .cli_design import checked_setup, margins_line
+    from .cli_design import checked_setup, margins_line, say_one_at_a_time
     from .sweep import Sweep, batch_runs, sweep_local, write_parquet
 
     if args.perturb and args.cases:
@@ -205,6 +206,7 @@ def cmd_robust(args) -> int:
     if args.cases and args.runs:
         raise UserError(f"--runs {args.runs}: a cases file runs each of its {runs} cases once; drop --runs")
     st = checked_setup(args.controller, scn, args)
+    say_one_at_a_time(args.controller, "robust")
     perturbed_params(scn, model, runs, args.seed)       # a bad change: one line, before the bar
     sweep = Sweep(scn, args.controller, st, model, runs, args.seed,
                   margins=margins_wanted(runs, True if args.margins else None))
@@ -322,7 +324,7 @@ def cmd_demo(args) -> int:
     with writing("--out-dir", args.out_dir):
         out.mkdir(parents=True, exist_ok=True)
     scn = load_scenario(DEMO_SCENARIO, duration_s=args.duration)
-    st = checked_setup(DEMO_CONTROLLER, scn, args)
+    st = checked_setup(getattr(args, "controller", None) or DEMO_CONTROLLER, scn, args)
     # with --json the run's document is the only thing on stdout; the report goes to stderr
     with contextlib.redirect_stdout(sys.stderr if args.json else sys.stdout):
         _demo_preamble(args, scn, st, out)
@@ -337,14 +339,18 @@ def _demo_preamble(args, scn, st, out) -> None:
     from .cli_run import DEMO_CONTROLLER
     from .launcher import pes_text, verdict_text
 
+    controller = getattr(args, "controller", None) or DEMO_CONTROLLER
+
     print("== the plant ==")
     cmd_frf(argparse.Namespace(plant=scn.nominal_plant.name, rate=None, freq=None, json=False,
                                plot=str(out / f"bode_{scn.nominal_plant.name}.png")))
-    print(f"\n== the loop: {DEMO_CONTROLLER.upper()} designed for {scn.nominal_plant.name} ==")
+    from hdd_core.law import is_user_law, law_name
+    print(f"\n== the loop: {law_name(controller) + ' on' if is_user_law(controller) else controller.upper() + ' designed for'} "
+          f"{scn.nominal_plant.name} ==")
     print(f"  {margins_line(st.design)}")
     print("  command filter: " + ("; ".join(s.describe() for s in st.sections) or "none"))
     print(f"\n== offline (one process, the same objects): {scn.description} ==")
-    doc = summarize(scn, run_closed_loop(scn, DEMO_CONTROLLER, setup=st))
+    doc = summarize(scn, run_closed_loop(scn, controller, setup=st))
     print(f"  verdict   {verdict_text(doc)}")
     if doc["stable"]:
         print(f"  PES       {pes_text(doc['pes'])}")
@@ -408,7 +414,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="PNG", help="write a Bode diagram like the paper's Fig. 2")
     p.set_defaults(func=cmd_frf)
 
-    ctrl_help = "controller: arc, dcarc, idcarc or msc"
+    from .cli_design import CONTROLLER_HELP as ctrl_help
     p = sub.add_parser("simulate", help="one closed-loop run in one process (deterministic)",
                        description="Simulate a controller on a scenario, offline, with the bus's quantization.")
     p.add_argument("--controller", required=True, help=ctrl_help)
@@ -469,6 +475,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "of the IDCARC loop designed for it, the demo scenario offline, then the plant "
                                    "and the controller as two real-time processes over the servo bus.")
     p.add_argument("--out-dir", default="out", metavar="DIR", help="directory for the plots (default out/)")
+    p.add_argument("--controller", default=None, help=ctrl_help + " (default idcarc)")
     p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
                    help="realtime (default): ticks on the clock; lockstep: each command awaited (deterministic)")
     p.add_argument("--duration", type=bounded_duration, metavar="S",
@@ -513,6 +520,9 @@ def main(argv: list[str] | None = None) -> int:
         for line in str(exc).splitlines() or [""]:      # several mistakes of a file: one line each
             print(f"hdd-hil: error: {line}", file=sys.stderr)
         return 2
+    except LawFailed as exc:                            # a user's law raised or returned non-finite
+        print(f"hdd-hil: run failed: {exc}", file=sys.stderr)
+        return EXIT_RUN_FAILED
     except BrokenPipeError:
         return 0
     except KeyboardInterrupt:

@@ -10,6 +10,12 @@ import sys
 from hdd_core.errors import UserError
 
 
+#: every ``--controller`` help: the built-in laws (rt_controller.laws; tests/test_laws.py holds this
+#: list to the registry) and a law of the user's own
+CONTROLLER_HELP = ("a law: arc, dcarc, idcarc, msc, or your own FILE.py:Class / package.module:Class "
+                   "(docs/controllers.md)")
+
+
 def scenario_from_args(args):
     """The scenario of ``--scenario`` with ``--plant``, ``--rate`` and ``--duration`` applied."""
     from rt_controller.scenario import load_scenario
@@ -32,7 +38,7 @@ def add_design_arguments(p, crossover: bool = False) -> None:
 def checked_setup(controller: str, scn, args, out=sys.stderr):
     """The controller's setup for ``scn``; refuses (exit 2) a loop below the margins unless
     ``--allow-low-margin``, and says so on ``out`` when it is allowed."""
-    from rt_controller.gains import controller_setup
+    from rt_controller.laws import setup as controller_setup
 
     st = controller_setup(controller, scn, getattr(args, "gains", None))
     fails = st.check(bool(getattr(args, "allow_low_margin", False)))
@@ -42,7 +48,19 @@ def checked_setup(controller: str, scn, args, out=sys.stderr):
     return st
 
 
+def say_one_at_a_time(controller: str, command: str) -> None:
+    """A user's law without ``step_batch``: the batch runs it one run at a time; say so."""
+    from rt_controller.laws import resolve
+
+    entry = resolve(controller)
+    if not entry.batch:
+        print(f"note: {entry.short} has no step_batch(): {command} runs it one run at a time "
+              "(docs/controllers.md)", file=sys.stderr)
+
+
 def margins_line(dsg) -> str:
+    if dsg.loop is None:                # a user's law without linear(): nothing to judge
+        return "margins not known (the law has no linear(); docs/controllers.md)"
     m = dsg.margins
     lgm = f", lower GM {m.lower_gain_margin_db:.1f} dB" if math.isfinite(m.lower_gain_margin_db) else ""
     n = len(m.crossovers_hz or ())
@@ -64,7 +82,7 @@ def register(sub) -> None:
                                    "command delay: crossover, gain and phase margins, |S|max, |S| at the RRO "
                                    "harmonics (docs/design.md).")
     p.add_argument("--plant", default=DEFAULT_PLANT, help=f"plant file or shipped name (default {DEFAULT_PLANT})")
-    p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
+    p.add_argument("--controller", required=True, help=CONTROLLER_HELP)
     from hdd_core.limits import bounded_rate
     p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the plant's)")
     p.add_argument("--delay-fraction", type=float, default=0.2, metavar="X",
@@ -79,7 +97,7 @@ def cmd_design(args) -> int:
     from dataclasses import replace
 
     from rt_controller.design import pi_gain_limit, predict_pes
-    from rt_controller.gains import controller_setup
+    from rt_controller.laws import setup as controller_setup
     from rt_controller.scenario import load_scenario
     from rt_plant.disturbance import Disturbance
 
@@ -94,6 +112,9 @@ def cmd_design(args) -> int:
     scn = replace(scn, delay_fraction=args.delay_fraction)
     st = controller_setup(args.controller, scn, args.gains, crossover_hz=args.crossover)
     dsg = st.design
+    if dsg.loop is None:
+        raise UserError(f"--controller {args.controller}: design judges a law's linear part; this law has no "
+                        "linear() (docs/controllers.md)")
     spec = scn.nominal_plant
     dist = Disturbance.from_runout(spec.runout, force_noise=True)
     doc = dsg.as_dict(spindle_hz=spec.spindle_hz)
@@ -112,7 +133,7 @@ def cmd_design(args) -> int:
             write_plot(args, plot_design, dsg, spec)
     else:
         delay = f" + the plant's input delay {spec.input_delay_s * 1e6:g} us" if spec.input_delay_s else ""
-        print(f"{dsg.controller.upper()} on {spec.name} ({spec.path}) at {dsg.rate_hz:.1f} Hz, command delay "
+        print(f"{dsg.controller if st.gains is None else dsg.controller.upper()} on {spec.name} ({spec.path}) at {dsg.rate_hz:.1f} Hz, command delay "
               f"{dsg.delay_fraction:g} T{delay}: {dsg.source}")
         print("  " + margins_line(dsg))
         print("  requirements (GM >= {0:g} dB, PM >= {1:g} deg, |S|max <= {2:g} dB): ".format(

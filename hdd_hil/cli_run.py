@@ -25,11 +25,12 @@ PORT = Range(1, 65535, "", "a TCP port", integer=True)
 
 def register(sub) -> None:
     """Add ``run`` and ``replay`` to the ``hdd-hil`` subparsers."""
+    from .cli_design import CONTROLLER_HELP
     p = sub.add_parser("run", help="the two-process real-time run over the servo bus, verdict",
                        description="Start the plant and the controller as two processes on the servo bus, "
                                    "start them together, wait, and print one summary (docs/realtime.md).")
     p.add_argument("--controller", required=True,
-                   help="arc, dcarc, idcarc or msc, or external: a controller process of its own on the servo bus "
+                   help=CONTROLLER_HELP + ", or external: a controller process of its own on the servo bus "
                         "(--dut-cmd, docs/dut.md)")
     p.add_argument("--dut-cmd", metavar="'CMD ARGS'",
                    help="with --controller external: start the controller under test with this command (its bus, "
@@ -74,7 +75,7 @@ def register(sub) -> None:
                        description="Read the PositionSample frames of a bus log (any format python-can reads), step the "
                                    "controller on them offline and compare its commands with the logged ones.")
     p.add_argument("file", help="bus log written by `hdd-hil run --bus-log` (or any tool)")
-    p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
+    p.add_argument("--controller", required=True, help=CONTROLLER_HELP)
     p.add_argument("--scenario", required=True, help="the scenario the log was recorded with")
     p.add_argument("--rate", type=_rate, metavar="HZ", help="servo rate (default: the scenario's)")
     p.add_argument("--duration", type=_duration, metavar="S", help="run length (default: the scenario's)")
@@ -281,7 +282,7 @@ def cmd_demo(args, telemetry=None) -> int:
     as_json = bool(getattr(args, "json", False))
     info = sys.stderr if as_json else sys.stdout
     mode = getattr(args, "mode", None) or "realtime"
-    req = RunRequest(controller=DEMO_CONTROLLER, scenario=DEMO_SCENARIO, mode=mode,
+    req = RunRequest(controller=getattr(args, "controller", None) or DEMO_CONTROLLER, scenario=DEMO_SCENARIO, mode=mode,
                      duration_s=getattr(args, "duration", None),
                      bus=getattr(args, "bus", None) or "auto", rt=getattr(args, "rt", "auto"),
                      wait=getattr(args, "wait", "sleep"), spin_us=getattr(args, "spin_us", None),

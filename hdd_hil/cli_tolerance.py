@@ -57,7 +57,8 @@ def register(sub) -> None:
                                    "(the plant holds the previous one); per point the verdict, 3 sigma PES, e_M "
                                    "and settle time, and beside the curve the delay at which the design layer "
                                    "predicts the margins run out (docs/tolerance.md).")
-    p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
+    from .cli_design import CONTROLLER_HELP
+    p.add_argument("--controller", required=True, help=CONTROLLER_HELP)
     p.add_argument("--scenario", required=True, help="scenario TOML file or shipped name")
     p.add_argument("--plant", help="plant file or name (default: the scenario's)")
     p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the scenario's)")
@@ -88,7 +89,7 @@ def cmd_tolerance(args) -> int:
 
     from hdd_core.output import print_json
 
-    from .cli_design import checked_setup, margins_line
+    from .cli_design import checked_setup, margins_line, say_one_at_a_time
     from .cli_design import scenario_from_args as _scenario
 
     from hdd_core.files import plot_option, write_plot
@@ -100,6 +101,7 @@ def cmd_tolerance(args) -> int:
     if kind == "jitter" and max(values) * 1e-6 * scn.rate_hz > 50:
         raise UserError(f"--jitter-us {max(values):g}: more than 50 periods at {scn.rate_hz:g} Hz")
     st = checked_setup(args.controller, scn, args)
+    say_one_at_a_time(args.controller, "tolerance")
     arrivals = source = None
     if args.timing_from:
         from .timing_source import load_arrivals

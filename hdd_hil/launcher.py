@@ -41,11 +41,12 @@ from bridge.bus import BusChoice, open_bus
 from bridge.buslog import channel_name, open_bus_log
 from bridge import rtnode
 from hdd_core.errors import UserError
+from hdd_core.law import canonical
 from hdd_core.rt import child_env, summarize_us
 
 from .misses import describe_hold
 from rt_controller.scenario import Scenario, load_scenario
-from rt_controller.simulate import CONTROLLERS, Record, quantize_position_array, summarize
+from rt_controller.simulate import Record, quantize_position_array, summarize
 from telemetry import layout
 
 MODES = ("realtime", "lockstep")
@@ -203,8 +204,9 @@ class _Node:
 def _validate(req: RunRequest) -> Scenario:
     if req.mode not in MODES:
         raise UserError(f"--mode {req.mode!r}: choose one of {', '.join(MODES)}")
-    if req.controller.lower() not in CONTROLLERS + (EXTERNAL,):
-        raise UserError(f"--controller {req.controller!r}: choose one of {', '.join(CONTROLLERS)} or {EXTERNAL}")
+    if not is_external(req):
+        from rt_controller.laws import resolve
+        resolve(req.controller)              # a built-in or a user's law; else one line (exit 2)
     if req.dut_cmd is not None and not is_external(req):
         raise UserError("--dut-cmd needs --controller external")
     if is_external(req):
@@ -549,7 +551,7 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
         external = is_external(req)
         for name, module, core, extra in (
                 ("controller", "rt_controller", req.controller_core,
-                 ["--controller", req.controller] + list(req.controller_args)
+                 ["--controller", canonical(req.controller)] + list(req.controller_args)
                  + (["--inject-delay", req.inject_delay] if req.inject_delay else [])),
                 ("plant", "rt_plant", req.plant_core,
                  (["--seed", str(req.seed)] if req.seed is not None else [])
@@ -960,7 +962,7 @@ def summarize_run(scn: Scenario, req: RunRequest, choice: BusChoice, pc: dict, p
         "plant": {k: pm.get(k) for k in ("status", "reason", "fault", "stopped_by", "core", "rt", "rcvbuf", "wait",
                                          "cpu_duty", "receive_times", "memory")},
         "controller": {k: cm.get(k) for k in ("status", "reason", "fault", "core", "rt", "rcvbuf", "end", "wait",
-                                              "cpu_duty", "receive_times", "memory")},
+                                              "cpu_duty", "receive_times", "memory", "telemetry_names")},
     }
     if realtime and n:
         from .misses import attribute, rig_failure

@@ -12,7 +12,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m rt_controller",
                                  description="Controller node of the two-process run.")
     rtnode.add_common_args(ap, "controller")
-    ap.add_argument("--controller", default="idcarc", help="arc, dcarc, idcarc or msc (default idcarc)")
+    ap.add_argument("--controller", default="idcarc", help="a built-in law (arc, dcarc, idcarc, msc; default idcarc) or FILE.py:Class / package.module:Class")
     ap.add_argument("--gains", help="gains file or shipped set overriding the design (rt_controller/gains.py)")
     ap.add_argument("--inject-delay", metavar="DIST",
                     help="hold each command back before sending it: fixed:D, uniform:A:B or hist:FILE (us; "

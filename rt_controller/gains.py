@@ -29,12 +29,11 @@ from hdd_core.limits import Range
 from rt_plant.spec import RANGES as PLANT_RANGES
 
 from .arc import adaptive_gains
-from .design import Design, cached_design, evaluate, law_from_gains
+from .design import FAMILY, Design, cached_design, evaluate, law_from_gains
 from .filters import Section, dc_group_delay_s, lowpass, notch
 from .msc import msc_gains
 
 GAINS_DIR = Path(__file__).parent / "gains"
-CONTROLLERS = ("arc", "dcarc", "idcarc", "msc")
 
 
 def gains_names() -> list[str]:
@@ -171,11 +170,11 @@ def _filters(over: Table | None, designed: tuple, fs: float) -> tuple:
 
 def controller_setup(controller: str, scn, gains: str | Table | None = None,
                      crossover_hz: float | None = None) -> Setup:
-    """Design ``controller`` for ``scn`` (its nominal plant, rate and delay) and apply the
-    gains file's overrides (module doc)."""
+    """Design the built-in ``controller`` for ``scn`` (its nominal plant, rate and delay) and
+    apply the gains file's overrides (module doc). Any law, a user's too: :func:`rt_controller.laws.setup`."""
     name = controller.lower()
-    if name not in CONTROLLERS:
-        raise UserError(f"--controller {controller!r}: choose one of {', '.join(CONTROLLERS)}")
+    if name not in FAMILY:
+        raise UserError(f"--controller {controller!r}: not a built-in law ({', '.join(FAMILY)})")
     spec = scn.nominal_plant
     dsg = cached_design(spec, name, scn.rate_hz, scn.delay_fraction, crossover_hz)
     over = load_gains_file(gains) if isinstance(gains, str) else gains
@@ -200,4 +199,4 @@ def controller_setup(controller: str, scn, gains: str | Table | None = None,
     return Setup(controller=name, gains=g, sections=tuple(sections), design=dsg, lead_s=lead_s)
 
 
-__all__ = ["Setup", "controller_setup", "load_gains_file", "gains_names", "CONTROLLERS"]
+__all__ = ["Setup", "controller_setup", "load_gains_file", "gains_names"]

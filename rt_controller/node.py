@@ -46,9 +46,10 @@ from bridge.codec import (CC_CLAMPED, ID_HEARTBEAT_CONTROLLER, ID_HEARTBEAT_PLAN
 from bridge.bus import flagged_id
 from bridge import rtnode
 from bridge.servonode import Records, ServoNode
+from hdd_core.law import LawFailed
 from hdd_core.rt import clock_ns
 from rt_controller.scenario import load_scenario
-from rt_controller.gains import controller_setup
+from rt_controller.laws import setup as controller_setup
 from rt_controller.simulate import make_controller
 
 NODE = "controller"
@@ -117,7 +118,9 @@ class ControllerNode(ServoNode):
                        "resyncs": 0, "safe_samples": 0, "reanswered": 0}
         self.meta = {"node": NODE, "controller": self.ctrl.name, "scenario": scn.name,
                      "rate_hz": scn.rate_hz, "n_steps": self.n, "status": "booting", "reason": "",
-                     "last_k": -1, "clamps": 0, "end": "", "fault": ""}
+                     "last_k": -1, "clamps": 0, "end": "", "fault": "",
+                     # a user's law: the names of its telemetry() values in theta0..3 (hdd_core.law)
+                     "telemetry_names": list(getattr(self.ctrl, "telemetry_names", ()))}
         self.inject_ns = None
         if opts.inject_delay:
             from rt_controller.inject import parse_delay
@@ -169,7 +172,10 @@ class ControllerNode(ServoNode):
         cdc = codec.ServoCodec(self.codec.data_id)
         for k in range(min(256, self.n)):
             y = at(k * scn.dt)[0]
-            u = scratch.step(y, k)
+            try:
+                u = scratch.step(y, k)
+            except LawFailed:               # a user's law that fails: the run will say where
+                break
             cdc.encode_current_command(k, u, scratch.mode, 0)
             cdc.read_position_sample_data(cdc.encode_position_sample(k, y, 0), k - 1)
         io = rtnode.fast_io(self.bus, self.opts, clock_ns, {})[0]
@@ -378,6 +384,9 @@ class ControllerNode(ServoNode):
                         reason = (f"no position sample for {self.opts.timeout_s:g} s after sample {last_k} "
                                   "(other frames came); is the plant alive?")
                     break
+        except LawFailed as exc:           # a user's law raised or computed a non-finite command: never sent
+            self.meta["fault"] = str(exc)
+            reason = f"{exc}; not sent, the plant to its safe state"
         except ValueError as exc:          # a non-finite command cannot be encoded: never sent
             self.meta["fault"] = f"non-finite command at sample {k}"
             reason = f"the controller computed a non-finite command at sample {k} ({exc}); not sent"

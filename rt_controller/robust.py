@@ -525,9 +525,14 @@ def case_margins(scn: Scenario, setup, params: PlantParams, j: int) -> dict:
     """The margins of the loop that ran (law and command filter of ``setup``) on run j's plant."""
     from .design import Loop
 
+    req = setup.design.requirements
+    if setup.design.law is None:        # a user's law without linear(): no margins to compute
+        nan = math.nan
+        return {"crossover_hz": nan, "gain_margin_db": nan, "lower_gain_margin_db": nan, "phase_margin_deg": nan,
+                "sensitivity_peak_db": nan, "closed_loop_stable": None, "max_pole_radius": nan,
+                "meets_requirements": None, "failures": [], "slack": nan}
     dp = DiscretePlant.from_params(params.select(j), scn.dt, scn.delay_fraction, scn.plant.input_delay_s)
     m = Loop(dp, setup.design.law, setup.sections).margins()
-    req = setup.design.requirements
     return {"crossover_hz": m.crossover_hz, "gain_margin_db": m.gain_margin_db,
             "lower_gain_margin_db": m.lower_gain_margin_db, "phase_margin_deg": m.phase_margin_deg,
             "sensitivity_peak_db": m.sensitivity_peak_db, "closed_loop_stable": m.closed_loop_stable,

@@ -29,15 +29,15 @@ from bridge.codec import CURRENT_LSB_A, INT32_MAX, INT32_MIN, POSITION_LSB_M, qu
 from hdd_core.errors import UserError
 from rt_plant.plant import Plant, PlantParams
 
-from .gains import controller_setup
+from .laws import setup as controller_setup
 from .indices import pes_statistics, performance_indices
-from . import fused
-from .kernels import REF_YD, compiled, reference_controller
+from . import fused, laws
+from .kernels import REF_YD
 from .scenario import Scenario
 from .verdict import RULES as VERDICT
 from .verdict import judge
 
-CONTROLLERS = ("arc", "dcarc", "idcarc", "msc")
+CONTROLLERS = laws.names()     # the built-in laws (rt_controller.laws: also a user's FILE.py:Class)
 DIVERGE_M = VERDICT.diverge_m   # |e| beyond 10 mm (10 000 tracks, ~ the actuator stroke): diverged
 MIN_RRO_REVS = 4                # whole settled revolutions needed to split RRO from NRRO
 
@@ -67,15 +67,15 @@ quantize_current_array = _quantizer(CURRENT_LSB_A)
 
 def make_controller(name: str, scn: Scenario, trajectory, gains=None, n_runs: int | None = None,
                     robust: str | None = None, setup=None):
-    """The controller ``name`` for ``scn``, with the gains and command filter of
-    :func:`rt_controller.gains.controller_setup` (designed for the scenario's nominal
+    """The controller ``name`` for ``scn`` (any law of :mod:`rt_controller.laws`), with the
+    setup of :func:`rt_controller.laws.setup` (designed for the scenario's nominal
     plant; ``gains``: a gains file's overrides). ``setup``: an already made setup.
 
-    One loop (``n_runs`` None): the law compiled (:class:`rt_controller.kernels.CompiledLaw`,
-    what the real-time node and ``simulate`` step); a batch: the readable class on arrays."""
-    ref = reference_controller(name, scn, trajectory, n_runs=n_runs, robust=robust,
-                               setup=setup or controller_setup(name, scn, gains))
-    return ref if n_runs is not None else compiled(ref)
+    A built-in law, one loop (``n_runs`` None): compiled (:class:`rt_controller.kernels.CompiledLaw`,
+    what the real-time node and ``simulate`` step); a batch: the readable class on arrays. A
+    user's law: its object behind :class:`hdd_core.law.UserLaw`."""
+    return laws.resolve(name).make(scn, trajectory, setup or controller_setup(name, scn, gains), n_runs=n_runs,
+                                   robust=robust)
 
 
 def design_summary(dsg) -> dict:
@@ -130,7 +130,11 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
     shape, at least as long as the run.
     """
     n_runs = params.n_runs if params is not None else None
-    if n_runs is not None and not full_record and fused_loop and fused.supported(scn, timing):
+    if n_runs is not None and not laws.resolve(controller).batch:
+        return _run_one_at_a_time(scn, controller, params, seeds, setup or controller_setup(controller, scn, gains),
+                                  timing, progress, scn.seed if seed is None else seed, full_record)
+    if (n_runs is not None and not full_record and fused_loop and laws.resolve(controller).fused
+            and fused.supported(scn, timing)):
         return _run_fused(scn, controller, params, seeds, robust, setup or controller_setup(controller, scn, gains),
                           timing, progress, scn.seed if seed is None else seed)
     traj = scn.trajectory()
@@ -260,6 +264,36 @@ def _run_fused(scn: Scenario, controller: str, params: PlantParams, seeds, robus
                   meta={"controller": fb.name, "scenario": scn.name, "seed": seed, "rate_hz": scn.rate_hz,
                         "delay_fraction": scn.delay_fraction, "trajectory_end_s": traj.end_s,
                         "design": design_summary(setup.design), "fused": True})
+
+
+def _run_one_at_a_time(scn: Scenario, controller: str, params: PlantParams, seeds, setup, timing, progress,
+                       seed, full_record) -> Record:
+    """A batch of a law without a batch form (a user's law without ``step_batch``): each run
+    alone, as ``simulate`` of ``params.select(j)`` with its seed; the batch's Record of y_m and
+    u (a diverged run frozen as the batch freezes it: y_m = y_d, u = 0 from its last sample)."""
+    n_runs, n = params.n_runs, scn.n_steps
+    seeds = list(seeds) if seeds is not None else [int(seed) + j for j in range(n_runs)]
+    y_m, u = np.zeros((n, n_runs)), np.zeros((n, n_runs))
+    diverged = np.zeros(n_runs, bool)
+    clamps = np.zeros(n_runs, np.int64)
+    rec = None
+    for j in range(n_runs):
+        tj = timing.column(j) if timing is not None else None
+        rec = run_closed_loop(scn, controller, seed=int(seeds[j]), params=params.select(j), setup=setup, timing=tj)
+        m = int(rec.n_valid)
+        y_m[:m, j], u[:m, j] = rec.y_m, rec.u
+        y_m[m:, j] = rec.y_d[m - 1] if m else 0.0
+        diverged[j], clamps[j] = bool(rec.diverged), int(rec.clamps)
+        if progress is not None:
+            progress(n * (j + 1) // n_runs)
+    traj = scn.trajectory()
+    zeros = np.broadcast_to(0.0, (n, n_runs))
+    return Record(dt=scn.dt, t=np.arange(n) * scn.dt, y=zeros, y_m=y_m, u=u,
+                  y_d=np.array([traj.at(k * scn.dt)[0] for k in range(n)]),
+                  target=np.array([traj.target_at(k * scn.dt) for k in range(n)]),
+                  theta=np.broadcast_to(0.0, (n, 4, n_runs)), p=zeros, mode=zeros, rro=zeros, nrro=zeros, f_d=zeros,
+                  n_valid=n, diverged=diverged, clamps=clamps,
+                  meta={**(rec.meta if rec is not None else {}), "one_at_a_time": True})
 
 
 def saturated_oscillation(rec: Record, i_max: float):

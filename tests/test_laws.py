@@ -1,0 +1,221 @@
+"""A law of the user's own (docs/controllers.md): the registry, examples/pid_notch.py and its
+margins, the law in simulate and in the two-process run, bad laws in one line."""
+from __future__ import annotations
+
+import json
+import socket
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hdd_core.errors import UserError
+from hdd_core.law import DesignModel, LawFailed, LawSetup
+from hdd_hil.cli import main
+from rt_controller import laws
+from rt_controller.laws import setup as controller_setup
+from rt_controller.scenario import load_scenario
+from rt_controller.simulate import run_closed_loop, summarize
+
+ROOT = Path(__file__).resolve().parents[1]
+PID = f"{ROOT / 'examples' / 'pid_notch.py'}:PidNotch"
+
+
+def _bus() -> str:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return f"udp_multicast:239.74.163.2:{s.getsockname()[1]}"
+
+
+def _law_file(tmp_path: Path, body: str, name: str = "law.py") -> Path:
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(body))
+    return p
+
+
+GOOD = """
+    class Hold:
+        '''u = -kp e - kd de/dt: a PD that holds a track (no linear part).'''
+        def __init__(self, setup):
+            self.setup, self.e0 = setup, 0.0
+        def step(self, y_m, k):
+            e = y_m - self.setup.reference(k)[0]
+            u = -2e5 * e - 150.0 * (e - self.e0) / self.setup.dt
+            self.e0 = e
+            return u
+"""
+
+
+def test_the_builtin_laws_are_registered_and_named_in_every_help() -> None:
+    from hdd_hil.cli_design import CONTROLLER_HELP
+
+    assert laws.names() == ("arc", "dcarc", "idcarc", "msc")
+    for name in laws.names():
+        assert name in CONTROLLER_HELP
+        assert laws.resolve(name.upper()) is laws.REGISTRY[name]
+    assert "FILE.py:Class" in CONTROLLER_HELP
+
+
+def test_pid_notch_meets_the_margins_on_the_discretised_plant_with_delay() -> None:
+    scn = load_scenario("runout")
+    st = controller_setup(PID, scn)
+    m = st.design.margins
+    assert scn.plant.name == "idcarc_drive" and st.design.loop is not None
+    assert m.closed_loop_stable and m.gain_margin_db >= 6.0 and m.phase_margin_deg >= 30.0, m
+    assert m.sensitivity_peak_db <= 6.0 and not st.check()
+    assert "linear()" in st.design.source
+    # the same loop as the MSC design's track following (the law examples/c_dut runs in C)
+    msc = controller_setup("msc", scn).design.margins
+    assert m.gain_margin_db == pytest.approx(msc.gain_margin_db, abs=0.05)
+    assert m.phase_margin_deg == pytest.approx(msc.phase_margin_deg, abs=0.2)
+
+
+def test_pid_notch_steps_exactly_its_linear_part() -> None:
+    """linear() is what step() computes: the impulse response of num/den against step() with
+    the reference at rest and no feedforward (J = B = K = 0)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("pid_notch_t", ROOT / "examples" / "pid_notch.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    scn = load_scenario("runout")
+    st = laws.law_setup(scn)
+    st0 = LawSetup(**{**st.__dict__, "design": DesignModel(0.0, 0.0, 0.0, 1e9), "reference": lambda k: (0.0, 0.0, 0.0)})
+    law = mod.PidNotch(st0)
+    n = 400
+    y = np.zeros(n)
+    y[0] = 1e-6
+    u = np.array([law.step(float(y[k]), k) for k in range(n)])
+    num, den = law.linear()
+    from scipy.signal import lfilter
+    ref = -lfilter(num, den, y)
+    assert np.max(np.abs(u - ref)) <= 1e-9 * np.max(np.abs(ref))
+    assert np.max(np.abs(ref)) > 0.01                  # not a trivially zero comparison
+
+
+def test_pid_notch_offline_runout_passes_with_its_pes() -> None:
+    scn = load_scenario("runout")
+    doc = summarize(scn, run_closed_loop(scn, PID))
+    assert doc["verdict"] == "pass" and doc["controller"] == "PidNotch"
+    assert doc["pes"]["three_sigma_pct_track"] < 10.0
+    assert doc["design"]["meets_requirements"] and doc["design"]["gain_margin_db"] >= 6.0
+
+
+def test_pid_notch_seeks_set1() -> None:
+    scn = load_scenario("set1")
+    doc = summarize(scn, run_closed_loop(scn, PID))
+    assert doc["verdict"] == "pass", doc["reason"]
+
+
+def test_user_law_telemetry_is_recorded_like_the_estimates() -> None:
+    scn = load_scenario("runout", duration_s=0.02)
+    rec = run_closed_loop(scn, PID)
+    # e_nm, integral_a, u_ff_a in theta[:, 0..2]; e_nm is the error the law saw (y_m - y_d)
+    assert np.allclose(rec.theta[:, 0], (rec.y_m - rec.y_d) * 1e9, rtol=1e-9, atol=1e-6)
+    assert np.any(rec.theta[:, 1] != 0.0)
+
+
+def test_a_law_of_a_package_module_and_one_without_linear_part(tmp_path, monkeypatch, capsys) -> None:
+    pkg = tmp_path / "mylaws"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    _law_file(pkg, GOOD, "pd.py")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    rc = main(["simulate", "--controller", "mylaws.pd:Hold", "--scenario", "runout", "--duration", "0.05", "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc in (0, 4) and doc["controller"] == "Hold"
+    assert doc["design"]["source"].startswith("not judged")
+
+
+BAD = {
+    "raises": ("""
+        class Bad:
+            def __init__(self, setup): pass
+            def step(self, y_m, k):
+                if k == 37:
+                    raise RuntimeError("my filter blew up")
+                return 0.0
+        """, 3, "law Bad raised at sample 37: RuntimeError: my filter blew up"),
+    "nan": ("""
+        class Bad:
+            def __init__(self, setup): pass
+            def step(self, y_m, k):
+                return float("nan") if k == 12 else 0.0
+        """, 3, "law Bad returned a non-finite command (nan) at sample 12"),
+    "signature": ("""
+        class Bad:
+            def __init__(self, setup): pass
+            def step(self, y_m): return 0.0
+        """, 2, "Bad.step must be step(self, y_m, k)"),
+    "init": ("""
+        class Bad:
+            def __init__(self): pass
+            def step(self, y_m, k): return 0.0
+        """, 2, "Bad.__init__ must take one argument, the setup"),
+    "syntax": ("class Bad(:\n", 2, "syntax error"),
+    "noclass": ("class Other:\n    def step(self, y_m, k): return 0.0\n", 2, "has no class 'Bad'"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_laws_are_one_line_in_simulate(case, tmp_path, capsys) -> None:
+    body, status, msg = BAD[case]
+    f = _law_file(tmp_path, body)
+    rc = main(["simulate", "--controller", f"{f}:Bad", "--scenario", "runout", "--duration", "0.05"])
+    err = capsys.readouterr().err
+    assert rc == status, err
+    assert msg in err and len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err
+
+
+def test_missing_file_and_unknown_name(capsys) -> None:
+    for ctrl, msg in (("/nonexistent/law.py:Law", "no such file"), ("pidd", "choose arc, dcarc, idcarc, msc"),
+                      ("no_such_pkg.mod:Law", "no module 'no_such_pkg'"), ("law.py:", "expected FILE.py:Class")):
+        rc = main(["simulate", "--controller", ctrl, "--scenario", "runout"])
+        err = capsys.readouterr().err
+        assert rc == 2 and msg in err and len(err.strip().splitlines()) == 1, (ctrl, err)
+
+
+def test_gains_are_for_the_builtin_laws() -> None:
+    with pytest.raises(UserError, match="--gains is for the built-in laws"):
+        controller_setup(PID, load_scenario("runout"), "paper-printed")
+
+
+def test_a_law_below_the_margins_is_refused(tmp_path, capsys) -> None:
+    f = _law_file(tmp_path, """
+        class Weak:
+            def __init__(self, setup): self.T = setup.dt
+            def step(self, y_m, k): return -3e5 * y_m
+            def linear(self): return [3e5], [1.0]
+        """)
+    rc = main(["simulate", "--controller", f"{f}:Weak", "--scenario", "runout", "--duration", "0.05"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Weak on idcarc_drive" in err and "--allow-low-margin" in err
+
+
+def test_pid_notch_in_lockstep_is_the_offline_run() -> None:
+    from hdd_hil.launcher import RunRequest, run
+
+    scn = load_scenario("runout", duration_s=0.1)
+    ref = summarize(scn, run_closed_loop(scn, PID))
+    s = run(RunRequest(controller=PID, scenario="runout", mode="lockstep", bus=_bus(), duration_s=0.1)).summary
+    assert s["verdict"] == "pass" and s["controller"] == "PidNotch"
+    assert s["pes"]["three_sigma_um"] == pytest.approx(ref["pes"]["three_sigma_um"], rel=1e-6)
+    assert s["details"]["controller"]["telemetry_names"] == ["e_nm", "integral_a", "u_ff_a"]
+
+
+def test_a_law_that_raises_ends_the_two_process_run_in_order(tmp_path, capsys) -> None:
+    f = _law_file(tmp_path, BAD["raises"][0].replace("k == 37", "k == 400"))
+    rc = main(["run", "--controller", f"{f}:Bad", "--scenario", "runout", "--mode", "lockstep", "--duration", "0.1",
+               "--bus", _bus(), "--json"])
+    cap = capsys.readouterr()
+    assert rc == 3, cap.err
+    assert "law Bad raised at sample 400: RuntimeError: my filter blew up" in cap.err
+    assert "Traceback" not in cap.err
+    doc = json.loads(cap.out)
+    assert doc["outcome"]["status"] == "failed"
+    assert "law Bad raised at sample 400" in (doc["details"]["controller"]["fault"] or "")
+
+
+def test_law_failed_is_not_a_user_error() -> None:
+    assert not issubclass(LawFailed, UserError)        # exit 3, not 2
