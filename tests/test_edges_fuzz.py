@@ -280,6 +280,8 @@ OPTIONS = {
     "--zenoh-listen": ("text", ["", "tcp", "tcp/", "nonsense"]),
     "--mode": ("text", ["", "fast", "REALTIME"]), "--robust": ("text", ["", "none"]),
     "--zenoh-mode": ("text", ["", "router", "broker"]),
+    "--wait": ("text", ["", "busy", "SLEEP"]), "--sleep-share": (NUM, R(0.0, 0.9)), "--spin-us": (NUM, R(0.0, 1e6)),
+    "--dut-cmd": ("text", ["", "'unclosed", "/nonexistent/dut"]),
     "--recording-id": ("skip", None), "--ready-file": ("skip", None),
 }
 #: the same option name, another meaning in one command
@@ -290,7 +292,7 @@ PER_COMMAND = {("busload", "--rate"): (NUM, R(1.0, 1e6)), ("record", "--duration
 #: options of run and demo whose mistakes are judged only with telemetry on
 NEEDS = {"--zenoh-auth": ["--telemetry"], "--zenoh-config": ["--telemetry"], "--zenoh-connect": ["--telemetry"],
          "--zenoh-listen": ["--out", "{dir}/l.rrd"], "--rig": ["--telemetry"]}
-FLAGS = (argparse._StoreTrueAction, argparse._HelpAction)
+FLAGS = (argparse._StoreTrueAction, argparse._StoreConstAction, argparse._HelpAction, argparse.BooleanOptionalAction)
 
 
 def subcommand_options() -> list[tuple[str, str]]:
