@@ -169,7 +169,7 @@ class ControllerNode(ServoNode):
         cdc = codec.ServoCodec(self.codec.data_id)
         for k in range(min(256, self.n)):
             y = at(k * scn.dt)[0]
-            u = scratch.step(y, k)
+            u, _, _ = (scratch.step_mc(y, k) if hasattr(scratch, "step_mc") else (scratch.step(y, k), 0, 0))
             cdc.encode_current_command(k, u, scratch.mode, 0)
             cdc.read_position_sample_data(cdc.encode_position_sample(k, y, 0), k - 1)
         io = rtnode.fast_io(self.bus, self.opts, clock_ns, {})[0]
@@ -189,7 +189,9 @@ class ControllerNode(ServoNode):
                                                    rec.theta3)
         A_rej = rec.rejected
         ctrl = self.ctrl
-        step = ctrl.step
+        # (u, mode, clamps) in one call: a compiled law returns what the frame carries (each
+        # property read from Python costs ~0.2 us); the readable class is read after its step
+        step_mc = getattr(ctrl, "step_mc", None) or (lambda y, k: (ctrl.step(y, k), ctrl.mode, ctrl.clamps))
         # the fast path: (flagged id, data, kernel receive time); through the modelled wire with --wire
         io, self._wired = rtnode.fast_io(self.bus, self.opts, clock_ns, self.meta)
         recv, send, wait = io.recv, io.send, io.wait
@@ -293,8 +295,7 @@ class ControllerNode(ServoNode):
                         if d != 1:
                             resyncs += 1
                         ahead = -2
-                        u = step(ym, k)
-                        cl = ctrl.clamps
+                        u, mode, cl = step_mc(ym, k)
                         superseded = False
                         if t_rx - t_k > T_ns or t_rx - t_tx_w > T_ns:
                             # read more than a period after it arrived (this process lost the CPU or
@@ -310,7 +311,7 @@ class ControllerNode(ServoNode):
                             skipped += 1
                             t_tx = -1
                         else:
-                            payload = enc(k, u, ctrl.mode, CLAMPED if cl != clamps else 0)
+                            payload = enc(k, u, mode, CLAMPED if cl != clamps else 0)
                             t_c = clock()
                             if inj is not None:    # injected latency: spin until t_rx + d[k]
                                 t_hold = t_rx + inj[k]
@@ -341,7 +342,7 @@ class ControllerNode(ServoNode):
                         A_ym[k] = ym
                         A_flags[k] = flags
                         A_p[k] = ctrl.p
-                        A_mode[k] = ctrl.mode
+                        A_mode[k] = mode
                         A_rej[k] = nrej
                         th = ctrl.theta_hat
                         A_t0[k] = th[0]
