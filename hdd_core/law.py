@@ -211,6 +211,11 @@ class UserLaw:
             return -i_max
         return u
 
+    def step_mc(self, y, k):
+        """``(u, mode, clamps)`` of sample k: what the command frame carries, in one call."""
+        u = self.step(y, k)
+        return u, (MODE_SEEK if k < self._seek_end_k else MODE_FOLLOW), self.clamps
+
     def reset(self) -> None:
         r = getattr(self.obj, "reset", None)
         if callable(r):
