@@ -41,7 +41,7 @@ GOOD = """
             self.setup, self.e0 = setup, 0.0
         def step(self, y_m, k):
             e = y_m - self.setup.reference(k)[0]
-            u = -2e5 * e - 150.0 * (e - self.e0) / self.setup.dt
+            u = -8.8e3 * e - 4.0 * (e - self.e0) / self.setup.dt
             self.e0 = e
             return u
 """
@@ -123,7 +123,7 @@ def test_a_law_of_a_package_module_and_one_without_linear_part(tmp_path, monkeyp
     monkeypatch.syspath_prepend(str(tmp_path))
     rc = main(["simulate", "--controller", "mylaws.pd:Hold", "--scenario", "runout", "--duration", "0.05", "--json"])
     doc = json.loads(capsys.readouterr().out)
-    assert rc in (0, 4) and doc["controller"] == "Hold"
+    assert rc == 0 and doc["verdict"] == "pass" and doc["controller"] == "Hold"
     assert doc["design"]["source"].startswith("not judged")
 
 
@@ -219,3 +219,40 @@ def test_a_law_that_raises_ends_the_two_process_run_in_order(tmp_path, capsys) -
 
 def test_law_failed_is_not_a_user_error() -> None:
     assert not issubclass(LawFailed, UserError)        # exit 3, not 2
+
+
+def test_a_batch_of_pid_notch_is_its_runs_one_at_a_time(tmp_path) -> None:
+    """step_batch (the law on arrays) against the same law run after run (the path of a law
+    without step_batch): the same PES per run."""
+    from rt_controller.robust import load_perturbation, perturbed_params, run_seeds
+    from rt_controller.simulate import _run_one_at_a_time
+
+    scn = load_scenario("runout", duration_s=0.05)
+    params = perturbed_params(scn, load_perturbation("default"), 3, 0)
+    seeds = run_seeds(scn, 3)
+    st = controller_setup(PID, scn)
+    batch = run_closed_loop(scn, PID, params=params, seeds=seeds, full_record=False, setup=st)
+    one = _run_one_at_a_time(scn, PID, params, seeds, st, None, None, scn.seed, False)
+    assert one.meta["one_at_a_time"] and "one_at_a_time" not in batch.meta
+    assert np.all(np.isfinite(batch.u)) and np.any(batch.u[:, 0] != batch.u[:, 1])    # three different plants
+    np.testing.assert_allclose(batch.y_m, one.y_m, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(batch.u, one.u, rtol=1e-6, atol=1e-9)
+
+
+def test_robust_tolerance_and_demo_take_a_users_law(tmp_path, capsys) -> None:
+    f = _law_file(tmp_path, GOOD)
+    rc = main(["robust", "--controller", f"{f}:Hold", "--scenario", "runout", "--runs", "2", "--json"])
+    cap = capsys.readouterr()
+    doc = json.loads(cap.out)
+    assert doc["runs"] == 2 and len(doc["per_run"]) == 2          # this PD is not robust: some perturbed plants fail
+    assert rc == (0 if doc["passed_runs"] == 2 else 4)
+    assert all(r["verdict"] == "pass" or r["reason"] for r in doc["per_run"])
+    assert "Hold has no step_batch(): robust runs it one run at a time" in cap.err
+    rc = main(["tolerance", "--controller", PID, "--scenario", "runout", "--delay", "0:1:1", "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0 and [p["verdict"] for p in doc["points"]] == ["pass", "pass"]
+    rc = main(["demo", "--controller", PID, "--mode", "lockstep", "--duration", "0.05", "--out-dir", str(tmp_path),
+               "--bus", _bus(), "--json"])
+    cap = capsys.readouterr()
+    doc = json.loads(cap.out)
+    assert doc["controller"] == "PidNotch" and "== the loop: PidNotch on idcarc_drive ==" in cap.err
