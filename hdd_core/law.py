@@ -86,6 +86,24 @@ def canonical(name: str) -> str:
     return name
 
 
+def import_root(name: str) -> str | None:
+    """For ``package.module:Class``, already loaded: the directory it was imported from (the
+    ``sys.path`` entry), so that a child process finds it too; else None."""
+    if not is_user_law(name):
+        return None
+    mod_name = name.rpartition(":")[0]
+    if mod_name.endswith(".py") or "/" in mod_name:
+        return None
+    module = sys.modules.get(mod_name)
+    f = getattr(module, "__file__", None)
+    if not f:
+        return None
+    p = Path(f).resolve().parent
+    if Path(f).name == "__init__.py":
+        p = p.parent
+    return str(p.parents[mod_name.count(".") - 1]) if mod_name.count(".") else str(p)
+
+
 def load_law_class(name: str) -> type:
     """The class named by ``FILE.py:Class`` or ``package.module:Class``; checked for the
     protocol (a ``step(y_m, k)`` and an ``__init__(setup)``). Every mistake: one line."""
@@ -252,4 +270,4 @@ class UserLaw:
 
 
 __all__ = ["DesignModel", "LawSetup", "LawFailed", "UserLaw", "is_user_law", "load_law_class", "check_protocol",
-           "canonical", "law_name", "describe_exception", "MODE_SEEK", "MODE_FOLLOW"]
+           "canonical", "import_root", "law_name", "describe_exception", "MODE_SEEK", "MODE_FOLLOW"]

@@ -41,7 +41,7 @@ from bridge.bus import BusChoice, open_bus
 from bridge.buslog import channel_name, open_bus_log
 from bridge import rtnode
 from hdd_core.errors import UserError
-from hdd_core.law import canonical
+from hdd_core.law import canonical, import_root
 from hdd_core.rt import child_env, summarize_us
 
 from .misses import describe_hold
@@ -538,6 +538,9 @@ def _run_in(req, scn, cdc, sigs, bus, choice, work: Path, on_start, on_recorder)
     started = False
     t_start = time.monotonic()
     env = child_env(PYTHONUNBUFFERED="1", **{rtnode.DATA_ID_ENV: str(cdc.data_id)})
+    root = import_root(req.controller)       # a user's package.module:Class: where this process found it
+    if root is not None:
+        env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     try:
         if tel is not None and tel.recorder:
             # idle timeout: covers the nodes' start-up; the launcher stops it itself after the run

@@ -256,3 +256,17 @@ def test_robust_tolerance_and_demo_take_a_users_law(tmp_path, capsys) -> None:
     cap = capsys.readouterr()
     doc = json.loads(cap.out)
     assert doc["controller"] == "PidNotch" and "== the loop: PidNotch on idcarc_drive ==" in cap.err
+
+
+def test_a_package_law_runs_in_the_controller_process(tmp_path, monkeypatch) -> None:
+    """package.module:Class found on this process's sys.path only: the controller process finds it too."""
+    from hdd_hil.launcher import RunRequest, run
+
+    pkg = tmp_path / "mylaws2"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    _law_file(pkg, GOOD, "pd.py")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    s = run(RunRequest(controller="mylaws2.pd:Hold", scenario="runout", mode="lockstep", bus=_bus(),
+                       duration_s=0.05)).summary
+    assert s["verdict"] == "pass" and s["controller"] == "Hold"
