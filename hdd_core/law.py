@@ -219,7 +219,8 @@ class UserLaw:
             raise LawFailed(f"law {self.name} raised at sample {k}: {describe_exception(exc)}") from None
         if not math.isfinite(u):            # also NaN: not (u == u)
             raise LawFailed(f"law {self.name} returned a non-finite command ({u!r}) at sample {k}")
-        self._k, self._y = k, y
+        self._k = k
+        self._y = y
         i_max = self.i_max
         if u > i_max:
             self.clamps += 1

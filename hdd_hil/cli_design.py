@@ -59,7 +59,7 @@ def say_one_at_a_time(controller: str, command: str) -> None:
 
 
 def margins_line(dsg) -> str:
-    if dsg.loop is None:                # a user's law without linear(): nothing to judge
+    if not getattr(dsg, "judged", True):     # a user's law without linear(): nothing to judge
         return "margins not known (the law has no linear(); docs/controllers.md)"
     m = dsg.margins
     lgm = f", lower GM {m.lower_gain_margin_db:.1f} dB" if math.isfinite(m.lower_gain_margin_db) else ""

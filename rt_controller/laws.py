@@ -201,6 +201,8 @@ class UserEntry:
 class UnjudgedDesign(Design):
     """A user's law without a linear part: its margins are not known, so not required."""
 
+    judged = False
+
     @property
     def failures(self) -> list[str]:
         return []
