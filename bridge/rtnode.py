@@ -49,6 +49,7 @@ from bridge import codec
 from bridge.bus import FLAG_EFF, FLAG_ERR, FLAG_FD, FLAG_RTR, open_bus
 from hdd_core.errors import UserError
 # the option bounds, re-exported for the node mains and the launcher
+from hdd_core.limits import Range, option
 from hdd_core.limits import (MAX_DURATION_S, MAX_TIMEOUT_S, MIN_DURATION_S, RATE_RANGE_HZ,  # noqa: F401
                             bounded_duration, bounded_rate, bounded_seconds, bounded_us, parse_data_id,
                             parse_seed, parse_watchdog)
@@ -180,14 +181,8 @@ DEFAULT_SPIN_US = {"sleep": 20.0, "spin": 200.0}
 DEFAULT_SLEEP_SHARE = 0.25
 
 
-def _share(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a share of the period 0 .. 0.9, got {text!r}") from None
-    if not 0.0 <= v <= 0.9:
-        raise argparse.ArgumentTypeError(f"{text}: expected a share of the period 0 .. 0.9")
-    return v
+#: --sleep-share: the share of every period a loop sleeps right after its send
+_share = option(Range(0.0, 0.9, "", "a share of the period"), "share")
 
 
 def add_timing_args(ap: argparse.ArgumentParser) -> None:

@@ -351,6 +351,33 @@ class Waiter:
             return 1 << 62, 0
         return int(self.sleep_share * period_ns), int(self.MIN_SLEEP_SHARE * period_ns)
 
+    def pacer(self, period_ns: float):
+        """``(idle, rest)`` for a loop of period ``period_ns``: ``idle`` the sleep it takes after
+        its send when it can (:meth:`idle_ns`), and ``rest(t_from, t_w)`` the sleep itself: from
+        the send at ``t_from`` until ``t_w`` (the loop's own bound: its share, its spin window),
+        but on average at least :attr:`MIN_SLEEP_SHARE` of the time: every period adds that
+        minimum to a debt, a sleep pays it off, and a loop that owes a whole period sleeps it
+        off at once (an isolated miss rather than the fair server's 50 ms hold). Returns the
+        time it slept until (``t_from`` if it did not)."""
+        idle, idle_min = self.idle_ns(period_ns)
+        debt_max = int(period_ns)
+        debt = 0
+        sleep_until = self.sleep_until
+
+        def rest(t_from: int, t_w: int) -> int:
+            nonlocal debt
+            debt += idle_min
+            if debt > debt_max and t_w < t_from + debt:
+                t_w = t_from + debt
+            if t_w <= t_from:
+                return t_from
+            sleep_until(t_w)
+            debt -= t_w - t_from
+            if debt < 0:
+                debt = 0
+            return t_w
+        return idle, rest
+
     def enter(self) -> None:
         """Hold SCHED_FIFO from now on (``hold_fifo`` and ``rt``; else nothing)."""
         if self.rt and self.hold_fifo and not self.held:

@@ -208,9 +208,7 @@ class ControllerNode(ServoNode):
         silence_ns = int(self.opts.timeout_s * 1e9)
         T_ns = int(1e9 / self.scn.rate_hz)
         spin = self.waiter.spin_ns
-        idle, idle_min = self.waiter.idle_ns(T_ns)
-        debt, debt_max = 0, T_ns       # sleep owed (the guaranteed share), ns
-        sleep_until = self.waiter.sleep_until
+        idle, rest = self.waiter.pacer(T_ns)    # the sleep after a send, its guaranteed share
         t_tx_w = clock()               # when the last command went out (the sleep starts there)
         # a blocked process at normal priority is woken late on a VM (0.4-4 ms measured here): only a
         # loop holding SCHED_FIFO blocks; the others poll until the silence timeout
@@ -243,15 +241,7 @@ class ControllerNode(ServoNode):
                     if wake > slept:
                         # sleep a share of the period after the send (SCHED_FIFO must leave the core
                         # now and then), never closer to the next sample than the spin window
-                        t_w = wake if wake < t_tx_w + idle else t_tx_w + idle
-                        debt += idle_min           # the guaranteed share on average: a loop that owes a
-                        if debt > debt_max and t_w < t_tx_w + debt:    # period's worth sleeps it off now
-                            t_w = t_tx_w + debt
-                        if t_w > t_tx_w:
-                            sleep_until(t_w)
-                            debt -= t_w - t_tx_w
-                            if debt < 0:
-                                debt = 0
+                        rest(t_tx_w, wake if wake < t_tx_w + idle else t_tx_w + idle)
                         slept = wake
                     f = recv()
                     if f is None:

@@ -301,10 +301,9 @@ class PlantEmulator(ServoNode):
         POS, CMD, HB = codec.ID_POSITION_SAMPLE, ID_CURRENT_COMMAND, ID_HEARTBEAT_PLANT
         enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command_data, quantize_position
         step = self.plant.step
-        wait, sleep_until = self.waiter.wait_until, self.waiter.sleep_until
+        wait = self.waiter.wait_until
         spin = self.waiter.spin_ns
-        idle, idle_min = self.waiter.idle_ns(1e9 / self.scn.rate_hz)
-        debt, debt_max = 0, int(1e9 / self.scn.rate_hz)        # sleep owed (the guaranteed share), ns
+        idle, rest = self.waiter.pacer(1e9 / self.scn.rate_hz)    # the sleep after a send, its guaranteed share
         clock = self.clock
         pub = self.publisher
         LIM = DIVERGE_M
@@ -405,18 +404,9 @@ class PlantEmulator(ServoNode):
                 # ---- sleep a share of the period (SCHED_FIFO must leave the core now and then),
                 # never closer to the tick than the spin window; then read what came, poll to the tick ----
                 t_w = t_sent + idle
-                if t_w > nxt - spin:            # up to the spin window before the tick ...
-                    t_w = nxt - spin
-                debt += idle_min                # ... but the guaranteed share on average: a loop that owes a
-                if debt > debt_max and t_w < t_sent + debt:     # period's worth sleeps it off now
-                    t_w = t_sent + debt
-                if t_w > t_sent:
-                    sleep_until(t_w)
-                    debt -= t_w - t_sent
-                    if debt < 0:
-                        debt = 0
-                else:
-                    t_w = t_sent
+                if t_w > nxt - spin:            # up to the spin window before the tick (the guaranteed
+                    t_w = nxt - spin            # share on average: Waiter.pacer)
+                t_w = rest(t_sent, t_w)
                 t_p = clock()
                 g = t_p - t_w
                 if g > slip_ns:      # woke that late

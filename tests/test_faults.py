@@ -357,8 +357,11 @@ def test_two_runs_at_once_get_their_own_bus() -> None:
     assert not isinstance(a, BaseException) and not isinstance(b, BaseException), (a, b)
     assert a.bus.channel != b.bus.channel                     # each its own port
     for res in (a, b):
-        fr = res.summary["frames"]
-        assert fr["stale"] == 0 and fr["bad"] == 0 and sum(fr["rejected"].values()) == 0, fr
+        fr, resent = res.summary["frames"], res.summary["details"]["lockstep_resent"]
+        # a loaded machine answers a sample late, lockstep sends it again and the repeated answer
+        # is stale: never more stale commands than samples sent again, none bad or rejected
+        assert fr["bad"] == 0 and sum(fr["rejected"].values()) == 0, fr
+        assert fr["stale"] <= resent["samples"], (fr, resent)
         same_as_simulate(res, duration_s=0.1)
 
 

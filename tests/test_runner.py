@@ -300,6 +300,10 @@ class SimWorld:
     def idle_ns(self, period_ns: float) -> tuple[int, int]:
         return int(0.25 * period_ns), int(0.1 * period_ns)
 
+    def pacer(self, period_ns: float):
+        from hdd_core.rt import Waiter
+        return Waiter.pacer(self, period_ns)       # the waiter's own sleep debt, on simulated time
+
     def recv(self, timeout=None):
         if self.queue and self.queue[0][0] <= self.now:
             return self.heapq.heappop(self.queue)[2]

@@ -65,7 +65,7 @@ MODULES = ("virtio_pci", "9pnet_virtio", "9p", "can_raw", "vcan")
 TMPFS_DIRS = ("/tmp", "/run", "/var/tmp")
 MARK = "HDDHIL-VCAN-VM"
 FORMAT = 3  # bump when the initramfs layout or /init changes (part of the cache key)
-DEFAULT_TIMEOUT_S = 290.0  # the VM part must add at most 5 minutes to CI
+DEFAULT_TIMEOUT_S = 480.0  # the VM part adds 4-5 minutes to CI on a quiet machine (2026-12-18: 290 s was cut short on a loaded one)
 KEEP_RUNS = 10  # console logs of failed runs kept under the cache's logs/
 
 _SUMMARY = re.compile(
