@@ -128,7 +128,7 @@ def operations(scn, controller: str, setup) -> dict:
 
 # ----------------------------------------------------------------------------- measurements
 def bench_single(repeats: int) -> dict:
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
     from rt_controller.simulate import run_closed_loop
 
     scn = load_scenario("set2", duration_s=0.05)
@@ -148,7 +148,7 @@ def bench_batch(runs: int, repeats: int) -> dict:
     from rt_controller.fused import FusedBatch
     from rt_controller.gains import controller_setup
     from rt_controller.robust import batch_figures, run_seeds, sample_params
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
     from rt_controller.simulate import run_closed_loop
 
     scn = load_scenario("runout")

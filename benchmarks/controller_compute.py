@@ -35,7 +35,7 @@ import json, sys
 from bridge import codec
 from hdd_core.rt import clock_ns
 from rt_controller.gains import controller_setup
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import make_controller
 
 name, n, how = sys.argv[1], int(sys.argv[2]), sys.argv[3]

@@ -51,7 +51,7 @@ from bridge import bus as bus_mod  # noqa: E402
 from bridge import codec  # noqa: E402
 from bridge.bus import HostLocalMulticastBus  # noqa: E402
 from hdd_core.rt import clock_ns, pin_to_core  # noqa: E402
-from rt_controller.scenario import load_scenario  # noqa: E402
+from hdd_scenario.scenario import load_scenario  # noqa: E402
 from rt_controller.simulate import make_controller  # noqa: E402
 from rt_plant.plant import Plant  # noqa: E402
 

@@ -52,7 +52,7 @@ def _make(scenario, duration, controller, runs):
     from hdd_hil.sweep import Sweep
     from rt_controller.gains import controller_setup
     from rt_controller.robust import load_perturbation
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
 
     scn = load_scenario(scenario, duration_s=duration)
     return Sweep(scn, controller, controller_setup(controller, scn, None), load_perturbation("default"), runs, 0)

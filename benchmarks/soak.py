@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     rrd = out / "soak.rrd"
     duration = a.minutes * 60
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
 
     scn = load_scenario(a.scenario, rate_hz=a.rate, duration_s=duration)
     period_us = 1e6 / scn.rate_hz

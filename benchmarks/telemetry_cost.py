@@ -99,7 +99,7 @@ def hooks_cost(rate: float, duration: float, block: int) -> list:
         from rt_plant.emulator import PlantRecords
     except ImportError:
         return []
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
     from telemetry.hooks import controller_hook_factory, plant_hook_factory
 
     scn = load_scenario("runout", rate_hz=rate, duration_s=duration)

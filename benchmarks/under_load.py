@@ -143,7 +143,7 @@ def main(argv=None) -> int:
         print(f"under_load.py: error: unknown condition or mode {bad} (conditions {', '.join(CONDITIONS)}; modes "
               "sleep, spin), --runs >= 1, at least one scenario", file=sys.stderr)
         return 2
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
 
     workdir = Path(tempfile.mkdtemp(prefix="hdd-hil-under-load-"))
     doc = {"time": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(), "cells": [], "c_pair": [], "floor": {}}

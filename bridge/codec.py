@@ -467,3 +467,30 @@ def find_data_id(payloads: list[tuple[int, bytes]], candidates=range(DATA_ID_MIN
         if ok:
             out.append(d)
     return out
+
+
+# ----------------------------------------------------------------------------- arrays (offline, telemetry)
+import numpy as np  # noqa: E402  (the arrays' quantizers; the scalar codec above needs none)
+
+
+def _quantizer(lsb: float):
+    # 0-d operands (numpy takes Python floats on a slower path) and one result array
+    # written in place: raw = rint(x / lsb), saturated to int32, times lsb
+    lsb_, lo, hi = (np.array(float(v)) for v in (lsb, INT32_MIN, INT32_MAX))
+
+    def quantize(x):
+        q = np.divide(x, lsb_)
+        if q.ndim == 0:                    # a scalar
+            return np.minimum(np.maximum(np.rint(q), lo), hi) * lsb_
+        np.rint(q, out=q)                  # round half to even, as np.round
+        np.maximum(q, lo, out=q)
+        np.minimum(q, hi, out=q)
+        q *= lsb_
+        return q
+    return quantize
+
+
+#: bridge.codec.quantize_position for an array (round half to even, saturate).
+quantize_position_array = _quantizer(POSITION_LSB_M)
+#: bridge.codec.quantize_current for an array (round half to even, saturate).
+quantize_current_array = _quantizer(CURRENT_LSB_A)

@@ -313,7 +313,7 @@ def cmd_demo(args) -> int:
     from .cli_run import check_specs, telemetry_options
     from .cli_run import cmd_demo as run_demo
 
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
 
     from .cli_design import checked_setup
     from .cli_run import DEMO_CONTROLLER, DEMO_SCENARIO

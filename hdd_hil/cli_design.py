@@ -18,7 +18,7 @@ CONTROLLER_HELP = ("a law: arc, dcarc, idcarc, msc, or your own FILE.py:Class / 
 
 def scenario_from_args(args):
     """The scenario of ``--scenario`` with ``--plant``, ``--rate`` and ``--duration`` applied."""
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
     return load_scenario(args.scenario, plant=getattr(args, "plant", None), rate_hz=getattr(args, "rate", None),
                          duration_s=getattr(args, "duration", None))
 
@@ -98,7 +98,7 @@ def cmd_design(args) -> int:
 
     from rt_controller.design import pi_gain_limit, predict_pes
     from rt_controller.laws import setup as controller_setup
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
     from rt_plant.disturbance import Disturbance
 
     from hdd_core.output import print_json

@@ -175,7 +175,7 @@ def check_specs(args) -> None:
 
 
 def _request(args):
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
 
     from .cli_design import checked_setup
     from .launcher import RunRequest
@@ -275,7 +275,7 @@ def cmd_demo(args, telemetry=None) -> int:
     :func:`telemetry_options` of ``--out FILE.rrd`` etc. (None: no telemetry); ``--mode`` and
     ``--duration`` as ``run``'s."""
     from .launcher import RunRequest
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
 
     out = Path(getattr(args, "out_dir", None) or "out")
     gains = getattr(args, "gains", None)

@@ -45,7 +45,7 @@ from hdd_core.law import canonical, import_root
 from hdd_core.rt import child_env, summarize_us
 
 from .misses import describe_hold
-from rt_controller.scenario import Scenario, load_scenario
+from hdd_scenario.scenario import Scenario, load_scenario
 from rt_controller.simulate import Record, quantize_position_array, summarize
 from telemetry import layout
 
@@ -1092,7 +1092,7 @@ def _f(x: Any, fmt: str = "{:.1f}") -> str:
 
 
 def verdict_text(doc: dict) -> str:
-    """``PASS`` or ``FAIL: reason`` (rt_controller.verdict)."""
+    """``PASS`` or ``FAIL: reason`` (hdd_scenario.verdict)."""
     return "PASS" if doc.get("verdict") == "pass" else f"FAIL: {doc.get('reason') or 'not stable'}"
 
 

@@ -25,7 +25,7 @@ import numpy as np
 from bridge import codec
 from bridge.buslog import read_bus_log
 from hdd_core.errors import UserError
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import make_controller
 
 

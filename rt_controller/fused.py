@@ -37,7 +37,7 @@ from rt_plant import rng
 from rt_plant.plant import FORCE_NOISE_STREAM, Plant
 
 from . import kernels as lk
-from .verdict import RULES
+from hdd_scenario.verdict import RULES
 
 from hdd_core.jit import JIT, njit, prange
 
@@ -57,7 +57,7 @@ CONSTANTS = np.array([POSITION_LSB_M, CURRENT_LSB_A, float(INT32_MIN), float(INT
 # are the ones it was written against; after an edit of one of them tests/test_fused.py says
 # which digest to record here, and until then the loop compiles in every process.
 DEPENDS_ON = ("rt_plant/rng.py", "rt_plant/kernel.py", "rt_controller/kernels.py")
-DEPENDS_SHA256 = "99b4544c20d4b1995f56c7bff5c6726f0fb5700ef41b2c05d6a1aa021c1d8866"
+DEPENDS_SHA256 = "a73eacfd25735e95d09963441d69f5775993a5308087d94ac61cd4a7828df6db"
 
 
 def sources_digest() -> str:

@@ -20,7 +20,7 @@ tables at the offsets ``P[P_FOFF]``, ``P[P_TR_OFF]``) and the state ``S`` of one
 keeps ``W = [P | S]`` in one array so that a sample is one call with one array argument.
 
 The reference (the trajectory) is evaluated by :func:`reference` from the segment table
-(:func:`trajectory_table`): :class:`rt_controller.trajectory.SmartSeek`, ``Hold`` and
+(:func:`trajectory_table`): :class:`hdd_scenario.trajectory.SmartSeek`, ``Hold`` and
 ``Workload`` written out with the same operations (Horner forms, the constant-acceleration
 continuation, the workload's moving cursor), so it returns the same floats (tested).
 Per sample the law needs six values of it (``REF_*``): y_d, y_d' at t_k and y_d, y_d', y_d''
@@ -38,7 +38,7 @@ from hdd_core.jit import JIT, njit
 from .arc import ARC, DCARC, IDCARC, MODE_FOLLOW, MODE_SEEK
 from .gains import controller_setup
 from .msc import MSC
-from .trajectory import Hold, SmartSeek, Workload
+from hdd_scenario.trajectory import Hold, SmartSeek, Workload
 
 LAW_ARC, LAW_MSC = 0.0, 1.0
 TR_SEEK, TR_HOLD, TR_WORKLOAD = 0.0, 1.0, 2.0

@@ -48,7 +48,7 @@ from bridge import rtnode
 from bridge.servonode import Records, ServoNode
 from hdd_core.law import LawFailed
 from hdd_core.rt import clock_ns
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.laws import setup as controller_setup
 from rt_controller.simulate import make_controller
 

@@ -44,11 +44,11 @@ from rt_plant.discrete import DiscretePlant
 from rt_plant.plant import PlantParams
 
 from .indices import performance_indices
-from .scenario import Scenario
+from hdd_scenario.scenario import Scenario
 from .simulate import DIVERGE_M, Record, following_windows, pes_statistics_of, run_closed_loop
 from . import runstats as rs
-from .verdict import RULES as VERDICT
-from .verdict import judge
+from hdd_scenario.verdict import RULES as VERDICT
+from hdd_scenario.verdict import judge
 
 PERTURB_DIR = Path(__file__).parent / "perturbations"
 DEFAULT_PERTURBATION = "default"
@@ -438,7 +438,7 @@ def robust_run(scn: Scenario, controller: str, n: int | None = None, seed: int =
 
 # ----------------------------------------------------------------------------- the report
 def run_verdicts(scn: Scenario, rec: Record) -> list[dict]:
-    """The verdict (rt_controller.verdict) of every run of a batch."""
+    """The verdict (hdd_scenario.verdict) of every run of a batch."""
     wins, starts = following_windows(scn, rec.y_m.shape[0], rec.dt)
     out = []
     for j in range(rec.y_m.shape[1]):
@@ -456,7 +456,7 @@ def batch_figures(scn: Scenario, rec: Record, rules=VERDICT) -> dict:
     computed in one compiled pass over the runs (:mod:`rt_controller.runstats`, the same
     numbers as :func:`run_verdicts`, :func:`rt_controller.simulate.pes_statistics_of` and
     :func:`batch_indices` per run); the rare runs that fail otherwise than by diverging are
-    judged by :func:`rt_controller.verdict.judge` itself."""
+    judged by :func:`hdd_scenario.verdict.judge` itself."""
     YM = np.ascontiguousarray(np.asarray(rec.y_m, float).T)     # runs-major (a fused record's: no copy)
     U = np.ascontiguousarray(np.asarray(rec.u, float).T)
     runs, n = YM.shape

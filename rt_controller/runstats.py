@@ -1,7 +1,7 @@
 """The per-run figures of a batch, compiled: the verdict's checks, the settle time, the
 settled PES statistics and the indices of every run in one parallel pass over runs.
 
-The readable definitions are :func:`rt_controller.verdict.judge`,
+The readable definitions are :func:`hdd_scenario.verdict.judge`,
 :func:`rt_controller.simulate.pes_statistics_of` and
 :func:`rt_controller.indices.performance_indices`; this module computes the same numbers
 (bit for bit, tests/test_fused.py) from a batch's runs-major records (``y_m[run, k]``,
@@ -13,7 +13,7 @@ standard deviation and an RMS are formed as numpy forms them (``_methods._mean``
 A run whose verdict is anything but "pass" or "diverged" (a limit cycle at the amplifier
 limit, a window that never settles, a growth candidate, off track: rare, and their reasons
 carry figures) is flagged :data:`ST_JUDGE`, and the caller judges it with
-:func:`rt_controller.verdict.judge` itself: so the verdict, the reason and the figures of
+:func:`hdd_scenario.verdict.judge` itself: so the verdict, the reason and the figures of
 every run are exactly the readable path's.
 """
 from __future__ import annotations

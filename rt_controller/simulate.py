@@ -25,7 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bridge.codec import CURRENT_LSB_A, INT32_MAX, INT32_MIN, POSITION_LSB_M, quantize_current, quantize_position
+from bridge.codec import (quantize_current, quantize_current_array, quantize_position,  # noqa: F401
+                          quantize_position_array)
 from hdd_core.errors import UserError
 from rt_plant.plant import Plant, PlantParams
 
@@ -33,36 +34,13 @@ from .laws import setup as controller_setup
 from .indices import pes_statistics, performance_indices
 from . import fused, laws
 from .kernels import REF_YD
-from .scenario import Scenario
-from .verdict import RULES as VERDICT
-from .verdict import judge
+from hdd_scenario.scenario import Scenario
+from hdd_scenario.verdict import RULES as VERDICT
+from hdd_scenario.verdict import judge
 
 CONTROLLERS = laws.names()     # the built-in laws (rt_controller.laws: also a user's FILE.py:Class)
 DIVERGE_M = VERDICT.diverge_m   # |e| beyond 10 mm (10 000 tracks, ~ the actuator stroke): diverged
 MIN_RRO_REVS = 4                # whole settled revolutions needed to split RRO from NRRO
-
-
-def _quantizer(lsb: float):
-    # 0-d operands (numpy takes Python floats on a slower path) and one result array
-    # written in place: raw = rint(x / lsb), saturated to int32, times lsb
-    lsb_, lo, hi = (np.array(float(v)) for v in (lsb, INT32_MIN, INT32_MAX))
-
-    def quantize(x):
-        q = np.divide(x, lsb_)
-        if q.ndim == 0:                    # a scalar
-            return np.minimum(np.maximum(np.rint(q), lo), hi) * lsb_
-        np.rint(q, out=q)                  # round half to even, as np.round
-        np.maximum(q, lo, out=q)
-        np.minimum(q, hi, out=q)
-        q *= lsb_
-        return q
-    return quantize
-
-
-#: bridge.codec.quantize_position for an array (round half to even, saturate).
-quantize_position_array = _quantizer(POSITION_LSB_M)
-#: bridge.codec.quantize_current for an array (round half to even, saturate).
-quantize_current_array = _quantizer(CURRENT_LSB_A)
 
 
 def make_controller(name: str, scn: Scenario, trajectory, gains=None, n_runs: int | None = None,
@@ -342,7 +320,7 @@ def pes_window(scn: Scenario, rec: Record) -> slice:
 
 
 def judge_record(scn: Scenario, rec: Record, rules=VERDICT) -> dict:
-    """The verdict (:mod:`rt_controller.verdict`) of one run's record."""
+    """The verdict (:mod:`hdd_scenario.verdict`) of one run's record."""
     n = len(rec.y_m)
     wins, starts = following_windows(scn, n, rec.dt)
     return judge(e=rec.e, pes=rec.target - rec.y_m, u=rec.u, dt=rec.dt, i_max=scn.plant.current_limit,

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from .simulate import CONTROLLERS, Record, run_closed_loop, summarize
 
 STUDY_SCENARIOS = ("set1", "set2", "set3", "runout", "large-disturbance", "runout-friction")

@@ -29,7 +29,7 @@ from rt_plant.plant import PlantParams
 
 from . import timing as tm
 from .design import DiscretePlant, Loop
-from .scenario import Scenario
+from hdd_scenario.scenario import Scenario
 from .simulate import DIVERGE_M, Record, run_closed_loop, summarize
 
 KINDS = ("delay", "jitter", "drop")

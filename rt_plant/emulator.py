@@ -19,7 +19,7 @@ Per period k (docs/realtime.md has the full timing model):
   period.  (``--wait spin``: the old loop, polling the whole period at normal priority.)
 * **lockstep**: the plant sends sample k and waits for command k (``--timeout``),
   applying it with the scenario's fixed ``delay_fraction``: bit for bit
-  :func:`rt_controller.simulate.run_closed_loop`.
+  :func:`rt_controller.simulate.run_closed_loop` (a package this process never imports).
 
 The loop allocates nothing but the frames the bus hands over and the floats of the
 arithmetic; every per-sample figure goes into preallocated numpy arrays
@@ -47,9 +47,11 @@ from bridge import rtnode
 from bridge.rtnode import NodeFailure
 from bridge.servonode import Records, ServoNode
 from hdd_core.rt import clock_ns
-from rt_controller.scenario import Scenario, load_scenario
-from rt_controller.simulate import DIVERGE_M
+from hdd_scenario.scenario import Scenario, load_scenario
+from hdd_scenario.verdict import RULES as VERDICT
 from rt_plant.plant import Plant
+
+DIVERGE_M = VERDICT.diverge_m   # |e| beyond it: diverged (hdd_scenario.verdict, as simulate judges it)
 
 MODES = ("realtime", "lockstep")
 NODE = "plant"

@@ -118,7 +118,7 @@ class PlantHook(_BlockHook):
         self._out_t = np.empty((self.block, self.w_timing.n_channels))
 
     def _emit(self, k0: int, k1: int) -> None:
-        from rt_controller.simulate import quantize_position_array
+        from bridge.codec import quantize_position_array
 
         r, n, s = self.rec, k1 - k0, slice(k0, k1)
         P = self._out_p[:n] if n <= self.block else np.empty((n, self.w_plant.n_channels))
@@ -290,7 +290,7 @@ def sources(scenario: str, plant: str | None) -> dict:
     of the TOML files the run loaded, so that ``hdd-hil review`` reloads exactly them
     (a scenario's name alone is wrong after ``--plant FILE`` or for a scenario given as a
     relative path)."""
-    from rt_controller.scenario import resolve_scenario_path
+    from hdd_scenario.scenario import resolve_scenario_path
     from rt_plant.spec import resolve_plant_path
 
     m = {"scenario_source": str(Path(resolve_scenario_path(scenario)).resolve())}

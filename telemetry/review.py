@@ -352,7 +352,7 @@ def _scenario(meta: dict):
     plant = meta.get("plant_source")
     if plant and not os.path.exists(plant):
         return None, f"the run's plant file {plant} is gone"
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
     try:
         return load_scenario(str(src or name), plant=plant or None, rate_hz=meta.get("rate_hz") or None,
                              duration_s=meta.get("duration_s") or None), None

@@ -251,7 +251,7 @@ def main(argv=None) -> int:
             os.sched_setaffinity(0, set(cfg["cpus"]))
         except OSError:
             pass
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
 
     from .hooks import _open, ControllerHook, PlantHook
     from .publisher import default_block

@@ -28,7 +28,7 @@ from .publisher import Publisher, default_block
 
 
 def simulate(scenario: str, controller: str, duration_s=None, rate_hz=None, seed=None):
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
     from rt_controller.simulate import run_closed_loop, summarize
 
     scn = load_scenario(scenario, rate_hz=rate_hz, duration_s=duration_s)

@@ -24,7 +24,7 @@ from hdd_core.errors import UserError
 from rt_controller.design import find_doublets
 from rt_controller.gains import controller_setup
 from rt_controller.robust import load_perturbation, robust_run, robust_summary
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import CONTROLLERS, run_closed_loop, summarize
 from rt_plant.delay import split_delay
 from rt_plant.discrete import DiscretePlant, section_zeros
@@ -393,7 +393,7 @@ def test_scenarios_are_relative_to_the_plant():
 
 
 def test_scenario_friction_as_a_fraction_of_the_current_limit(tmp_path):
-    src = (ROOT / "rt_controller" / "scenarios" / "runout-friction.toml").read_text()
+    src = (ROOT / "hdd_scenario" / "scenarios" / "runout-friction.toml").read_text()
     text = src.replace("coulomb_scale = 100.0   # x the plant file's [friction].coulomb",
                        "coulomb_fraction = 1.0e-3")
     assert text != src
@@ -408,7 +408,7 @@ def test_scenario_friction_as_a_fraction_of_the_current_limit(tmp_path):
 
 def test_the_rate_error_names_its_source(tmp_path):
     # the scenario file's rate_hz
-    src = (ROOT / "rt_controller" / "scenarios" / "set1.toml").read_text()
+    src = (ROOT / "hdd_scenario" / "scenarios" / "set1.toml").read_text()
     (tmp_path / "s.toml").write_text(src.replace("rate_hz = 0.0 ", "rate_hz = 150000.0 "))
     with pytest.raises(UserError, match=r"s\.toml: key 'rate_hz': rate 150000 Hz"):
         load_scenario(str(tmp_path / "s.toml"))

@@ -80,7 +80,7 @@ def test_new_spellings_parse_into_the_same_places(capsys):
 
 
 def test_the_same_default_plant_everywhere():
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
     from rt_plant.spec import DEFAULT_PLANT
 
     ap = build_parser()

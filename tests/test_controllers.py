@@ -18,9 +18,9 @@ from hdd_core.config import Table
 from rt_controller.arc import ARC, DCARC, IDCARC
 from rt_controller.gains import controller_setup
 from rt_controller.robust import robust_run, run_seeds
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import CONTROLLERS, run_closed_loop, summarize
-from rt_controller.trajectory import SmartSeek
+from hdd_scenario.trajectory import SmartSeek
 from rt_plant.spec import Block, Friction, Hysteresis
 
 

@@ -30,7 +30,7 @@ from hdd_hil.dask_sweep import local_cluster, sweep_dask                    # no
 from hdd_hil.sweep import Sweep, sweep_local, write_parquet                 # noqa: E402
 from rt_controller.gains import controller_setup                           # noqa: E402
 from rt_controller.robust import load_perturbation, row_params             # noqa: E402
-from rt_controller.scenario import load_scenario                           # noqa: E402
+from hdd_scenario.scenario import load_scenario                           # noqa: E402
 from rt_controller.simulate import run_closed_loop, summarize              # noqa: E402
 
 

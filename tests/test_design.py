@@ -16,7 +16,7 @@ import pytest
 from rt_controller.design import DiscretePlant, Loop, predict_pes
 from rt_controller.filters import CommandFilter, chain_response, lowpass, notch
 from rt_controller.gains import controller_setup
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import CONTROLLERS, run_closed_loop, summarize
 from rt_plant.spec import Friction, Hysteresis, load_plant
 

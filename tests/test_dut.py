@@ -14,7 +14,7 @@ import pytest
 
 from hdd_core.errors import UserError
 from hdd_hil.launcher import RunFailed, RunRequest, run
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import run_closed_loop, summarize
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -21,7 +21,7 @@ import pytest
 
 from hdd_core.errors import UserError
 from rt_plant.spec import PLANT_DIR
-from rt_controller.scenario import SCENARIO_DIR
+from hdd_scenario.scenario import SCENARIO_DIR
 
 from edge_support import HDD_HIL, _bus_log, cli, edited, free_port, own_bus, refused
 

@@ -31,7 +31,7 @@ from rt_controller import robust as robust_mod
 from rt_controller import scenario as scenario_mod
 from rt_controller.gains import GAINS_DIR
 from rt_controller.robust import PERTURB_DIR
-from rt_controller.scenario import SCENARIO_DIR
+from hdd_scenario.scenario import SCENARIO_DIR
 from rt_plant import spec as spec_mod
 from rt_plant.spec import PLANT_DIR
 
@@ -415,12 +415,12 @@ WRITERS = [
     (["robust", "--controller", "arc", "--runs", "2", "--out", "{nodir}/t.parquet"],
      ["hdd_hil.sweep.sweep_local", "rt_controller.robust.load_perturbation"]),
     (["review", "{rrd}", "--out-dir", "{afile}"], ["telemetry.review.review_file"]),
-    (["demo", "--out-dir", "{afile}"], ["rt_controller.scenario.load_scenario"]),
-    (["demo", "--out", "{nodir}/d.rrd"], ["rt_controller.scenario.load_scenario"]),
+    (["demo", "--out-dir", "{afile}"], ["hdd_scenario.scenario.load_scenario"]),
+    (["demo", "--out", "{nodir}/d.rrd"], ["hdd_scenario.scenario.load_scenario"]),
     (["run", "--controller", "arc", "--scenario", "set1", "--out", "{existing_rrd}"],
-     ["rt_controller.scenario.load_scenario"]),
+     ["hdd_scenario.scenario.load_scenario"]),
     (["run", "--controller", "arc", "--scenario", "set1", "--bus-log", "{adir}/x.log/y.log"],
-     ["rt_controller.scenario.load_scenario"]),
+     ["hdd_scenario.scenario.load_scenario"]),
     (["record", "--out", "{nodir}/r.rrd"], ["telemetry.zenoh_session.open_session"]),
     (["record", "--out", "{dir}/ok.rrd", "--report", "{adir}"], ["telemetry.zenoh_session.open_session"]),
 ]

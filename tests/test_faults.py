@@ -24,7 +24,7 @@ import pytest
 from bridge import codec
 from bridge.bus import open_bus
 from hdd_hil.launcher import RunFailed, RunRequest, run
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import run_closed_loop
 
 _SCRIPT = Path(sys.executable).parent / "hdd-hil"
@@ -398,7 +398,7 @@ def test_killed_controller_records_show_zero_current_after_the_watchdog(tmp_path
     """The current held after the controller's last command is that command for the first 19
     periods, then 0 A (watchdog 20).  A hold with sensor noise: the commands are small but
     never 0, and the head stays put however starved the machine is."""
-    from rt_controller.scenario import SCENARIO_DIR
+    from hdd_scenario.scenario import SCENARIO_DIR
 
     scen = tmp_path / "hold-noise.toml"
     scen.write_text((SCENARIO_DIR / "timing.toml").read_text().replace("sensor_noise = false", "sensor_noise = true"))

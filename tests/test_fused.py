@@ -14,7 +14,7 @@ from rt_controller.fused import FusedBatch, supported
 from rt_controller.gains import controller_setup
 from rt_controller.indices import performance_indices
 from rt_controller.robust import batch_figures, run_seeds, run_verdicts, sample_params
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import CONTROLLERS, pes_statistics_of, run_closed_loop
 from rt_controller.tolerance import replicate
 from rt_plant import rng

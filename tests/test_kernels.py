@@ -12,10 +12,10 @@ from rt_controller import kernels as lk
 from rt_controller.arc import ARC, DCARC, IDCARC
 from rt_controller.gains import controller_setup
 from rt_controller.msc import MSC
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.kernels import reference_controller
 from rt_controller.simulate import CONTROLLERS, make_controller, run_closed_loop
-from rt_controller.trajectory import Hold, SmartSeek, Workload
+from hdd_scenario.trajectory import Hold, SmartSeek, Workload
 
 REL = 1e-12
 

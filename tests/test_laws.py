@@ -15,7 +15,7 @@ from hdd_core.law import DesignModel, LawFailed, LawSetup
 from hdd_hil.cli import main
 from rt_controller import laws
 from rt_controller.laws import setup as controller_setup
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import run_closed_loop, summarize
 
 ROOT = Path(__file__).resolve().parents[1]

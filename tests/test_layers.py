@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("hdd_core", "bridge", "rt_plant", "rt_controller", "telemetry", "hdd_hil")
+PACKAGES = ("hdd_core", "bridge", "rt_plant", "hdd_scenario", "rt_controller", "telemetry", "hdd_hil")
 FOUNDATION = "hdd_core"
 APPLICATION = "hdd_hil"          # the command line, the launcher, replay and the subcommands
 #: the node process mains: they wire a layer's objects to telemetry's
@@ -17,10 +17,10 @@ PROCESS_MAINS = {"rt_plant.__main__", "rt_controller.__main__", "telemetry.__mai
 
 
 def layer(mod: str) -> int:
-    """0 foundation < 1 bus < 2 plant and controller < 3 telemetry < 4 process mains < 5 application."""
+    """0 foundation < 1 bus < 2 plant, scenario and controller < 3 telemetry < 4 process mains < 5 application."""
     if mod in PROCESS_MAINS:
         return 4
-    return {"hdd_core": 0, "bridge": 1, "rt_plant": 2, "rt_controller": 2, "telemetry": 3,
+    return {"hdd_core": 0, "bridge": 1, "rt_plant": 2, "hdd_scenario": 2, "rt_controller": 2, "telemetry": 3,
             "hdd_hil": 5}[mod.split(".")[0]]
 
 
@@ -87,7 +87,7 @@ def test_the_foundation_imports_only_itself(graph):
     assert not {m: t for m, t in bad.items() if t}
 
 
-@pytest.mark.parametrize("pkg", ["hdd_core", "bridge", "rt_plant", "rt_controller", "telemetry"])
+@pytest.mark.parametrize("pkg", ["hdd_core", "bridge", "rt_plant", "hdd_scenario", "rt_controller", "telemetry"])
 def test_no_layer_below_imports_the_application(graph, pkg):
     up = {m: sorted(t for t in ts if t.split(".")[0] == APPLICATION) for m, ts in graph.items()
           if m.split(".")[0] == pkg}
@@ -142,3 +142,55 @@ def test_only_hdd_core_jit_imports_numba():
             if any(n == "numba" or n.startswith("numba.") for n in names):
                 users.append(m)
     assert sorted(set(users)) == ["hdd_core.jit"], users
+
+
+def reach(graph, start: str) -> set[str]:
+    """Every module ``start`` imports, directly or through others (also imports inside functions)."""
+    seen, todo = set(), [start]
+    while todo:
+        for t in graph.get(todo.pop(), ()):
+            if t not in seen:
+                seen.add(t)
+                todo.append(t)
+    return seen
+
+
+#: the plant process's own modules: what the controller's package must never load
+PLANT_PROCESS = {"rt_plant.emulator", "rt_plant.__main__"}
+
+
+def test_the_plant_never_reaches_the_controller(graph):
+    """No rt_plant module imports rt_controller, directly or through the shared packages (the
+    scenario, the verdict's rules and the controller protocol sit in hdd_scenario and hdd_core)."""
+    bad = {m: sorted(t for t in reach(graph, m) if t.split(".")[0] == "rt_controller")
+           for m in graph if m.split(".")[0] == "rt_plant"}
+    assert not {m: t for m, t in bad.items() if t}
+
+
+def test_the_controller_never_reaches_the_plant_process(graph):
+    """rt_controller steps the plant *model* offline (rt_plant.plant, the design layer's
+    rt_plant.discrete), never the plant process (its emulator loop and main)."""
+    bad = {m: sorted(reach(graph, m) & PLANT_PROCESS) for m in graph if m.split(".")[0] == "rt_controller"}
+    assert not {m: t for m, t in bad.items() if t}
+
+
+def test_the_shared_layer_reaches_neither_process(graph):
+    bad = {m: sorted(t for t in reach(graph, m) if t.split(".")[0] == "rt_controller" or t in PLANT_PROCESS)
+           for m in graph if m.split(".")[0] in ("hdd_scenario", "hdd_core")}
+    assert not {m: t for m, t in bad.items() if t}
+    assert {"hdd_scenario.scenario", "hdd_scenario.trajectory", "hdd_scenario.verdict", "hdd_core.law"} <= set(graph)
+
+
+def test_the_plant_process_loads_no_controller_module():
+    """What is loaded, not only what is written: the plant's main and emulator imported in a
+    fresh interpreter, and a scenario loaded, leave no rt_controller module in sys.modules."""
+    import subprocess
+    import sys
+
+    code = ("import sys, rt_plant.__main__, rt_plant.emulator\n"
+            "from hdd_scenario.scenario import load_scenario\n"
+            "load_scenario('demo').trajectory()\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'rt_controller'))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"

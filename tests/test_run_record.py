@@ -20,7 +20,7 @@ import pytest
 
 from hdd_hil import cli
 from hdd_hil.launcher import RunFailed, RunRequest, TelemetryOptions, run
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import run_closed_loop
 from telemetry import layout
 from telemetry.recorder import RecorderProcess

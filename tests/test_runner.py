@@ -21,7 +21,7 @@ from bridge import codec
 from bridge.bus import open_bus
 from hdd_hil import cli
 from hdd_hil.launcher import RunFailed, RunRequest, run
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import quantize_position_array, run_closed_loop, summarize
 
 GROUP = "239.74.163.2"

@@ -14,7 +14,7 @@ import pytest
 from hdd_core.config import load_toml
 from hdd_core.errors import UserError
 from rt_controller.gains import GAINS_DIR, load_gains_file as load_gains
-from rt_controller.scenario import SCENARIO_DIR, load_scenario
+from hdd_scenario.scenario import SCENARIO_DIR, load_scenario
 from rt_plant.spec import PLANT_DIR, load_plant
 
 from edge_support import HDD_HIL, edited  # noqa: E402

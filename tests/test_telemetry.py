@@ -379,13 +379,13 @@ def test_review_reloads_the_files_the_run_loaded(tmp_path):
     from telemetry import hooks, review
 
     scn_file = tmp_path / "mine.toml"
-    shutil.copy("rt_controller/scenarios/set1.toml", scn_file)
+    shutil.copy("hdd_scenario/scenarios/set1.toml", scn_file)
     meta = {"scenario": "set1", "rate_hz": 20_000.0, "duration_s": 0.01,
             **hooks.sources(str(scn_file), "rt_plant/plants/modal_example.toml")}
     assert Path(meta["scenario_source"]).is_absolute() and meta["scenario_source"] == str(scn_file.resolve())
     scn, why = review._scenario(meta)
     assert why is None
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
     want = load_scenario(str(scn_file), plant="rt_plant/plants/modal_example.toml")
     assert scn.plant.name == want.plant.name != load_scenario("set1").plant.name
     assert scn.plant.blocks == want.plant.blocks

@@ -18,7 +18,7 @@ import pytest
 from rt_controller import timing as tm
 from rt_controller.design import DiscretePlant, Loop
 from rt_controller.gains import controller_setup
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import run_closed_loop, summarize
 from rt_controller.tolerance import loop_with_delay, replicate, run_column, tolerance
 from rt_plant.plant import PlantParams

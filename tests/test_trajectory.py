@@ -1,4 +1,4 @@
-"""Tests of rt_controller.trajectory: the SMART quintic, seek time and workloads."""
+"""Tests of hdd_scenario.trajectory: the SMART quintic, seek time and workloads."""
 from __future__ import annotations
 
 import math
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
-from rt_controller.trajectory import (
+from hdd_scenario.trajectory import (
     Hold, SmartSeek, Trajectory, Workload, accel_from_current, feedforward_peak,
     shortest_duration,
 )

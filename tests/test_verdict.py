@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rt_controller.verdict import RULES, judge, settle_index
+from hdd_scenario.verdict import RULES, judge, settle_index
 
 PITCH, DT = 1e-6, 1 / 19926.5
 REPO = Path(__file__).resolve().parents[1]

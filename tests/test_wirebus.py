@@ -20,7 +20,7 @@ from bridge.wirebus import WiredIO
 from hdd_core.errors import UserError
 from hdd_hil.launcher import RunRequest, run
 from rt_controller.inject import parse_delay
-from rt_controller.scenario import load_scenario
+from hdd_scenario.scenario import load_scenario
 from rt_controller.simulate import run_closed_loop
 
 C = codec.ServoCodec(0x1234)

@@ -25,7 +25,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(HERE / "coeffs.txt"))
     args = ap.parse_args(argv)
     from rt_controller.design import cached_design
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
 
     scn = load_scenario("runout", plant=args.plant, rate_hz=args.rate)
     d = cached_design(scn.plant, "msc", scn.rate_hz, scn.delay_fraction)

@@ -316,7 +316,7 @@ def lockstep_run(tmp_path_factory: pytest.TempPathFactory):
 
 @pytest.fixture(scope="module")
 def simulated():
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
     from rt_controller.simulate import run_closed_loop, summarize
 
     scn = load_scenario(RUN["scenario"], rate_hz=RUN["rate_hz"], duration_s=RUN["duration_s"])
@@ -422,7 +422,7 @@ def test_cansend_rtr_and_short_frames_during_a_lockstep_run() -> None:
     if shutil.which("cansend") is None:
         pytest.skip("cansend (Debian can-utils) not installed; .ci/install-vm.sh installs it")
     from hdd_hil import launcher
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
     from rt_controller.simulate import run_closed_loop
 
     frames = ["110#R", "100#R", "010#R", "110#010203", "100#010203", "010#010203"]

@@ -1,4 +1,4 @@
-"""Scenarios as data: TOML files under ``rt_controller/scenarios/``.
+"""Scenarios as data: TOML files under ``hdd_scenario/scenarios/``.
 
 A scenario names its plant, trajectory, disturbances, duration, sample rate, command
 delay and seed. ``load_scenario`` validates the file (errors name file, key, reason)
