@@ -270,3 +270,31 @@ def test_a_package_law_runs_in_the_controller_process(tmp_path, monkeypatch) -> 
     s = run(RunRequest(controller="mylaws2.pd:Hold", scenario="runout", mode="lockstep", bus=_bus(),
                        duration_s=0.05)).summary
     assert s["verdict"] == "pass" and s["controller"] == "Hold"
+
+
+def test_pid_notch_in_real_time() -> None:
+    """Real time over the host-local bus: every sample answered within the period. On this
+    shared VM a host stall can still lose the run: then it must say so (exit 5's reason)."""
+    from hdd_hil.launcher import RunRequest, run
+
+    s = run(RunRequest(controller=PID, scenario="runout", bus=_bus())).summary
+    assert s["controller"] == "PidNotch" and s["outcome"]["status"] == "completed"
+    assert s["timing"]["compute_us"]["p50"] < 1e6 / s["rate_hz"]
+    if s["verdict"] != "pass":
+        assert s["rig"]["reason"] and "the rig could not hold real time" in s["reason"], s["reason"]
+        pytest.skip(f"this machine stalled the run: {s['reason']}")
+    # offline 7.41 %; in real time 8.3-10.8 % measured here, with the machine's load (a command
+    # held a period or two by a late wake-up): the loop must stay well inside the track
+    assert s["pes"]["three_sigma_pct_track"] < 15.0
+
+
+def test_a_law_that_raises_in_real_time_ends_the_run_with_the_plant_safe(tmp_path, capsys) -> None:
+    f = _law_file(tmp_path, BAD["raises"][0].replace("k == 37", "k == 2000"))
+    rc = main(["run", "--controller", f"{f}:Bad", "--scenario", "runout", "--bus", _bus(), "--json"])
+    cap = capsys.readouterr()
+    assert rc == 3, cap.err
+    assert "law Bad raised at sample 2000: RuntimeError: my filter blew up" in cap.err and "Traceback" not in cap.err
+    doc = json.loads(cap.out)
+    assert doc["outcome"]["status"] == "failed"
+    assert "the controller reported FAULT" in (doc["details"]["plant"]["reason"] or doc["outcome"]["reason"])
+    assert doc["frames"]["cmd_received"] <= 2001          # nothing after the failing sample
