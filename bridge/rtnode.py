@@ -147,6 +147,9 @@ def add_common_args(ap: argparse.ArgumentParser, node: str) -> None:
     ap.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the scenario's)")
     ap.add_argument("--duration", type=bounded_duration, metavar="S", help="run length (default: the scenario's)")
     ap.add_argument("--seed", type=parse_seed, help="plant noise seed (default: the scenario's)")
+    ap.add_argument("--delay-fraction", type=_delay_fraction, metavar="X",
+                    help="the command delay the scenario's loop is designed for, a fraction of the period "
+                         "(default: the scenario's; the launcher hands the rig's measured one to both nodes)")
     ap.add_argument("--bus", default="auto", help="bus spec (default auto; see docs/servo-bus.md)")
     ap.add_argument("--data-id", type=parse_data_id, default=None, metavar="N",
                     help=f"the run's E2E data ID, 1..65535 (default: ${DATA_ID_ENV}, else "
@@ -178,6 +181,16 @@ DEFAULT_SPIN_US = {"sleep": 20.0, "spin": 200.0}
 
 #: the share of every period a sleeping loop sleeps after its send (D28: chosen by measurement)
 DEFAULT_SLEEP_SHARE = 0.25
+
+
+def _delay_fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a fraction of the period 0 .. <1, got {text!r}") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"{text}: expected a fraction of the period 0 .. <1")
+    return v
 
 
 def _share(text: str) -> float:
@@ -218,6 +231,8 @@ class NodeOptions:
     plant: str | None = None
     rate_hz: float | None = None
     duration_s: float | None = None
+    #: the scenario's delay_fraction overridden (the rig's measured delay); None: the scenario's
+    delay_fraction: float | None = None
     bus: str = "auto"
     core: int | None = None
     #: the loops' real-time policy (hdd_core.rt.RT_POLICIES): auto (SCHED_FIFO where permitted), on, off
@@ -240,7 +255,7 @@ class NodeOptions:
 def common_options(args: argparse.Namespace) -> dict[str, Any]:
     """The :class:`NodeOptions` fields from the arguments of :func:`add_common_args`."""
     return dict(scenario=args.scenario, plant=args.plant, rate_hz=args.rate, duration_s=args.duration,
-                bus=args.bus, core=args.core, rt=args.rt, wait=args.wait, spin_us=args.spin_us,
+                delay_fraction=args.delay_fraction, bus=args.bus, core=args.core, rt=args.rt, wait=args.wait, spin_us=args.spin_us,
                 sleep_share=args.sleep_share,
                 timeout_s=args.timeout,
                 ready_timeout_s=args.ready_timeout, records=args.records,

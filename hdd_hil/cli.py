@@ -460,6 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
     __import__("hdd_hil.cli_telemetry", fromlist=["register"]).register(sub)  # record, review (telemetry)
     __import__("hdd_hil.cli_busload", fromlist=["register"]).register(sub)  # busload (bridge.wire)
     __import__("hdd_hil.cli_tolerance", fromlist=["register"]).register(sub)  # tolerance
+    __import__("hdd_hil.cli_measure", fromlist=["register"]).register(sub)  # measure, calibrate
     return ap
 
 

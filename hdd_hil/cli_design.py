@@ -29,6 +29,49 @@ def add_design_arguments(p, crossover: bool = False) -> None:
                        help="target crossover (default: the best the margins allow)")
 
 
+def add_delay_arguments(p, fraction: bool = False) -> None:
+    """The delay a loop is designed for: ``--delay-us D`` or ``--timing-from FILE`` (a real-time
+    run's: the mean of its switch delays), and for ``design`` also ``--delay-fraction X``."""
+    g = p.add_mutually_exclusive_group()
+    if fraction:
+        g.add_argument("--delay-fraction", type=float, default=None, metavar="X",
+                       help="command delay as a fraction of the period (default 0.2, as every scenario)")
+    g.add_argument("--delay-us", type=float, default=None, metavar="D",
+                   help="design for a command delay of D us after the tick (e.g. the rig's round trip)")
+    g.add_argument("--timing-from", metavar="FILE",
+                   help="design for the command delay a real-time run measured: its .rrd recording, the plant's "
+                        ".npz records or a bus log (the mean delay of its commands; docs/measure.md)")
+
+
+def delay_from_args(args, rate_hz: float, default: float | None) -> tuple[float | None, dict | None]:
+    """The delay fraction ``--delay-us`` / ``--timing-from`` (/ ``--delay-fraction``) ask for at
+    ``rate_hz`` (``default`` when none is given), and what it was read from (None: not measured)."""
+    from rt_controller.timing import design_delay
+
+    frac = getattr(args, "delay_fraction", None)
+    if frac is not None:
+        if not 0.0 <= frac < 1.0:
+            raise UserError(f"--delay-fraction {frac:g}: must be within [0, 1)")
+        return frac, None
+    if getattr(args, "delay_us", None) is not None:
+        d = args.delay_us
+        frac = design_delay(d * 1e-6, rate_hz)
+        if not (d >= 0 and frac < 1.0):
+            raise UserError(f"--delay-us {d:g}: expected 0 us up to less than one period ({1e6 / rate_hz:.1f} us "
+                            f"at {rate_hz:g} Hz)")
+        return frac, {"delay_us": d, "source": "--delay-us"}
+    if getattr(args, "timing_from", None):
+        from .timing_source import delay_of
+
+        doc = delay_of(args.timing_from, rate_hz)
+        frac = design_delay(doc["delay_us"] * 1e-6, rate_hz)
+        if frac >= 1.0:
+            raise UserError(f"--timing-from {args.timing_from}: its commands arrived {doc['delay_us']:.1f} us after "
+                            f"the tick on average, a period or more at {rate_hz:g} Hz: no loop is designed for that")
+        return frac, {**doc, "source": "--timing-from"}
+    return default, None
+
+
 def checked_setup(controller: str, scn, args, out=sys.stderr):
     """The controller's setup for ``scn``; refuses (exit 2) a loop below the margins unless
     ``--allow-low-margin``, and says so on ``out`` when it is allowed."""
@@ -62,8 +105,7 @@ def register(sub) -> None:
     p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
     from hdd_core.limits import bounded_rate
     p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the plant's)")
-    p.add_argument("--delay-fraction", type=float, default=0.2, metavar="X",
-                   help="command delay as a fraction of the period (default 0.2, as every scenario)")
+    add_delay_arguments(p, fraction=True)
     add_design_arguments(p, crossover=True)
     p.add_argument("--json", action="store_true", help="print the JSON document")
     p.add_argument("--plot", metavar="PNG", help="write open-loop Bode, Nyquist and sensitivity plots")
@@ -80,15 +122,15 @@ def cmd_design(args) -> int:
 
     from hdd_core.output import print_json
 
-    if not 0.0 <= args.delay_fraction < 1.0:
-        raise UserError(f"--delay-fraction {args.delay_fraction:g}: must be within [0, 1)")
     scn = load_scenario("runout", plant=args.plant, rate_hz=args.rate)
-    scn = replace(scn, delay_fraction=args.delay_fraction)
+    delay, measured = delay_from_args(args, scn.rate_hz, 0.2)
+    scn = replace(scn, delay_fraction=delay)
     st = controller_setup(args.controller, scn, args.gains, crossover_hz=args.crossover)
     dsg = st.design
     spec = scn.nominal_plant
     dist = Disturbance.from_runout(spec.runout, force_noise=True)
     doc = dsg.as_dict(spindle_hz=spec.spindle_hz)
+    doc["delay"] = {"fraction": delay, "us": delay * 1e6 / scn.rate_hz, "measured": measured}
     doc["predicted_pes"] = None                 # an unstable loop has no stationary PES
     if dsg.margins.closed_loop_stable:
         pes = predict_pes(dsg.loop, spec, dist)
@@ -106,6 +148,8 @@ def cmd_design(args) -> int:
         delay = f" + the plant's input delay {spec.input_delay_s * 1e6:g} us" if spec.input_delay_s else ""
         print(f"{dsg.controller.upper()} on {spec.name} ({spec.path}) at {dsg.rate_hz:.1f} Hz, command delay "
               f"{dsg.delay_fraction:g} T{delay}: {dsg.source}")
+        if measured is not None:
+            print("  delay     " + delay_text(measured, dsg.delay_fraction, scn.rate_hz))
         print("  " + margins_line(dsg))
         print("  requirements (GM >= {0:g} dB, PM >= {1:g} deg, |S|max <= {2:g} dB): ".format(
             dsg.requirements.gain_margin_db, dsg.requirements.phase_margin_deg, dsg.requirements.sensitivity_peak_db)
@@ -132,6 +176,15 @@ def cmd_design(args) -> int:
         if args.plot:
             print(f"  plot written to {args.plot}")
     return 0 if dsg.meets_requirements else 4
+
+
+def delay_text(m: dict, fraction: float, rate_hz: float) -> str:
+    """One line: the delay a loop is designed for and what it was read from."""
+    if m.get("source") == "--delay-us":
+        return f"{fraction:g} T = {m['delay_us']:g} us as asked (--delay-us), rounded to 0.01 T"
+    return (f"{fraction:g} T: the mean delay of the {m['switches']} commands applied in {m['path']} ({m['kind']}), "
+            f"{m['delay_us']:.1f} us after the tick (median {m['p50_us']:.1f} us, p99 {m['p99_us']:.1f} us; "
+            f"{100 * m['held_share']:.2f} % of its periods held), rounded to 0.01 T")
 
 
 def _g(v) -> str:

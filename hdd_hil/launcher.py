@@ -119,6 +119,9 @@ class RunRequest:
     bus_log: str | None = None
     seed: int | None = None
     plant: str | None = None
+    #: the command delay the scenario's loop is designed for (a fraction of the period, e.g. the rig's
+    #: measured one), handed to both nodes; None: the scenario's (a "rig" scenario's resolved once here)
+    delay_fraction: float | None = None
     #: the loops' real-time policy: auto (SCHED_FIFO where permitted, the default), on (--rt), off (--no-rt)
     rt: str = "auto"
     timeout_s: float = 2.0
@@ -220,7 +223,10 @@ def _validate(req: RunRequest) -> Scenario:
     if req.inject_delay:
         from rt_controller.inject import parse_delay
         parse_delay(req.inject_delay)
-    scn = load_scenario(req.scenario, plant=req.plant, rate_hz=req.rate_hz, duration_s=req.duration_s)
+    scn = load_scenario(req.scenario, plant=req.plant, rate_hz=req.rate_hz, duration_s=req.duration_s,
+                        delay_fraction=req.delay_fraction)
+    if scn.delay_source.startswith("rig") and req.delay_fraction is None:
+        req.delay_fraction = scn.delay_fraction      # both nodes use the one read here
     if not scn.duration_s <= rtnode.MAX_DURATION_S:
         raise UserError(f"{scn.path}: duration {scn.duration_s:g} s: a run lasts at most {rtnode.MAX_DURATION_S:g} s")
     return scn
@@ -351,6 +357,8 @@ def _node_args(req: RunRequest, spec: str, records: Path, core: int | None) -> l
         args += ["--rate", repr(req.rate_hz)]
     if req.duration_s:
         args += ["--duration", repr(req.duration_s)]
+    if req.delay_fraction is not None:
+        args += ["--delay-fraction", repr(req.delay_fraction)]
     if req.rt is True or req.rt == "on":
         args.append("--rt")
     elif req.rt is False or req.rt == "off":

@@ -50,6 +50,12 @@ def _fit(sch: tm.Schedule, n: int, delay: float) -> tuple[tm.Schedule, int, int]
 
 def arrivals_from_rrd(path: str | Path, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
     """(arrival in periods per sample, safe-state flag per sample) from a recording."""
+    a, safe, _T = _rrd_arrivals(path, rate_hz)
+    return a, safe
+
+
+def _rrd_arrivals(path, rate_hz: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`arrivals_from_rrd` and the recorded run's period [s]."""
     from telemetry.review import load_recording
 
     rigs = load_recording(path)
@@ -71,7 +77,7 @@ def arrivals_from_rrd(path: str | Path, rate_hz: float) -> tuple[np.ndarray, np.
         kk = np.asarray(ps.k, np.int64)
         v = np.nan_to_num(np.asarray(ps.x["safe_state"], float)) > 0.5
         safe[kk[(kk < n) & v]] = True
-    return a, safe
+    return a, safe, T
 
 
 def arrivals_from_bus_log(path: str | Path, rate_hz: float) -> np.ndarray:
@@ -110,27 +116,45 @@ def arrivals_from_bus_log(path: str | Path, rate_hz: float) -> np.ndarray:
     return a
 
 
-def load_timing(path: str | Path, scn) -> tuple[tm.Schedule, dict]:
-    """The schedule for ``scn`` from ``path`` (module doc) and a JSON-ready description."""
+def schedule_of(path: str | Path, rate_hz: float) -> tuple[tm.Schedule, str, float]:
+    """The timing of the run recorded in ``path`` (module doc): its schedule, the kind of file,
+    and the recorded run's period [s] (a bus log: ``1 / rate_hz``, its times are seconds)."""
     p = Path(path)
     if not p.is_file():
         raise UserError(f"--timing-from {path}: no such file")
     suffix = p.suffix.lower()
     if suffix == ".rrd":
-        a, safe = arrivals_from_rrd(p, scn.rate_hz)
+        a, safe, T = _rrd_arrivals(p, rate_hz)
         sch = tm.from_arrivals(a, f"{p.name} (telemetry: tick lateness + round trip)")
         sch.src[safe & (sch.src < 0)] = tm.SAFE
-        kind = "rrd"
-    elif suffix == ".npz":
-        cols, rows = _plant_records(path, p, "applied_seq")
-        sch = tm.from_plant_records(cols, rows, f"{p.name} (plant records)")
-        kind = "plant records"
-    elif is_bus_log(p):
-        sch = tm.from_arrivals(arrivals_from_bus_log(p, scn.rate_hz), f"{p.name} (bus log times)")
-        kind = "bus log"
-    else:
-        raise UserError(f"--timing-from {path}: expected a .rrd recording, a plant .npz records file or a bus "
-                        f"log ({', '.join(BUS_LOG_SUFFIXES)})")
+        return sch, "rrd", T
+    if suffix == ".npz":
+        cols, rows, meta = _plant_records(path, p, "applied_seq")
+        return tm.from_plant_records(cols, rows, f"{p.name} (plant records)"), "plant records", \
+            1.0 / float(meta.get("rate_hz") or rate_hz)
+    if is_bus_log(p):
+        return tm.from_arrivals(arrivals_from_bus_log(p, rate_hz), f"{p.name} (bus log times)"), "bus log", \
+            1.0 / rate_hz
+    raise UserError(f"--timing-from {path}: expected a .rrd recording, a plant .npz records file or a bus "
+                    f"log ({', '.join(BUS_LOG_SUFFIXES)})")
+
+
+def delay_of(path: str | Path, rate_hz: float) -> dict:
+    """The command delay of the run recorded in ``path``: its switch delays summarised
+    (:func:`rt_controller.timing.delay_summary`: the mean is what a loop on that rig is designed
+    for), with the file and its kind."""
+    sch, kind, T = schedule_of(path, rate_hz)
+    try:
+        doc = tm.delay_summary(tm.switch_delays(sch), T, sch.n)
+    except ValueError as exc:
+        raise UserError(f"--timing-from {path}: {exc}") from None
+    return {**doc, "path": str(path), "kind": kind}
+
+
+def load_timing(path: str | Path, scn) -> tuple[tm.Schedule, dict]:
+    """The schedule for ``scn`` from ``path`` (module doc) and a JSON-ready description."""
+    p = Path(path)
+    sch, kind, _T = schedule_of(p, scn.rate_hz)
     fitted, from_file, padded = _fit(sch, scn.n_steps, scn.delay_fraction)
     st = fitted.stats()
     return fitted, {"path": str(p), "kind": kind, "periods_from_file": from_file, "padded": padded, **st}
@@ -145,7 +169,7 @@ def _plant_records(path, p: Path, column: str):
         raise UserError(f"--timing-from {path}: not a node records file ({exc})") from None
     if column not in cols:
         raise UserError(f"--timing-from {path}: not the plant's records (no {column} column)")
-    return cols, int(meta.get("n_run", len(cols[column])))
+    return cols, int(meta.get("n_run", len(cols[column]))), meta
 
 
 def load_arrivals(path: str | Path, scn) -> tuple[np.ndarray, str]:
@@ -160,7 +184,7 @@ def load_arrivals(path: str | Path, scn) -> tuple[np.ndarray, str]:
     elif is_bus_log(p):
         a = arrivals_from_bus_log(p, scn.rate_hz)
     elif suffix == ".npz":
-        cols, rows = _plant_records(path, p, "arrival_ns")
+        cols, rows, _meta = _plant_records(path, p, "arrival_ns")
         arr, grid = np.asarray(cols["arrival_ns"][:rows], float), np.asarray(cols["grid_ns"][:rows], float)
         slip = np.cumsum(np.asarray(cols.get("slip_ns", np.zeros(rows))[:rows], float))
         a = np.where(arr >= 0, np.maximum(0.0, (arr - grid - slip) * scn.rate_hz / 1e9), math.inf)

@@ -622,10 +622,19 @@ def _grid_margins(loop: Loop, f: np.ndarray, L: np.ndarray, req: Requirements | 
                 phase_margin_hz=float(gcs[j]) if j is not None else math.nan,
                 sensitivity_peak_db=float(20 * math.log10(S[k])), sensitivity_peak_hz=float(f[k]),
                 closed_loop_stable=True, max_pole_radius=math.nan)
-    if req is not None and _score(m, req) < 0:
+    if loop is None or (req is not None and _score(m, req) < 0):
         return m            # fails the requirements anyway: the poles (1/3 of the cost) are not needed
     r = float(np.max(np.abs(loop.closed_loop_poles())))
     m.closed_loop_stable, m.max_pole_radius = bool(r < 1.0), r
+    return m
+
+
+def response_margins(f: np.ndarray, L: np.ndarray) -> Margins:
+    """The margins of a loop known only at the frequencies ``f`` (a measured one): crossings
+    interpolated between them as :func:`_grid_margins` does; no closed-loop poles
+    (``closed_loop_stable`` None)."""
+    m = _grid_margins(None, f, L)
+    m.closed_loop_stable = None
     return m
 
 
@@ -815,25 +824,9 @@ _CACHE: dict = {}
 
 
 def _cache_dir() -> Path | None:
-    """``$HDD_HIL_CACHE`` or ``~/.cache/hdd-hil``, else the temp dir: designs/, if writable."""
-    import os
-    import tempfile
-
-    for base in (os.environ.get("HDD_HIL_CACHE"),
-                 os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "hdd-hil"),
-                 os.path.join(tempfile.gettempdir(), "hdd-hil")):
-        if not base:
-            continue
-        d = Path(base) / "designs"
-        try:
-            d.mkdir(parents=True, exist_ok=True)
-            probe = d / f".probe-{os.getpid()}"
-            probe.write_text("")
-            probe.unlink()
-            return d
-        except OSError:
-            continue
-    return None
+    """``designs/`` of the project's cache (:func:`hdd_core.cache.cache_dir`)."""
+    from hdd_core.cache import cache_dir
+    return cache_dir("designs")
 
 
 def _key(spec, controller: str, rate_hz: float, delay_fraction: float, crossover_hz) -> str:
@@ -896,4 +889,4 @@ def cached_design(spec, controller: str, rate_hz: float, delay_fraction: float, 
 
 
 __all__ = ["DiscretePlant", "find_doublets", "Law", "Loop", "Margins", "Requirements", "Design", "design", "cached_design",
-           "evaluate", "law_from_gains", "predict_pes", "pi_gain_limit", "load_rules", "Table"]
+           "evaluate", "law_from_gains", "predict_pes", "pi_gain_limit", "load_rules", "response_margins", "Table"]

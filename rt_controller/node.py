@@ -107,7 +107,8 @@ class ControllerNode(ServoNode):
 
     def __init__(self, opts: ControllerOptions):
         super().__init__(opts)
-        scn = load_scenario(opts.scenario, plant=opts.plant, rate_hz=opts.rate_hz, duration_s=opts.duration_s)
+        scn = load_scenario(opts.scenario, plant=opts.plant, rate_hz=opts.rate_hz, duration_s=opts.duration_s,
+                            delay_fraction=opts.delay_fraction)
         self.scn = scn
         self.n = scn.n_steps
         self.setup = controller_setup(opts.controller, scn, opts.gains)

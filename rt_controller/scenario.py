@@ -59,6 +59,9 @@ class Scenario:
     #: the plant file as loaded, before [plant_changes] (Set 3's gain, friction): what the
     #: controllers are designed for (a designer does not know the plant's variation)
     nominal_plant: PlantSpec | None = None
+    #: where ``delay_fraction`` came from: "" the file's number, "given" an override, or the rig
+    #: timing measured on this machine (``delay_fraction = "rig"``: hdd_core.rigtiming)
+    delay_source: str = ""
 
     @property
     def dt(self) -> float:
@@ -114,14 +117,16 @@ def resolve_scenario_path(name_or_path: str) -> Path:
 
 
 def load_scenario(name_or_path: str, *, plant: str | None = None, rate_hz: float | None = None,
-                  duration_s: float | None = None) -> Scenario:
+                  duration_s: float | None = None, delay_fraction: float | None = None) -> Scenario:
+    """The scenario, with ``plant``, ``rate_hz``, ``duration_s`` and ``delay_fraction`` (a
+    fraction of the period, e.g. the rig's measured delay) overriding the file's."""
     path = resolve_scenario_path(name_or_path)
     t = load_toml(path)
-    return t.parsed(parse_scenario, plant=plant, rate_hz=rate_hz, duration_s=duration_s,
-                    known=("plant", "rate_hz", "duration_s", "duration_revs"))   # unknown keys refused (overridden ones are known)
+    return t.parsed(parse_scenario, plant=plant, rate_hz=rate_hz, duration_s=duration_s, delay_fraction=delay_fraction,
+                    known=("plant", "rate_hz", "duration_s", "duration_revs", "delay_fraction"))   # unknown keys refused (overridden ones are known)
 
 
-def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Scenario:
+def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None, delay_fraction=None) -> Scenario:
     spec = nominal = load_plant(plant or t.str("plant"))
     i_max = spec.current_limit
     ch = t.table("plant_changes", {})
@@ -152,9 +157,21 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
     if not lo <= rate <= hi:
         raise UserError(f"{src}: rate {rate:g} Hz: the servo rate must be within {lo / 1e3:g} kHz .. "
                         f"{hi / 1e3:g} kHz")
-    delay = t.float("delay_fraction", 0.0, min=0.0)
-    if delay >= 1.0:
-        raise t.error("delay_fraction", f"must be < 1 (a fraction of the period), got {delay:g}")
+    delay_source = ""
+    if delay_fraction is not None:
+        delay, delay_source = float(delay_fraction), "given"
+        if not 0.0 <= delay < 1.0:
+            raise UserError(f"delay fraction {delay:g}: must be within [0, 1) (a fraction of the period)")
+    elif t.has("delay_fraction") and t.raw("delay_fraction") == "rig":      # this machine's, measured
+        from hdd_core import rigtiming
+        delay, doc = rigtiming.delay_fraction(rate, f"{t.path}: key 'delay_fraction'")
+        delay_source = (f"rig: {doc['delay_us']:.1f} us measured on this machine"
+                        + (f" {doc['measured']}" if doc.get("measured") else "")
+                        + (f" ({doc['source']})" if doc.get("source") else ""))
+    else:
+        delay = t.float("delay_fraction", 0.0, min=0.0)
+        if delay >= 1.0:
+            raise t.error("delay_fraction", f"must be < 1 (a fraction of the period), got {delay:g}")
 
     tr = t.table("trajectory")
     kind = tr.str("kind", choices=("seek", "hold", "workload"))
@@ -190,7 +207,8 @@ def parse_scenario(t: Table, *, plant=None, rate_hz=None, duration_s=None) -> Sc
         name=t.str("name", t.path.stem), path=str(t.path), description=t.str("description", ""),
         plant=spec, rate_hz=float(rate), duration_s=0.0, delay_fraction=delay,
         seed=t.int("seed", 0, min=0), trajectory_kind=kind, trajectory_table=tt,
-        disturbance=dist, pes_skip_revs=t.int("pes_skip_revs", 0, min=0), nominal_plant=nominal)
+        disturbance=dist, pes_skip_revs=t.int("pes_skip_revs", 0, min=0), nominal_plant=nominal,
+        delay_source=delay_source)
     if t.has("duration_s") and t.has("duration_revs"):
         raise t.error("duration_revs", "give either duration_s or duration_revs, not both")
     from hdd_core.limits import MAX_DURATION_S

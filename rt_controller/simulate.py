@@ -7,6 +7,10 @@ lockstep two-process run:
     y_m[k] -> quantize_position -> controller.step(y_m, k) -> u[k]
            -> quantize_current -> plant.step(u[k], delay_fraction) -> y_m[k+1]
 
+With an excitation (``excitation``: d[k], one run; a loop measurement, docs/measure.md) the
+plant applies u[k] + d[k] in period k, as the real-time plant does with ``--excite``; ``u``
+in the record stays the controller's command, ``excitation`` holds d.
+
 With a command timing (``timing``: a :class:`rt_controller.timing.Schedule`) the plant
 applies in period k the command the schedule names (its own, a late one, none: held, or
 the safe state's 0 A) at the schedule's arrival fraction, per run of a batch
@@ -113,6 +117,7 @@ class Record:
     diverged: object       # bool or (runs,) bool
     clamps: object
     meta: dict = field(default_factory=dict)
+    excitation: np.ndarray | None = None   # d added to u at the plant input (a loop measurement) [A]
 
     @property
     def e(self) -> np.ndarray:
@@ -122,13 +127,15 @@ class Record:
 
 def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, gains=None,
                     robust: str | None = None, params: PlantParams | None = None,
-                    seeds=None, progress=None, full_record: bool = True, setup=None, timing=None) -> Record:
+                    seeds=None, progress=None, full_record: bool = True, setup=None, timing=None,
+                    excitation=None) -> Record:
     """Simulate ``controller`` on ``scn``; a batch when ``params.n_runs`` is set.
 
     ``full_record=False`` keeps only what the indices need (y_m, u; the other columns
     are read-only zeros, allocating nothing): the robust run's choice, a third faster
     for 1000 runs. ``timing``: a :class:`rt_controller.timing.Schedule` of the commands
-    (module doc), of the batch's shape, at least as long as the run.
+    (module doc), of the batch's shape, at least as long as the run. ``excitation``: d[k]
+    added to the current the plant applies (one run, at least as long as the run).
     """
     n_runs = params.n_runs if params is not None else None
     traj = scn.trajectory()
@@ -158,6 +165,11 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
     dt = scn.dt
     diverge_m = np.array(DIVERGE_M) if batch else DIVERGE_M     # 0-d: see hdd_core.ops.const
     rec_y_m, rec_u = rec["y_m"], rec["u"]
+    d = None
+    if excitation is not None:
+        if batch or len(excitation) < n:
+            raise ValueError(f"excitation: one run of at least {n} samples")
+        d = [float(v) for v in excitation[:n]]   # floats, as the plant process adds them
     if timing is not None:
         if timing.n < n or timing.runs != n_runs:
             raise UserError(f"command timing ({timing.source}): {timing.n} periods x {timing.runs or 1} runs, "
@@ -167,6 +179,7 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
         cols = np.arange(n_runs) if batch else None
         zero_u = np.zeros(n_runs) if batch else 0.0
         delay0 = scn.delay_fraction     # a held or safe period switches (to 0 A) at the fixed fraction
+        u_in_force = 0.0
     # a batch keeps stepping runs that diverged (frozen below): silence their overflows
     with np.errstate(all="ignore") if batch else contextlib.nullcontext():
         for k in range(n):
@@ -199,7 +212,7 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
                 n_valid = k + 1
                 break
             if timing is None:
-                s = step_p(u)
+                s = step_p(u) if d is None else step_p(u + d[k])
             else:                   # the schedule's command of this period, at its arrival
                 u_cmd[k] = u
                 j = t_src[k]
@@ -209,11 +222,15 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
                     if any_diverged:
                         u_in = np.where(diverged, 0.0, u_in)
                     s = step_p(u_in, np.where(j >= 0, t_tau[k], delay0))
-                else:
+                elif d is None:
                     u_in = u_cmd[j] if j >= 0 else (0.0 if j == -2 else plant.u_old)
                     u_in = float(u_in)
                     s = step_p(u_in, float(t_tau[k]) if j >= 0 else None)
-                rec_u[k] = plant.u_old      # the current in force after the switch, as applied
+                else:               # the command in force (held: the last one) plus this period's d
+                    u_in = float(u_cmd[j]) if j >= 0 else (0.0 if j == -2 else u_in_force)
+                    u_in_force = u_in
+                    s = step_p(u_in + d[k], float(t_tau[k]) if j >= 0 else None)
+                rec_u[k] = plant.u_old if d is None else u_in_force   # the command in force after the switch
             y, y_m = s[0], qp(s[1])
             if batch and any_diverged:
                 y_m = np.where(diverged, yd, y_m)
@@ -224,7 +241,7 @@ def run_closed_loop(scn: Scenario, controller: str, *, seed: int | None = None, 
     return Record(dt=dt, t=t[sl], y=rec["y"][sl], y_m=rec["y_m"][sl], y_d=y_d[sl], target=target[sl],
                   u=rec["u"][sl], theta=theta[sl], p=rec["p"][sl], mode=rec["mode"][sl],
                   rro=rec["rro"][sl], nrro=rec["nrro"][sl], f_d=rec["f_d"][sl], n_valid=n_valid,
-                  diverged=diverged, clamps=ctrl.clamps,
+                  diverged=diverged, clamps=ctrl.clamps, excitation=None if d is None else np.asarray(d)[sl],
                   meta={"controller": ctrl.name, "scenario": scn.name, "seed": seed,
                         "rate_hz": scn.rate_hz, "delay_fraction": scn.delay_fraction,
                         "trajectory_end_s": traj.end_s, "design": design_summary(setup.design)})

@@ -134,3 +134,34 @@ def from_plant_records(pc: dict, n: int | None = None, source: str = "") -> Sche
     src[(src >= 0) & (src > np.arange(rows))] = HOLD     # never: a command from the future
     tau = np.clip(tau, 0.0, np.nextafter(1.0, 0.0))
     return Schedule(src, tau, source or "plant records")
+
+
+def switch_delays(sch: Schedule, first: int = 0) -> np.ndarray:
+    """The delay of every switch of the plant's input, in periods after the tick of the sample
+    whose command it applies: ``k - src[k] + tau[k]`` over the periods with a switch (on time
+    and late commands; held and safe-state periods have none). One run; ``sch`` holds the
+    periods from ``first`` on."""
+    src, tau = np.asarray(sch.src), np.asarray(sch.tau, float)
+    k = first + np.arange(len(src))
+    on = src >= 0
+    return (k[on] - src[on]) + np.nan_to_num(tau[on], nan=0.0)
+
+
+def delay_summary(delays: np.ndarray, period_s: float, periods: int) -> dict:
+    """The switch delays of a run (``delays`` in its periods of ``period_s``; ``periods`` run):
+    mean, median, p99 and max in us and periods, the switches, the share of periods without one."""
+    d = np.asarray(delays, float)
+    if d.size == 0:
+        raise ValueError("no command was applied: no delay to read")
+    us = 1e6 * period_s
+    q = np.percentile(d, [50, 99])
+    return {"delay_us": float(d.mean() * us), "delay_periods": float(d.mean()), "p50_us": float(q[0] * us),
+            "p99_us": float(q[1] * us), "max_us": float(d.max() * us), "switches": int(d.size),
+            "periods": int(periods), "held_share": float(1.0 - d.size / periods) if periods else 0.0,
+            "rate_hz": 1.0 / period_s}
+
+
+def design_delay(delay_s: float, rate_hz: float) -> float:
+    """A measured delay as the fraction of the period a loop is designed for: rounded to 0.01 T
+    (0.5 us at 19.9 kHz, far below what changes a design; the designs are cached by it)."""
+    return round(float(delay_s) * float(rate_hz), 2)

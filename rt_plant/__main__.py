@@ -25,6 +25,9 @@ def main(argv: list[str] | None = None) -> int:
                          "(0 A) until commands come back; 'none': never (default 100)")
     ap.add_argument("--wall-clock", action="store_true",
                     help="never slip: a fixed wall-clock grid, every stall of either process counts")
+    ap.add_argument("--excite", metavar="SPEC",
+                    help="add a known excitation to the current the plant applies (a loop measurement: "
+                         "rt_plant/excitation.py, docs/measure.md)")
     from telemetry.node_options import add_node_options
 
     add_node_options(ap)
@@ -37,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
 
         opts = PlantOptions(**rtnode.common_options(args), mode=args.mode, seed=args.seed,
                             autostart=args.autostart, slip_us=math.inf if args.wall_clock else args.slip_us,
-                            watchdog_periods=args.watchdog_periods)
+                            watchdog_periods=args.watchdog_periods, excite=args.excite)
         emu = PlantEmulator(opts)
         if telemetry_requested(args):
             opts.publisher_factory = factory_from_args(args, "plant", emu.scn, meta={"seed": emu.seed},

@@ -26,6 +26,12 @@ arithmetic; every per-sample figure goes into preallocated numpy arrays
 (:class:`PlantRecords`), statistics are computed after the run.  The frame of the process
 (open, start, records, errors) is :class:`bridge.servonode.ServoNode`'s.
 
+Excitation (``--excite SPEC``, a loop measurement: docs/measure.md): the plant adds d[k] of
+:class:`rt_plant.excitation.Excitation` to the current it applies in period k, at the one
+``step`` call of that period (on time, late or held alike: ``u_p = u_c + d``); d is built
+before the start (a list of floats) and recorded (``excitation``); ``u`` stays the
+controller's command in force.
+
 Telemetry hook: ``publisher(k)`` (when given) is called once per period after the
 period's command has been applied and the records of sample k written, i.e. after
 the time-critical part; its cost per call is recorded in ``pub_ns``.
@@ -70,6 +76,8 @@ class PlantOptions(rtnode.NodeOptions):
     slip_us: float | None = None
     #: consecutive periods without a command applied before the safe state (0 A); None: never
     watchdog_periods: int | None = 100
+    #: the excitation added to the applied current (:func:`rt_plant.excitation.parse` spec); None: none
+    excite: str | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -95,6 +103,8 @@ class PlantRecords(Records):
     ``u``            current in force in period k after its switch [A], as applied (decoded,
                      quantized; 0 in the safe state)
     ``safe``         1 when period k ran in the safe state (watchdog tripped)
+    ``excitation``   d[k] added to the current applied in period k [A] (``--excite``; NaN: none):
+                     the current applied is ``u + excitation``
     ``rejected``     frames rejected so far, all causes, at the end of period k
     ``y`` ``y_m_raw`` ``rro`` ``nrro`` ``f_d``  sample k: true and measured position before
                      quantization [m], runout parts [m], force disturbance [A]
@@ -103,7 +113,7 @@ class PlantRecords(Records):
 
     INT_COLUMNS = ("grid_ns", "tick_ns", "sent_ns", "arrival_ns", "read_ns", "arrival_period", "applied_seq",
                    "done_ns", "pub_ns", "slip_ns", "rejected")
-    FLOAT_COLUMNS = ("tau", "u", "y", "y_m_raw", "rro", "nrro", "f_d", "y_d", "target")
+    FLOAT_COLUMNS = ("tau", "u", "y", "y_m_raw", "rro", "nrro", "f_d", "y_d", "target", "excitation")
     FLAG_COLUMNS = ("miss", "safe")
     ZERO_COLUMNS = ("pub_ns", "slip_ns", "rejected")
 
@@ -119,7 +129,8 @@ class PlantEmulator(ServoNode):
         if opts.mode not in MODES:
             raise NodeFailure(f"mode {opts.mode!r}: choose one of {', '.join(MODES)}")
         super().__init__(opts)
-        scn = load_scenario(opts.scenario, plant=opts.plant, rate_hz=opts.rate_hz, duration_s=opts.duration_s)
+        scn = load_scenario(opts.scenario, plant=opts.plant, rate_hz=opts.rate_hz, duration_s=opts.duration_s,
+                            delay_fraction=opts.delay_fraction)
         self.scn: Scenario = scn
         self.seed = scn.seed if opts.seed is None else opts.seed
         self.n = scn.n_steps
@@ -145,6 +156,12 @@ class PlantEmulator(ServoNode):
                      "watchdog_periods": opts.watchdog_periods if opts.mode == "realtime" else None,
                      "current_limit_a": float(scn.plant.current_limit)}
         self._carry = None
+        self._excitation = None          # d[k] as floats, and the steps that added it (_stepper)
+        if opts.excite:
+            from rt_plant.excitation import parse
+            exc = parse(opts.excite)
+            self._excitation = exc.signal(self.n).tolist()
+            self.meta["excitation"] = {"spec": exc.spec(), "description": exc.describe(), "steps": 0}
         #: the loops' clock (CLOCK_MONOTONIC ns); replaceable, with ``bus`` and ``waiter``,
         #: to drive a loop in simulated time (tests/test_runner.py)
         self.clock = clock_ns
@@ -284,6 +301,27 @@ class PlantEmulator(ServoNode):
         self._fio = io
         return io
 
+    def _stepper(self):
+        """The loops' ``step``: the plant's, or with an excitation the plant's with d[k] added to the
+        current (every period steps exactly once, so the k-th call adds d[k])."""
+        step = self.plant.step
+        if self._excitation is None:
+            return step
+        nxt = iter(self._excitation).__next__
+        calls = self._excitation_calls = [0]
+
+        def step_excited(u, tau=None):
+            calls[0] += 1
+            return step(u + nxt(), tau)
+        return step_excited
+
+    def _record_excitation(self) -> None:
+        """After the loop: the excitation column (d of every period run) and the steps that added it."""
+        if self._excitation is not None:
+            n = self.meta["n_run"]
+            self.rec.excitation[:n] = self._excitation[:n]
+            self.meta["excitation"]["steps"] = self._excitation_calls[0]
+
     def _loop_realtime(self) -> str | None:
         """The realtime loop; returns None when the run completed, else the reason it failed."""
         n = self.n
@@ -300,7 +338,7 @@ class PlantEmulator(ServoNode):
         cdc = self.codec
         POS, CMD, HB = codec.ID_POSITION_SAMPLE, ID_CURRENT_COMMAND, ID_HEARTBEAT_PLANT
         enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command_data, quantize_position
-        step = self.plant.step
+        step = self._stepper()
         wait, sleep_until = self.waiter.wait_until, self.waiter.sleep_until
         spin = self.waiter.spin_ns
         idle, idle_min = self.waiter.idle_ns(1e9 / self.scn.rate_hz)
@@ -568,6 +606,7 @@ class PlantEmulator(ServoNode):
         if stop and reason is None and k < n and not self.meta["diverged"]:
             reason = f"stopped by RunControl STOP at sample {k}"
             self.meta["stopped_by"] = "RunControl"
+        self._record_excitation()
         return reason
 
     def _loop_lockstep(self) -> str | None:
@@ -583,7 +622,7 @@ class PlantEmulator(ServoNode):
         cdc = self.codec
         POS, HB = codec.ID_POSITION_SAMPLE, ID_HEARTBEAT_PLANT
         enc, readc, quant = cdc.encode_position_sample, cdc.read_current_command_data, quantize_position
-        step = self.plant.step
+        step = self._stepper()
         clock = self.clock
         pub = self.publisher
         CMD = ID_CURRENT_COMMAND
@@ -721,4 +760,5 @@ class PlantEmulator(ServoNode):
         if stop and reason is None and k < n and not self.meta["diverged"]:
             reason = f"stopped by RunControl STOP at sample {k}"
             self.meta["stopped_by"] = "RunControl"
+        self._record_excitation()
         return reason

@@ -12,7 +12,7 @@ import pytest
 from hdd_hil.cli import build_parser
 
 SUBCOMMANDS = ("frf", "design", "simulate", "tolerance", "compare", "robust", "run", "replay", "busload",
-               "record", "review", "demo")
+               "record", "review", "demo", "measure", "calibrate")
 
 
 def _subparsers():

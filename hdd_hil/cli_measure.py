@@ -1,0 +1,410 @@
+"""``hdd-hil measure``: a running loop measured the way a drive engineer measures it, through
+the rig (docs/measure.md), and ``hdd-hil calibrate``: this rig's command delay measured and
+kept for the loops designed on it.
+
+``measure`` runs the ``measure`` scenario (track following under the plant's runout and
+noise) offline, in lockstep or in real time; the plant adds a known excitation to the current
+it applies (``python -m rt_plant --excite SPEC``) and records it with the command it received
+and the position. The loop is estimated from those plant-side records alone
+(:mod:`rt_controller.loopmeasure`), so any controller process the launcher can start is
+measured the same way; the design layer's prediction for the delay the run had stands beside
+it. The controller is taken as ``run`` takes it (``--controller``, ``--gains``).
+
+Exit status: 0 measured (the track held); 2 a mistake in an option; 3 the run failed; 4 the
+track was not held during the measurement (a sample beyond the off-track level); 5 likewise
+after the rig itself could not hold real time.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+from hdd_core.errors import EXIT_RIG, EXIT_RUN_FAILED, EXIT_VERDICT, UserError
+
+MODES = ("realtime", "lockstep", "offline")
+SCENARIO = "measure"
+
+
+def _positive_int(text: str) -> int:
+    import argparse
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 2 <= v <= 10_000:
+        raise argparse.ArgumentTypeError(f"{text}: expected 2 .. 10000")
+    return v
+
+
+def register(sub) -> None:
+    from hdd_core.limits import bounded_rate, parse_seed, positive_float
+    from bridge.rtnode import add_timing_args
+
+    from .cli_design import add_delay_arguments, add_design_arguments
+
+    p = sub.add_parser("measure", help="the loop measured through the rig: L, S, T, margins vs the design's",
+                       description="Measure a controller's loop as it runs (docs/measure.md): the plant adds a known "
+                                   "excitation to the current it applies; L, S and T are estimated from the plant's "
+                                   "records up to Nyquist, with the measured crossover, GM, PM and |S|max beside the "
+                                   "design layer's prediction for the delay the run measured.")
+    p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
+    p.add_argument("--plant", help="plant file or shipped name (default: the scenario's, idcarc_drive)")
+    p.add_argument("--mode", choices=MODES, default="realtime",
+                   help="realtime (default): the two-process loop on the clock; lockstep: each command awaited "
+                        "(= offline bit for bit); offline: one process")
+    p.add_argument("--excite", choices=("multisine", "sweep"), default="multisine",
+                   help="the excitation: a multisine (default) or a periodic logarithmic sweep, on the same lines")
+    p.add_argument("--amplitude", type=positive_float, metavar="A",
+                   help="its rms current in A (default: the level at which the predicted 3σ PES during the "
+                        "measurement is 15 %% of the track pitch, the write-inhibit level)")
+    p.add_argument("--periods", type=_positive_int, metavar="N",
+                   help="periods of the excitation averaged (default 40: about 4 s at 19.9 kHz)")
+    p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the plant's)")
+    p.add_argument("--seed", type=parse_seed, help="plant noise seed (default: the scenario's)")
+    p.add_argument("--bus", default="auto", help="bus, as for run (default auto)")
+    add_timing_args(p)
+    add_delay_arguments(p)
+    add_design_arguments(p)
+    p.add_argument("--json", action="store_true", help="print the JSON document (measured and predicted figures, "
+                                                       "the frequency points)")
+    p.add_argument("--plot", metavar="PNG", help="write measured against predicted Bode, |S| and |T|, and Nyquist")
+    p.set_defaults(func=cmd_measure)
+
+    p = sub.add_parser("calibrate", help="this rig's command delay, measured and kept for delay_fraction = \"rig\"",
+                       description="A short real-time run (the timing scenario) that measures when the commands "
+                                   "reach the plant on this machine and keeps the mean delay for the scenarios that say "
+                                   "delay_fraction = \"rig\" (docs/measure.md).")
+    p.add_argument("--controller", default="idcarc", help="the controller of the run (default idcarc)")
+    p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the plant's)")
+    p.add_argument("--duration", type=positive_float, default=0.5, metavar="S", help="run length (default 0.5 s)")
+    p.add_argument("--bus", default="auto", help="bus, as for run (default auto)")
+    add_timing_args(p)
+    p.add_argument("--json", action="store_true", help="print the JSON document")
+    p.set_defaults(func=cmd_calibrate)
+
+
+# ----------------------------------------------------------------------------- calibrate
+def calibrate(*, controller: str = "idcarc", rate_hz: float | None = None, duration_s: float = 0.5, bus: str = "auto",
+              rt: str = "auto", wait: str = "sleep", spin_us=None, sleep_share=None, save: bool = True,
+              on_bus=None) -> dict:
+    """A real-time run of the ``timing`` scenario: the mean delay of its commands (the delay of
+    every switch of the plant's input after its sample's tick), kept for ``delay_fraction =
+    "rig"`` (:mod:`hdd_core.rigtiming`) unless ``save`` is false."""
+    import datetime
+
+    import numpy as np
+
+    from hdd_core import rigtiming
+    from rt_controller import timing as tm
+
+    from .launcher import RunFailed, RunRequest, run
+
+    if not 0.05 <= duration_s <= 60:
+        raise UserError(f"--duration {duration_s:g}: a calibration runs 0.05 .. 60 s")
+    req = RunRequest(controller=controller, scenario="timing", mode="realtime", rate_hz=rate_hz, duration_s=duration_s,
+                     bus=bus, rt=rt, wait=wait, spin_us=spin_us, sleep_share=sleep_share)
+    try:
+        res = run(req, on_bus=on_bus)
+    except RunFailed as exc:
+        raise RunFailed(f"the calibration run failed: {exc.reason}", exc.summary) from None
+    pc, n = res.plant, int(res.plant_meta.get("n_run", 0))
+    sch = tm.from_plant_records({k: np.asarray(v)[:n] for k, v in pc.items()}, n)
+    doc = tm.delay_summary(tm.switch_delays(sch), 1.0 / res.scenario.rate_hz, n)
+    s = res.summary
+    doc.update(delay_fraction=tm.design_delay(doc["delay_us"] * 1e-6, res.scenario.rate_hz),
+               misses=s["timing"]["deadline_misses"], miss_rate=s["timing"]["miss_rate"],
+               round_trip_us=s["timing"]["round_trip_us"], bus=res.bus.spec, duration_s=duration_s,
+               measured=datetime.datetime.now().isoformat(timespec="seconds"), source="hdd-hil calibrate",
+               rt=(s["details"].get("plant") or {}).get("rt"))
+    doc["saved_to"] = str(rigtiming.save(doc)) if save else None
+    return doc
+
+
+def calibration_text(doc: dict) -> str:
+    return (f"the commands reached the plant {doc['delay_us']:.1f} µs after the tick on average "
+            f"({doc['delay_fraction']:g} T at {doc['rate_hz']:.1f} Hz; median {doc['p50_us']:.1f} µs, p99 "
+            f"{doc['p99_us']:.1f} µs, {doc['misses']} of {doc['periods']} periods missed) in a "
+            f"{doc['duration_s']:g} s real-time run on {doc['bus']}")
+
+
+def cmd_calibrate(args) -> int:
+    from hdd_core.output import print_json
+
+    from .launcher import RunFailed
+
+    info = sys.stderr if args.json else sys.stdout
+    try:
+        doc = calibrate(controller=args.controller, rate_hz=args.rate, duration_s=args.duration, bus=args.bus,
+                        rt=args.rt, wait=args.wait, spin_us=args.spin_us, sleep_share=args.sleep_share,
+                        on_bus=lambda c: print(f"bus: {c.reason}", file=info, flush=True))
+    except RunFailed as exc:
+        print(f"hdd-hil: {exc.reason}", file=sys.stderr)
+        return EXIT_RUN_FAILED
+    if args.json:
+        print_json(doc)
+        return 0
+    print("rig       " + calibration_text(doc))
+    print(f"kept      {doc['saved_to']}: scenarios with delay_fraction = \"rig\" are designed for it"
+          if doc["saved_to"] else "kept      nowhere: no writable cache directory ($HDD_HIL_CACHE)")
+    return 0
+
+
+# ----------------------------------------------------------------------------- measure
+def measure(*, controller: str, mode: str = "realtime", plant: str | None = None, kind: str = "multisine",
+            amplitude: float | None = None, periods: int | None = None, rate_hz: float | None = None,
+            seed: int | None = None, bus: str = "auto", gains: str | None = None, allow_low_margin: bool = False,
+            delay_fraction: float | None = None, rt: str = "auto", wait: str = "sleep", spin_us=None,
+            sleep_share=None, on_bus=None, warn=sys.stderr) -> tuple[dict, object]:
+    """Measure ``controller``'s loop (module doc): the JSON-ready document and the analysis
+    (with its ``_estimate`` for a plot). ``delay_fraction``: the delay the loop is designed for
+    (None: the scenario's)."""
+    import numpy as np
+
+    from types import SimpleNamespace
+
+    from rt_controller import loopmeasure as lm
+    from rt_controller.scenario import load_scenario
+    from rt_controller.simulate import run_closed_loop
+
+    from .cli_design import checked_setup
+    from .launcher import RunRequest, run
+
+    if mode not in MODES:
+        raise UserError(f"--mode {mode!r}: choose one of {', '.join(MODES)}")
+    scn0 = load_scenario(SCENARIO, plant=plant, rate_hz=rate_hz, delay_fraction=delay_fraction)
+    st = checked_setup(controller, scn0, SimpleNamespace(gains=gains, allow_low_margin=allow_low_margin), out=warn)
+    pl = lm.plan(scn0, st.design.loop, kind, amplitude, periods or lm.PERIODS)
+    exc = pl["excitation"]
+    if pl["peak_a"] > scn0.plant.current_limit:
+        raise UserError(f"--amplitude {exc.rms:g}: its peak {pl['peak_a']:g} A exceeds the amplifier limit "
+                        f"{scn0.plant.current_limit:g} A")
+    duration = pl["n_steps"] / scn0.rate_hz
+    scn = load_scenario(SCENARIO, plant=plant, rate_hz=rate_hz, duration_s=duration, delay_fraction=delay_fraction)
+    assert scn.n_steps == pl["n_steps"], (scn.n_steps, pl["n_steps"])
+    run_doc = None
+    if mode == "offline":
+        rec = run_closed_loop(scn, controller, seed=seed, setup=st, excitation=exc.signal(scn.n_steps))
+        cols = dict(d=rec.excitation, u_c=rec.u, y_m=rec.y_m, target=rec.target)
+        n_run, rig = rec.n_valid, None
+        run_doc = {"samples": int(rec.n_valid), "bus": None}
+    else:
+        req = RunRequest(controller=controller, scenario=SCENARIO, mode=mode, rate_hz=rate_hz, duration_s=duration,
+                         bus=bus, seed=seed, plant=plant, rt=rt, wait=wait, spin_us=spin_us, sleep_share=sleep_share,
+                         delay_fraction=delay_fraction, plant_args=["--excite", exc.spec()],
+                         controller_args=["--gains", gains] if gains else [])
+        res = run(req, on_bus=on_bus)
+        pc, n_run = res.plant, int(res.plant_meta.get("n_run", 0))
+        if res.record is None or n_run < scn.n_steps:
+            from .launcher import RunFailed
+            raise RunFailed(f"the measurement run ended after {n_run} of {scn.n_steps} samples: "
+                            f"{res.summary.get('reason')}", res.summary)
+        rec = res.record
+        cols = dict(d=pc["excitation"][:n_run], u_c=pc["u"][:n_run], y_m=rec.y_m, target=rec.target,
+                    src=pc["applied_seq"][:n_run], tau=pc["tau"][:n_run])
+        s = res.summary
+        rig = (s.get("rig") or {}).get("reason")
+        exc_meta = res.plant_meta.get("excitation") or {}
+        run_doc = {"samples": n_run, "bus": res.bus.spec, "verdict": s["verdict"], "timing": s["timing"],
+                   "misses": (s["details"].get("misses") or {}).get("counts"), "rig": s.get("rig"),
+                   "excitation_steps": exc_meta.get("steps"), "plant_rt": (s["details"].get("plant") or {}).get("rt")}
+        if not np.array_equal(cols["d"], exc.signal(n_run)):      # the bookkeeping: what the plant added
+            raise UserError("the plant's recorded excitation differs from the one asked for (a plant of another "
+                            "version?)")
+    doc = lm.analyse(exc, loop=st.design.loop, scn=scn, mode="realtime" if mode == "realtime" else
+                     ("lockstep" if mode == "lockstep" else "offline"), **cols)
+    doc.update(controller=st.controller, plant=scn.plant.name, rate_hz=scn.rate_hz,
+               designed_for={"delay_fraction": scn.delay_fraction, "delay_us": 1e6 * scn.delay_fraction / scn.rate_hz,
+                             "margins": {k: getattr(st.design.margins, k) for k in lm.FIGURES}},
+               plan={"level": pl["level"], "noise_corner_hz": pl["noise_corner_hz"], "peak_a": pl["peak_a"],
+                     "pes_predicted": pl["pes_predicted"], "duration_s": duration},
+               run=run_doc, rig_reason=rig)
+    return doc, st
+
+
+def public(doc: dict) -> dict:
+    """The document without the analysis' internals (``_`` keys)."""
+    return {k: v for k, v in doc.items() if not k.startswith("_")}
+
+
+def _fig(key: str, v) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return {"crossover_hz": f"{v:.0f} Hz", "gain_margin_db": f"{v:.2f} dB", "phase_margin_deg": f"{v:.1f}°",
+            "sensitivity_peak_db": f"{v:.2f} dB"}[key]
+
+
+def _diff(key: str, v) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return {"crossover_hz": f"{100 * v:+.1f} %", "gain_margin_db": f"{v:+.2f} dB", "phase_margin_deg": f"{v:+.1f}°",
+            "sensitivity_peak_db": f"{v:+.2f} dB"}[key]
+
+
+NAMES = {"crossover_hz": "crossover", "gain_margin_db": "GM", "phase_margin_deg": "PM", "sensitivity_peak_db": "|S|max"}
+
+
+def format_measurement(doc: dict) -> str:
+    """The readable report of :func:`measure`'s document."""
+    from rt_controller.loopmeasure import FIGURES
+
+    ex, pes, dl, pp = doc["excitation"], doc["pes"], doc["delay"], doc["plan"]["pes_predicted"]
+    dsg = doc["designed_for"]
+    lines = [f"measure   {doc['controller'].upper()} on {doc['plant']} at {doc['rate_hz']:.1f} Hz, {doc['mode']}; the "
+             f"loop designed for {dsg['delay_fraction']:g} T ({dsg['delay_us']:.1f} µs)",
+             f"excite    {ex['description']}; {ex['periods_averaged']} periods averaged; peak "
+             f"{1e3 * doc['plan']['peak_a']:.1f} mA; level: {doc['plan']['level']}",
+             f"PES       during the measurement 3σ {pes['three_sigma_pct']:.2f} % of the track pitch (predicted "
+             f"{pp['three_sigma_pct']:.1f} %: the plant's {pp['plant_three_sigma_pct']:.1f} %, the excitation's "
+             f"{pp['excitation_three_sigma_pct']:.1f} %), max {pes['max_pct']:.1f} %, "
+             f"{100 * pes['beyond_write_inhibit_share']:.2f} % of the samples beyond the 15 % write-inhibit level: "
+             + ("the track was held" if pes["held"] else f"the track was NOT held ({pes['offtrack_samples']} samples "
+                                                        "beyond the off-track level)")]
+    if dl.get("fixed"):
+        lines.append(f"delay     fixed at {dl['delay_periods']:g} T ({dl['delay_us']:.1f} µs): the prediction is "
+                     "the loop as designed")
+    else:
+        lines.append(f"delay     the commands switched the input {dl['delay_us']:.1f} µs after their tick on average "
+                     f"({dl['delay_periods']:.3f} T; median {dl['p50_us']:.1f} µs, p99 {dl['p99_us']:.1f} µs, "
+                     f"{100 * dl['held_share']:.2f} % of the periods held): the prediction is the loop with the "
+                     "plant averaged over these delays")
+    lines.append(f"          {'':10}{'measured':>11}{'predicted':>11}{'difference':>12}{'±1σ':>9}{'tolerance':>11}")
+    ag = doc["agreement"]
+    for k in FIGURES:
+        a = ag[k]
+        tol = a["tolerance"]
+        tol_s = "-" if tol is None else (f"{100 * tol:g} %" if k == "crossover_hz" else
+                                         f"{tol:g} dB" if k == "gain_margin_db" else f"{tol:g}°")
+        sd = a["measurement_std"]
+        sd_s = "-" if sd is None or not math.isfinite(sd) else (f"{100 * sd:.1f} %" if k == "crossover_hz" else
+                                                               f"{sd:.2f}")
+        verdict = "" if a["within"] is None else ("  within" if a["within"] else "  OUTSIDE")
+        lines.append(f"          {NAMES[k]:10}{_fig(k, doc['measured'][k]):>11}{_fig(k, doc['predicted'][k]):>11}"
+                     f"{_diff(k, a['difference']):>12}{sd_s:>9}{tol_s:>11}{verdict}")
+    d = doc["design"]
+    lines.append(f"design    at {d['delay_periods']:.3f} T (the design layer's own grid): crossover "
+                 f"{_fig('crossover_hz', d['crossover_hz'])}, GM {_fig('gain_margin_db', d['gain_margin_db'])}, PM "
+                 f"{_fig('phase_margin_deg', d['phase_margin_deg'])}, |S|max "
+                 f"{_fig('sensitivity_peak_db', d['sensitivity_peak_db'])}")
+    used = [p["freq_hz"] for p in doc["points"] if p["used"]]
+    lines.append(f"lines     {doc['lines_used']} of {ex['lines']} used"
+                 + (f", {used[0]:.0f} Hz .. {used[-1]:.0f} Hz" if used else "")
+                 + " (both the command and the applied current cohere with d, >= 0.5); the predicted figures are "
+                   "read off the same lines")
+    lines.append("agreement " + ("within the " if ag["within_tolerance"] else "NOT within the ")
+                 + f"{ag['mode']} tolerances (crossover, GM, PM)")
+    r = doc.get("run") or {}
+    if r.get("timing"):
+        t = r["timing"]
+        lines.append(f"run       {r['samples']} samples on {r['bus']}, {t['deadline_misses']} deadline misses "
+                     f"({100 * t['miss_rate']:.2f} %), round trip p50 {t['round_trip_us']['p50']:.1f} µs")
+    if doc.get("rig_reason"):
+        lines.append(f"rig       {doc['rig_reason']}")
+    return "\n".join(lines)
+
+
+def cmd_measure(args) -> int:
+    from hdd_core.output import print_json
+    from rt_controller.scenario import load_scenario
+
+    from .cli_design import delay_from_args, delay_text
+    from .launcher import RunFailed
+
+    if args.plot:
+        d = Path(args.plot).expanduser().resolve().parent
+        if not d.is_dir():
+            raise UserError(f"--plot {args.plot}: directory {d} does not exist")
+    info = sys.stderr if args.json else sys.stdout
+    rate = load_scenario(SCENARIO, plant=args.plant, rate_hz=args.rate).rate_hz
+    delay, measured = delay_from_args(args, rate, None)
+    if measured is not None:
+        print("design    " + delay_text(measured, delay, rate), file=info)
+    try:
+        doc, st = measure(controller=args.controller, mode=args.mode, plant=args.plant, kind=args.excite,
+                          amplitude=args.amplitude, periods=args.periods, rate_hz=args.rate, seed=args.seed,
+                          bus=args.bus, gains=args.gains, allow_low_margin=args.allow_low_margin,
+                          delay_fraction=delay, rt=args.rt, wait=args.wait, spin_us=args.spin_us,
+                          sleep_share=args.sleep_share,
+                          on_bus=lambda c: print(f"bus: {c.reason}", file=info, flush=True))
+    except RunFailed as exc:
+        print(f"hdd-hil: run failed: {exc.reason}", file=sys.stderr)
+        return EXIT_RUN_FAILED
+    if args.plot:
+        plot_measurement(doc, st.design.loop, args.plot)
+    if args.json:
+        print_json(public(doc))
+    else:
+        print(format_measurement(doc))
+        if args.plot:
+            print(f"plot      {args.plot}")
+    if doc["pes"]["held"]:
+        return 0
+    return EXIT_RIG if doc.get("rig_reason") else EXIT_VERDICT
+
+
+def plot_measurement(doc: dict, loop, path) -> Path:
+    """Measured (dots) against predicted (lines): |L| and arg L, |S| and |T|, Nyquist of L near -1."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from rt_controller.loopmeasure import predicted_L
+
+    est, (centres, weights) = doc["_estimate"], doc["_delays"]
+    f = loop.grid(1500)
+    Lp = predicted_L(loop, f, centres, weights)
+    Sp = 1 / (1 + Lp)
+    u = est.used
+    fm, Lm = est.f_hz, est.L
+    fig, ax = plt.subplots(2, 2, figsize=(12, 8))
+    title = (f"{doc['controller'].upper()} on {doc['plant']}, {doc['mode']}: measured (dots) vs predicted (line)")
+    a = ax[0, 0]
+    a.semilogx(f, 20 * np.log10(np.abs(Lp)), lw=1, label="predicted")
+    a.semilogx(fm[u], 20 * np.log10(np.abs(Lm[u])), "o", ms=4, label="measured")
+    a.semilogx(fm[~u], 20 * np.log10(np.abs(Lm[~u])), "x", ms=4, color="0.6", label="not used: coherence < 0.5")
+    a.axhline(0, color="k", lw=0.6)
+    a.set(ylabel="|L| [dB]", title=title, ylim=(-60, 60))
+    a.legend(loc="upper right", fontsize=8)
+    a.grid(True, which="both", alpha=0.3)
+    a = ax[1, 0]
+    php = np.degrees(np.unwrap(np.angle(Lp)))
+    off = 360 * np.round((php[0] + 180) / 360)
+    php -= off
+    phm = np.degrees(np.angle(Lm))
+    phm = phm + 360 * np.round((np.interp(fm, f, php) - phm) / 360)     # the branch of the prediction's unwrap
+    a.semilogx(f, php, lw=1)
+    a.semilogx(fm[u], phm[u], "o", ms=4)
+    a.axhline(-180, color="k", lw=0.6)
+    a.set(xlabel="frequency [Hz]", ylabel="arg L [deg]", ylim=(-720, 90))
+    a.grid(True, which="both", alpha=0.3)
+    a = ax[0, 1]
+    a.plot(Lp.real, Lp.imag, lw=1, label="predicted")
+    a.plot(Lm[u].real, Lm[u].imag, "o", ms=4, label="measured")
+    th = np.linspace(0, 2 * np.pi, 400)
+    r = 10 ** (-6 / 20)
+    a.plot(-1 + r * np.cos(th), r * np.sin(th), "r--", lw=0.8, label="|S| = 6 dB")
+    a.plot([-1], [0], "r+", ms=10)
+    a.set(xlim=(-3, 1.5), ylim=(-2.5, 2.5), xlabel="Re L", ylabel="Im L", title="Nyquist (near -1)", aspect="equal")
+    a.legend(loc="lower right", fontsize=8)
+    a.grid(True, alpha=0.3)
+    a = ax[1, 1]
+    a.semilogx(f, 20 * np.log10(np.abs(Sp)), lw=1, label="|S| predicted")
+    a.semilogx(f, 20 * np.log10(np.abs(Lp * Sp)), lw=1, label="|T| predicted")
+    a.semilogx(fm[u], 20 * np.log10(np.abs(est.S[u])), "o", ms=4, label="|S| measured")
+    a.semilogx(fm[u], 20 * np.log10(np.abs(est.T[u])), "s", ms=3, label="|T| measured")
+    a.axhline(6, color="r", lw=0.6, ls="--")
+    m, pr = doc["measured"], doc["predicted"]
+    a.set(xlabel="frequency [Hz]", ylabel="[dB]", ylim=(-60, 15),
+          title=f"measured: fc {m['crossover_hz']:.0f} Hz, GM {m['gain_margin_db']:.2f} dB, PM "
+                f"{m['phase_margin_deg']:.1f}°, |S|max {m['sensitivity_peak_db']:.2f} dB\npredicted: fc "
+                f"{pr['crossover_hz']:.0f} Hz, GM {pr['gain_margin_db']:.2f} dB, PM {pr['phase_margin_deg']:.1f}°, "
+                f"|S|max {pr['sensitivity_peak_db']:.2f} dB")
+    a.legend(loc="lower right", fontsize=8)
+    a.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
