@@ -31,6 +31,7 @@ import numpy as np
 from rt_controller import timing as tm
 
 from hdd_core.errors import UserError
+from hdd_core.files import regular_file
 
 from bridge.buslog import SUFFIXES as BUS_LOG_SUFFIXES
 from bridge.buslog import is_bus_log
@@ -119,9 +120,7 @@ def arrivals_from_bus_log(path: str | Path, rate_hz: float) -> np.ndarray:
 def schedule_of(path: str | Path, rate_hz: float) -> tuple[tm.Schedule, str, float]:
     """The timing of the run recorded in ``path`` (module doc): its schedule, the kind of file,
     and the recorded run's period [s] (a bus log: ``1 / rate_hz``, its times are seconds)."""
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"--timing-from {path}: no such file")
+    p = regular_file(path, "--timing-from")
     suffix = p.suffix.lower()
     if suffix == ".rrd":
         a, safe, T = _rrd_arrivals(p, rate_hz)
@@ -175,9 +174,7 @@ def _plant_records(path, p: Path, column: str):
 def load_arrivals(path: str | Path, scn) -> tuple[np.ndarray, str]:
     """Per-command arrival times (periods after the tick, ``inf``: never), ``scn.n_steps`` of
     them (a shorter file padded with the scenario's delay), for ``tolerance --timing-from``."""
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"--timing-from {path}: no such file")
+    p = regular_file(path, "--timing-from")
     suffix = p.suffix.lower()
     if suffix == ".rrd":
         a, _safe = arrivals_from_rrd(p, scn.rate_hz)

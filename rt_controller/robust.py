@@ -31,6 +31,7 @@ batches, in one process or on Dask, is hdd_hil.sweep (docs/robust-dask.md).
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -38,17 +39,30 @@ import numpy as np
 
 from hdd_core.config import Table, load_toml
 from hdd_core.errors import UserError
+from hdd_core.limits import Range
 from rt_plant.discrete import DiscretePlant
 from rt_plant.plant import PlantParams
 
 from .indices import performance_indices
 from .scenario import Scenario
 from .simulate import DIVERGE_M, Record, following_windows, pes_statistics_of, run_closed_loop
+from . import runstats as rs
+from .verdict import RULES as VERDICT
 from .verdict import judge
 
 PERTURB_DIR = Path(__file__).parent / "perturbations"
 DEFAULT_PERTURBATION = "default"
 WHATS = ("gain", "freq", "damping", "friction")
+#: the range of a perturbation's factor, by what it changes (issue 23); the perturbed plant
+#: itself must stay within the plant file's ranges too (:func:`check_perturbed`)
+SCALE_RANGES = {"gain": Range(0.01, 100.0, "", "a factor on the residues; -1 flips a sign", signed=True),
+                "freq": Range(0.1, 10.0, "", "a factor on the natural frequency"),
+                "damping": Range(0.01, 100.0, "", "a factor on the damping ratio"),
+                "friction": Range(0.0, 1e3, "", "a factor on the Coulomb friction")}
+#: a band's edges ({ above_hz, below_hz })
+RANGES = {"range[].sections.above_hz": Range(0.0, 1e6, "Hz"), "range[].sections.below_hz": Range(0.0, 1e6, "Hz"),
+          "case[].change[].sections.above_hz": Range(0.0, 1e6, "Hz"),
+          "case[].change[].sections.below_hz": Range(0.0, 1e6, "Hz")}
 #: margins are computed per run up to this many runs unless asked (``margins=True``)
 MARGINS_MAX_RUNS = 200
 
@@ -108,6 +122,12 @@ class Change:
                 raise UserError(f"{path}: key '{self.key}.sections': section {rigid[0]} of {spec.name} is the rigid "
                                 f"body: it has no {'frequency' if self.what == 'freq' else 'damping'}")
             out = [i for i in out if has_f[i]]
+        if not out:                    # a change that changes nothing is a mistake, not a nominal run
+            shown = (f"{{ above_hz = {sel[1]:g}, below_hz = {sel[2]:g} }}" if isinstance(sel, tuple) and sel
+                     and sel[0] == "band" else repr(sel))
+            raise UserError(f"{path}: key '{self.key}.sections': {shown} selects no section of plant {spec.name} "
+                            f"that has a {self.what if self.what != 'freq' else 'frequency'} (sections: "
+                            + "; ".join(f"[{i}] {b.label}" for i, b in enumerate(blocks)) + ")")
         return out
 
 
@@ -148,7 +168,7 @@ def resolve_perturbation_path(name_or_path: str) -> Path:
     if p.suffix == ".toml" or "/" in name_or_path:
         return p
     cand = PERTURB_DIR / f"{name_or_path}.toml"
-    if not cand.exists():
+    if not os.path.exists(cand):
         shipped = ", ".join(sorted(q.stem for q in PERTURB_DIR.glob("*.toml")))
         raise UserError(f"perturbation {name_or_path!r}: no such file or shipped perturbation file (shipped: {shipped})")
     return cand
@@ -187,7 +207,7 @@ def _change(t: Table, ranged: bool) -> Change:
                 t.problem("sections", f"expected a non-empty list of section indices (integers >= 0), got {raw!r}")
             sections = tuple(i for i in raw if isinstance(i, int))
         elif isinstance(raw, dict):
-            band = t.table("sections")
+            band = t.table("sections").with_ranges(RANGES)
             lo = band.float("above_hz", 0.0, nonnegative=True)
             hi = band.float("below_hz", math.inf, positive=True) if band.has("below_hz") else math.inf
             if not lo < hi:
@@ -202,19 +222,26 @@ def _change(t: Table, ranged: bool) -> Change:
         lo, hi = sc
         if not lo <= hi:
             t.problem("scale", f"expected [lo, hi] with lo <= hi, got {sc}")
-        if what in ("freq", "damping") and not lo > 0:
+        elif what in ("freq", "damping") and not lo > 0:
             t.problem("scale", f"a {what} factor must be > 0, got {lo:g}")
-        if what == "friction" and lo < 0:
+        elif what == "friction" and lo < 0:
             t.problem("scale", f"a friction factor must be >= 0, got {lo:g}")
+        elif what == "gain" and lo <= 0 <= hi:
+            t.problem("scale", f"[{lo:g}, {hi:g}] spans 0: some plants would have no gain (a sign flip is a "
+                               "case of its own: scale = -1)")
+        elif t.in_range("scale", lo, SCALE_RANGES[what], shown=f"the low end {lo:g}"):
+            t.in_range("scale", hi, SCALE_RANGES[what], shown=f"the high end {hi:g}")
         correlated = t.bool("correlated", what in ("gain", "friction"))
         return Change(what, sections, (lo, hi), correlated, t.prefix)
     sc = t.float("scale")
     if what in ("freq", "damping") and not sc > 0:
         t.problem("scale", f"a {what} factor must be > 0, got {sc:g}")
-    if what == "friction" and sc < 0:
+    elif what == "friction" and sc < 0:
         t.problem("scale", f"a friction factor must be >= 0, got {sc:g}")
-    if what == "gain" and sc == 0:
+    elif what == "gain" and sc == 0:
         t.problem("scale", "a gain factor of 0 removes the sections (a sign flip is -1)")
+    elif not t.in_range("scale", sc, SCALE_RANGES[what]):
+        sc = SCALE_RANGES[what].clip(sc)
     return Change(what, sections, float(sc), True, t.prefix)
 
 
@@ -333,10 +360,64 @@ def run_seeds(scn: Scenario, n: int) -> list[int]:
     return [scn.seed * 100_003 + j for j in range(n)]
 
 
+def check_perturbed(scn: Scenario, model: Perturbation) -> None:
+    """A :class:`UserError` naming the change when a perturbed plant leaves the plant file's
+    physical ranges (a mode's damping ratio pushed to 1, where its two poles turn real; a
+    mode beyond 200 kHz; the friction at the current limit): every case's plant, or a random
+    model's extremes (every factor at the low or at the high end of its range)."""
+    from rt_plant.spec import RANGES as PLANT_RANGES, ZETA
+
+    spec = scn.plant
+    blocks = spec.blocks
+    f_hz = [math.sqrt(b.alpha0) / (2 * math.pi) for b in blocks]
+    zeta = [b.alpha1 / (2 * math.sqrt(b.alpha0)) if b.alpha0 > 0 else 0.0 for b in blocks]
+    freq_range = PLANT_RANGES["linear.modes[].freq_hz"]
+
+    def judge(changes, pick, what_plants):
+        ff, fd = [1.0] * len(blocks), [1.0] * len(blocks)
+        last = {}
+        fc = 1.0
+        for c in changes:
+            v = pick(c.scale)
+            if c.what == "friction":
+                fc *= v
+                last["friction"] = c
+                continue
+            for b in c.selected(spec, model.path):
+                if c.what == "freq":
+                    ff[b] *= v
+                    last[("freq", b)] = c
+                elif c.what == "damping":
+                    fd[b] *= v
+                    last[("damping", b)] = c
+        for b in range(len(blocks)):
+            if blocks[b].alpha0 <= 0:
+                continue
+            for kind, val, rng, txt in (("freq", f_hz[b] * ff[b], freq_range, f"{f_hz[b] * ff[b]:g} Hz"),
+                                        ("damping", zeta[b] * fd[b], ZETA, f"a damping ratio of {zeta[b] * fd[b]:g}")):
+                c = last.get((kind, b))
+                if c is not None and not rng.contains(val):
+                    raise UserError(f"{model.path}: key '{c.key}.scale': {what_plants} takes section [{b}] "
+                                    f"({blocks[b].label}, zeta {zeta[b]:.3g}) to {txt}, outside a plant's physical "
+                                    f"range {rng.text()} ({rng.what or 'a mode'}): the perturbed plant would not load")
+        c = last.get("friction")
+        if c is not None and spec.friction.coulomb * fc >= spec.current_limit:
+            raise UserError(f"{model.path}: key '{c.key}.scale': {what_plants} takes the Coulomb friction to "
+                            f"{spec.friction.coulomb * fc:g} A, at or beyond the current limit {spec.current_limit:g} A")
+
+    if model.cases:
+        for name, changes in model.cases:
+            judge(changes, lambda v: v, f"case {name!r}")
+    else:
+        judge(model.ranges, lambda v: v[0], "the low end of its range")
+        judge(model.ranges, lambda v: v[1], "the high end of its range")
+
+
 def perturbed_params(scn: Scenario, model: Perturbation | None = None, n: int | None = None,
                      seed: int = 0) -> PlantParams:
     """The batch's plants: ``n`` random plants of ``model`` (default file), or every case of
     a cases file (a UserError for a change the plant cannot take, before anything runs)."""
+    check_perturbed(scn, model or load_perturbation(DEFAULT_PERTURBATION))
     if model is not None and model.cases:
         return case_params(scn, model)
     if n is None:
@@ -368,6 +449,68 @@ def run_verdicts(scn: Scenario, rec: Record) -> list[dict]:
                          n_valid=int(np.argmax(~(np.abs(y_m - rec.y_d) <= DIVERGE_M))) + 1
                          if np.asarray(rec.diverged)[j] else len(y_m)))
     return out
+
+
+def batch_figures(scn: Scenario, rec: Record, rules=VERDICT) -> dict:
+    """The verdict, settle time, settled PES and indices of every run of a batch as columns,
+    computed in one compiled pass over the runs (:mod:`rt_controller.runstats`, the same
+    numbers as :func:`run_verdicts`, :func:`rt_controller.simulate.pes_statistics_of` and
+    :func:`batch_indices` per run); the rare runs that fail otherwise than by diverging are
+    judged by :func:`rt_controller.verdict.judge` itself."""
+    YM = np.ascontiguousarray(np.asarray(rec.y_m, float).T)     # runs-major (a fused record's: no copy)
+    U = np.ascontiguousarray(np.asarray(rec.u, float).T)
+    runs, n = YM.shape
+    dt = rec.dt
+    wins, starts = following_windows(scn, n, dt)
+    W = np.array(wins, np.int64).reshape(-1, 2)
+    t_seek = np.array([math.nan if s is None else s for s in starts], float)
+    has_seek = np.array([s is not None for s in starts], np.bool_)
+    pitch = scn.plant.track_pitch_m
+    hold = max(1, int(round(rules.settle_hold_s / dt)))
+    n_f = min(n, int(math.floor(1e-3 / dt + 1e-9)) + 1)           # performance_indices' last 1 ms
+    ST = np.zeros(runs, np.int64)
+    F = np.empty((runs, rs.F_W))
+    SETTLED = np.empty((runs, len(W)), np.int64)
+    y_d = np.ascontiguousarray(rec.y_d, float)
+    target = np.ascontiguousarray(rec.target, float)
+    with np.errstate(all="ignore"):
+        rs.figures(YM, U, y_d, target, W, t_seek, has_seek, dt, float(scn.plant.current_limit), pitch,
+                   rules.diverge_m, rules.settle_band * pitch, hold, rules.saturation_share, rules.growth_windows,
+                   rules.growth_floor, rules.growth_factor, rules.growth_min_s, rules.offtrack, n_f, ST, F, SETTLED)
+    verdict = np.full(runs, "pass", dtype=object)
+    reason = np.full(runs, "", dtype=object)
+    stable = np.ones(runs, bool)
+    diverged_at = np.full(runs, math.nan)
+    settle = F[:, rs.F_SETTLE].copy()
+    pes_um = 3.0 * F[:, rs.F_PES_SIGMA] * 1e6                   # indices.pes_statistics: 3 sigma um, % track
+    pes_pct = 300.0 * F[:, rs.F_PES_SIGMA] / pitch
+    pes_n = np.where(F[:, rs.F_PES_N] >= 2, F[:, rs.F_PES_N], 0).astype(np.int64)
+    pes_um[pes_n == 0] = math.nan
+    pes_pct[pes_n == 0] = math.nan
+    for j in np.flatnonzero(ST == rs.ST_DIVERGED):
+        nv = int(F[j, rs.F_NVALID])
+        verdict[j], stable[j], diverged_at[j], settle[j] = "fail", False, nv * dt, math.nan
+        reason[j] = (f"diverged: |e| > {rules.diverge_m * 1e3:g} mm or non-finite at t = {nv * dt * 1e3:.2f} ms")
+    for j in np.flatnonzero(ST == rs.ST_JUDGE):
+        ym = YM[j]
+        v = judge(e=ym - y_d, pes=target - ym, u=U[j], dt=dt, i_max=scn.plant.current_limit, pitch=pitch, windows=wins,
+                  seek_starts=starts, diverged=False, n_valid=n, rules=rules)
+        verdict[j], stable[j], reason[j] = v["verdict"], v["stable"], v["reason"]
+        diverged_at[j] = v["diverged_at_s"]
+        settle[j] = math.nan if v["settle_time_s"] is None else v["settle_time_s"]
+        d = pes_statistics_of(scn, target - ym, v["settled"]) if v["stable"] else {}
+        pes_um[j], pes_pct[j] = d.get("three_sigma_um", math.nan), d.get("three_sigma_pct_track", math.nan)
+        pes_n[j] = d.get("samples", 0)
+    met = np.where(stable, pes_pct < 10.0, False)
+    for c in (pes_um, pes_pct):
+        c[~stable] = math.nan
+    pes_n[~stable] = 0
+    cols = {"verdict": verdict, "stable": stable, "reason": reason, "diverged_at_s": diverged_at,
+            "settle_time_s": settle, "pes_three_sigma_um": pes_um, "pes_three_sigma_pct_track": pes_pct,
+            "pes_guideline_met": met, "pes_samples": pes_n}
+    for k, c in zip(INDEX_KEYS, (rs.F_L2_E, rs.F_E_M, rs.F_E_F, rs.F_L2_U, rs.F_L2_DU, rs.F_C_U)):
+        cols[k] = np.where(stable, F[:, c], math.nan)
+    return cols
 
 
 def batch_indices(rec: Record, unstable=None) -> dict:
@@ -485,9 +628,8 @@ def run_table(scn: Scenario, rec: Record, params: PlantParams | None = None, *, 
     plant (:data:`MARGIN_COLUMNS`, ``failures`` joined by "; "). Every figure of a row
     depends on that run alone (the reductions run along each run's own samples:
     rt_controller.indices), so a row is the same bit for bit whichever batch it ran in."""
-    verdicts = run_verdicts(scn, rec)
-    n = len(verdicts)
-    stable = np.array([v["stable"] for v in verdicts], bool)
+    fig = batch_figures(scn, rec)
+    n = len(fig["verdict"])
     t = {"run": np.arange(first_run, first_run + n, dtype=np.int64)}
     if seeds is not None:
         t["seed"] = np.asarray(seeds, np.int64)
@@ -495,22 +637,7 @@ def run_table(scn: Scenario, rec: Record, params: PlantParams | None = None, *, 
         t["case"] = np.array(list(names), dtype=object)
     if params is not None:
         t.update(params_columns(params))
-    t["verdict"] = np.array([v["verdict"] for v in verdicts], dtype=object)
-    t["stable"] = stable
-    t["reason"] = np.array([v["reason"] for v in verdicts], dtype=object)
-    fl = lambda x: math.nan if x is None else float(x)  # noqa: E731
-    t["diverged_at_s"] = np.array([fl(v["diverged_at_s"]) for v in verdicts])
-    t["settle_time_s"] = np.array([fl(v["settle_time_s"]) for v in verdicts])
-    pes = {c: [] for c in PES_COLUMNS}
-    for j, v in enumerate(verdicts):
-        d = pes_statistics_of(scn, rec.target - rec.y_m[:, j], v["settled"]) if v["stable"] else {}
-        for c, k in PES_COLUMNS.items():
-            pes[c].append(d.get(k, math.nan if k.startswith("three") else 0))
-    t["pes_three_sigma_um"] = np.array(pes["pes_three_sigma_um"], float)
-    t["pes_three_sigma_pct_track"] = np.array(pes["pes_three_sigma_pct_track"], float)
-    t["pes_guideline_met"] = np.array(pes["pes_guideline_met"], bool)
-    t["pes_samples"] = np.array(pes["pes_samples"], np.int64)
-    t.update(batch_indices(rec, ~stable))
+    t.update(fig)
     if setup is not None and params is not None:
         ms = [case_margins(scn, setup, params, j) for j in range(n)]
         for k in MARGIN_COLUMNS:
