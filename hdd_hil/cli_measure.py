@@ -37,6 +37,21 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _seconds(text: str) -> float:
+    import argparse
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not 0 < v <= 600:
+        raise argparse.ArgumentTypeError(f"{text}: expected > 0 and <= 600 s")
+    return v
+
+
+#: a lockstep node waits this long for its peer by default (no deadline there; a stall is harmless)
+LOCKSTEP_TIMEOUT_S = 20.0
+
+
 def register(sub) -> None:
     from hdd_core.limits import bounded_rate, parse_seed, positive_float
     from bridge.rtnode import add_timing_args
@@ -48,7 +63,14 @@ def register(sub) -> None:
                                    "excitation to the current it applies; L, S and T are estimated from the plant's "
                                    "records up to Nyquist, with the measured crossover, GM, PM and |S|max beside the "
                                    "design layer's prediction for the delay the run measured.")
-    p.add_argument("--controller", required=True, help="arc, dcarc, idcarc or msc")
+    p.add_argument("--controller", required=True,
+                   help="the controller, as run takes it: arc, dcarc, idcarc or msc, or external: a controller process "
+                        "of its own on the servo bus (--dut-cmd, docs/dut.md)")
+    p.add_argument("--dut-cmd", metavar="'CMD ARGS'",
+                   help="with --controller external: start the controller under test with this command (as run)")
+    p.add_argument("--predict", metavar="LAW",
+                   help="the design whose prediction stands beside the measurement (default: the controller's own; "
+                        "an external controller has none unless named, e.g. msc for examples/c_dut)")
     p.add_argument("--plant", help="plant file or shipped name (default: the scenario's, idcarc_drive)")
     p.add_argument("--mode", choices=MODES, default="realtime",
                    help="realtime (default): the two-process loop on the clock; lockstep: each command awaited "
@@ -63,6 +85,9 @@ def register(sub) -> None:
     p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the plant's)")
     p.add_argument("--seed", type=parse_seed, help="plant noise seed (default: the scenario's)")
     p.add_argument("--bus", default="auto", help="bus, as for run (default auto)")
+    p.add_argument("--timeout", type=_seconds, default=None, metavar="S",
+                   help="a node gives up when its peer is silent this long (default: 2 s in real time, 20 s in "
+                        "lockstep, where a loaded machine may stall a process for seconds without harm)")
     add_timing_args(p)
     add_delay_arguments(p)
     add_design_arguments(p)
@@ -155,10 +180,13 @@ def measure(*, controller: str, mode: str = "realtime", plant: str | None = None
             amplitude: float | None = None, periods: int | None = None, rate_hz: float | None = None,
             seed: int | None = None, bus: str = "auto", gains: str | None = None, allow_low_margin: bool = False,
             delay_fraction: float | None = None, rt: str = "auto", wait: str = "sleep", spin_us=None,
-            sleep_share=None, on_bus=None, warn=sys.stderr) -> tuple[dict, object]:
+            sleep_share=None, dut_cmd: str | None = None, predict: str | None = None,
+            timeout_s: float | None = None, on_bus=None,
+            warn=sys.stderr) -> tuple[dict, object]:
     """Measure ``controller``'s loop (module doc): the JSON-ready document and the analysis
     (with its ``_estimate`` for a plot). ``delay_fraction``: the delay the loop is designed for
-    (None: the scenario's)."""
+    (None: the scenario's). ``predict``: the law whose design is the prediction (None: the
+    controller's own; an external controller then has none and needs ``amplitude``)."""
     import numpy as np
 
     from types import SimpleNamespace
@@ -170,11 +198,25 @@ def measure(*, controller: str, mode: str = "realtime", plant: str | None = None
     from .cli_design import checked_setup
     from .launcher import RunRequest, run
 
+    from .launcher import EXTERNAL
+
     if mode not in MODES:
         raise UserError(f"--mode {mode!r}: choose one of {', '.join(MODES)}")
+    external = controller.lower() == EXTERNAL
+    if external and mode == "offline":
+        raise UserError("--controller external --mode offline: an external controller runs on the bus "
+                        "(--mode realtime or lockstep)")
+    if dut_cmd is not None and not external:
+        raise UserError("--dut-cmd needs --controller external")
     scn0 = load_scenario(SCENARIO, plant=plant, rate_hz=rate_hz, delay_fraction=delay_fraction)
-    st = checked_setup(controller, scn0, SimpleNamespace(gains=gains, allow_low_margin=allow_low_margin), out=warn)
-    pl = lm.plan(scn0, st.design.loop, kind, amplitude, periods or lm.PERIODS)
+    law = predict or (None if external else controller)
+    st = None
+    if law is not None:
+        st = checked_setup(law, scn0, SimpleNamespace(gains=gains, allow_low_margin=allow_low_margin), out=warn)
+    elif amplitude is None:
+        raise UserError("--controller external without --predict LAW: no design to choose the excitation's level "
+                        "from; give --amplitude A (or --predict, e.g. msc for examples/c_dut)")
+    pl = lm.plan(scn0, st.design.loop if st is not None else None, kind, amplitude, periods or lm.PERIODS)
     exc = pl["excitation"]
     if pl["peak_a"] > scn0.plant.current_limit:
         raise UserError(f"--amplitude {exc.rms:g}: its peak {pl['peak_a']:g} A exceeds the amplifier limit "
@@ -184,7 +226,7 @@ def measure(*, controller: str, mode: str = "realtime", plant: str | None = None
     assert scn.n_steps == pl["n_steps"], (scn.n_steps, pl["n_steps"])
     run_doc = None
     if mode == "offline":
-        rec = run_closed_loop(scn, controller, seed=seed, setup=st, excitation=exc.signal(scn.n_steps))
+        rec = run_closed_loop(scn, law, seed=seed, setup=st, excitation=exc.signal(scn.n_steps))
         cols = dict(d=rec.excitation, u_c=rec.u, y_m=rec.y_m, target=rec.target)
         n_run, rig = rec.n_valid, None
         run_doc = {"samples": int(rec.n_valid), "bus": None}
@@ -192,7 +234,8 @@ def measure(*, controller: str, mode: str = "realtime", plant: str | None = None
         req = RunRequest(controller=controller, scenario=SCENARIO, mode=mode, rate_hz=rate_hz, duration_s=duration,
                          bus=bus, seed=seed, plant=plant, rt=rt, wait=wait, spin_us=spin_us, sleep_share=sleep_share,
                          delay_fraction=delay_fraction, plant_args=["--excite", exc.spec()],
-                         controller_args=["--gains", gains] if gains else [])
+                         controller_args=["--gains", gains] if gains and not external else [], dut_cmd=dut_cmd,
+                         timeout_s=timeout_s or (LOCKSTEP_TIMEOUT_S if mode == "lockstep" else 2.0))
         res = run(req, on_bus=on_bus)
         pc, n_run = res.plant, int(res.plant_meta.get("n_run", 0))
         if res.record is None or n_run < scn.n_steps:
@@ -211,11 +254,12 @@ def measure(*, controller: str, mode: str = "realtime", plant: str | None = None
         if not np.array_equal(cols["d"], exc.signal(n_run)):      # the bookkeeping: what the plant added
             raise UserError("the plant's recorded excitation differs from the one asked for (a plant of another "
                             "version?)")
-    doc = lm.analyse(exc, loop=st.design.loop, scn=scn, mode="realtime" if mode == "realtime" else
-                     ("lockstep" if mode == "lockstep" else "offline"), **cols)
-    doc.update(controller=st.controller, plant=scn.plant.name, rate_hz=scn.rate_hz,
-               designed_for={"delay_fraction": scn.delay_fraction, "delay_us": 1e6 * scn.delay_fraction / scn.rate_hz,
-                             "margins": {k: getattr(st.design.margins, k) for k in lm.FIGURES}},
+    doc = lm.analyse(exc, loop=st.design.loop if st is not None else None, scn=scn, mode=mode, **cols)
+    doc.update(controller=(f"external ({dut_cmd or 'already on the bus'})" if external else st.controller),
+               prediction_from=None if st is None else st.controller, plant=scn.plant.name, rate_hz=scn.rate_hz,
+               designed_for=None if st is None else
+               {"delay_fraction": scn.delay_fraction, "delay_us": 1e6 * scn.delay_fraction / scn.rate_hz,
+                "margins": {k: getattr(st.design.margins, k) for k in lm.FIGURES}},
                plan={"level": pl["level"], "noise_corner_hz": pl["noise_corner_hz"], "peak_a": pl["peak_a"],
                      "pes_predicted": pl["pes_predicted"], "duration_s": duration},
                run=run_doc, rig_reason=rig)
@@ -250,13 +294,18 @@ def format_measurement(doc: dict) -> str:
 
     ex, pes, dl, pp = doc["excitation"], doc["pes"], doc["delay"], doc["plan"]["pes_predicted"]
     dsg = doc["designed_for"]
-    lines = [f"measure   {doc['controller'].upper()} on {doc['plant']} at {doc['rate_hz']:.1f} Hz, {doc['mode']}; the "
-             f"loop designed for {dsg['delay_fraction']:g} T ({dsg['delay_us']:.1f} µs)",
+    name = doc["controller"] if doc["controller"].startswith("external") else doc["controller"].upper()
+    lines = [f"measure   {name} on {doc['plant']} at {doc['rate_hz']:.1f} Hz, {doc['mode']}; "
+             + ("no design to predict it from (--predict LAW)" if dsg is None else
+                f"the prediction: the {doc['prediction_from'].upper()} loop designed for {dsg['delay_fraction']:g} T "
+                f"({dsg['delay_us']:.1f} µs)"),
              f"excite    {ex['description']}; {ex['periods_averaged']} periods averaged; peak "
              f"{1e3 * doc['plan']['peak_a']:.1f} mA; level: {doc['plan']['level']}",
-             f"PES       during the measurement 3σ {pes['three_sigma_pct']:.2f} % of the track pitch (predicted "
-             f"{pp['three_sigma_pct']:.1f} %: the plant's {pp['plant_three_sigma_pct']:.1f} %, the excitation's "
-             f"{pp['excitation_three_sigma_pct']:.1f} %), max {pes['max_pct']:.1f} %, "
+             f"PES       during the measurement 3σ {pes['three_sigma_pct']:.2f} % of the track pitch "
+             + ("" if not math.isfinite(pp['three_sigma_pct']) else
+                f"(predicted {pp['three_sigma_pct']:.1f} %: the plant's {pp['plant_three_sigma_pct']:.1f} %, the "
+                f"excitation's {pp['excitation_three_sigma_pct']:.1f} %)")
+             + f", max {pes['max_pct']:.1f} %, "
              f"{100 * pes['beyond_write_inhibit_share']:.2f} % of the samples beyond the 15 % write-inhibit level: "
              + ("the track was held" if pes["held"] else f"the track was NOT held ({pes['offtrack_samples']} samples "
                                                         "beyond the off-track level)")]
@@ -268,9 +317,18 @@ def format_measurement(doc: dict) -> str:
                      f"({dl['delay_periods']:.3f} T; median {dl['p50_us']:.1f} µs, p99 {dl['p99_us']:.1f} µs, "
                      f"{100 * dl['held_share']:.2f} % of the periods held): the prediction is the loop with the "
                      "plant averaged over these delays")
-    lines.append(f"          {'':10}{'measured':>11}{'predicted':>11}{'difference':>12}{'±1σ':>9}{'tolerance':>11}")
     ag = doc["agreement"]
-    for k in FIGURES:
+    if ag is None:
+        sd = doc["measurement_std"]
+        lines.append(f"          {'':10}{'measured':>11}{'±1σ':>9}")
+        for k in FIGURES:
+            v = sd[k]
+            sd_s = "-" if v is None or not math.isfinite(v) else (f"{100 * v:.1f} %" if k == "crossover_hz"
+                                                                 else f"{v:.2f}")
+            lines.append(f"          {NAMES[k]:10}{_fig(k, doc['measured'][k]):>11}{sd_s:>9}")
+    else:
+        lines.append(f"          {'':10}{'measured':>11}{'predicted':>11}{'difference':>12}{'±1σ':>9}{'tolerance':>11}")
+    for k in (FIGURES if ag is not None else ()):
         a = ag[k]
         tol = a["tolerance"]
         tol_s = "-" if tol is None else (f"{100 * tol:g} %" if k == "crossover_hz" else
@@ -281,18 +339,20 @@ def format_measurement(doc: dict) -> str:
         verdict = "" if a["within"] is None else ("  within" if a["within"] else "  OUTSIDE")
         lines.append(f"          {NAMES[k]:10}{_fig(k, doc['measured'][k]):>11}{_fig(k, doc['predicted'][k]):>11}"
                      f"{_diff(k, a['difference']):>12}{sd_s:>9}{tol_s:>11}{verdict}")
-    d = doc["design"]
-    lines.append(f"design    at {d['delay_periods']:.3f} T (the design layer's own grid): crossover "
+    d = doc["design"] or {}
+    if d:
+        lines.append(f"design    at {d['delay_periods']:.3f} T (the design layer's own grid): crossover "
                  f"{_fig('crossover_hz', d['crossover_hz'])}, GM {_fig('gain_margin_db', d['gain_margin_db'])}, PM "
                  f"{_fig('phase_margin_deg', d['phase_margin_deg'])}, |S|max "
-                 f"{_fig('sensitivity_peak_db', d['sensitivity_peak_db'])}")
+                     f"{_fig('sensitivity_peak_db', d['sensitivity_peak_db'])}")
     used = [p["freq_hz"] for p in doc["points"] if p["used"]]
     lines.append(f"lines     {doc['lines_used']} of {ex['lines']} used"
                  + (f", {used[0]:.0f} Hz .. {used[-1]:.0f} Hz" if used else "")
                  + " (both the command and the applied current cohere with d, >= 0.5); the predicted figures are "
                    "read off the same lines")
-    lines.append("agreement " + ("within the " if ag["within_tolerance"] else "NOT within the ")
-                 + f"{ag['mode']} tolerances (crossover, GM, PM)")
+    if ag is not None:
+        lines.append("agreement " + ("within the " if ag["within_tolerance"] else "NOT within the ")
+                     + f"{ag['mode']} tolerances (crossover, GM, PM)")
     r = doc.get("run") or {}
     if r.get("timing"):
         t = r["timing"]
@@ -310,10 +370,9 @@ def cmd_measure(args) -> int:
     from .cli_design import delay_from_args, delay_text
     from .launcher import RunFailed
 
-    if args.plot:
-        d = Path(args.plot).expanduser().resolve().parent
-        if not d.is_dir():
-            raise UserError(f"--plot {args.plot}: directory {d} does not exist")
+    from hdd_core.files import plot_option, write_plot
+
+    plot_option(args)               # the plot's path before any work
     info = sys.stderr if args.json else sys.stdout
     rate = load_scenario(SCENARIO, plant=args.plant, rate_hz=args.rate).rate_hz
     delay, measured = delay_from_args(args, rate, None)
@@ -324,18 +383,18 @@ def cmd_measure(args) -> int:
                           amplitude=args.amplitude, periods=args.periods, rate_hz=args.rate, seed=args.seed,
                           bus=args.bus, gains=args.gains, allow_low_margin=args.allow_low_margin,
                           delay_fraction=delay, rt=args.rt, wait=args.wait, spin_us=args.spin_us,
-                          sleep_share=args.sleep_share,
+                          sleep_share=args.sleep_share, dut_cmd=args.dut_cmd, predict=args.predict, timeout_s=args.timeout,
                           on_bus=lambda c: print(f"bus: {c.reason}", file=info, flush=True))
     except RunFailed as exc:
         print(f"hdd-hil: run failed: {exc.reason}", file=sys.stderr)
         return EXIT_RUN_FAILED
-    if args.plot:
-        plot_measurement(doc, st.design.loop, args.plot)
     if args.json:
         print_json(public(doc))
     else:
         print(format_measurement(doc))
-        if args.plot:
+    if args.plot:
+        write_plot(args, plot_measurement, doc, st.design.loop if st is not None else None)
+        if not args.json:
             print(f"plot      {args.plot}")
     if doc["pes"]["held"]:
         return 0
@@ -353,8 +412,12 @@ def plot_measurement(doc: dict, loop, path) -> Path:
     from rt_controller.loopmeasure import predicted_L
 
     est, (centres, weights) = doc["_estimate"], doc["_delays"]
-    f = loop.grid(1500)
-    Lp = predicted_L(loop, f, centres, weights)
+    if loop is not None:
+        f = loop.grid(1500)
+        Lp = predicted_L(loop, f, centres, weights)
+    else:                       # nothing predicted: the measured points alone
+        f = est.f_hz
+        Lp = np.full(f.size, np.nan + 0j)
     Sp = 1 / (1 + Lp)
     u = est.used
     fm, Lm = est.f_hz, est.L
@@ -369,11 +432,15 @@ def plot_measurement(doc: dict, loop, path) -> Path:
     a.legend(loc="upper right", fontsize=8)
     a.grid(True, which="both", alpha=0.3)
     a = ax[1, 0]
-    php = np.degrees(np.unwrap(np.angle(Lp)))
-    off = 360 * np.round((php[0] + 180) / 360)
-    php -= off
     phm = np.degrees(np.angle(Lm))
-    phm = phm + 360 * np.round((np.interp(fm, f, php) - phm) / 360)     # the branch of the prediction's unwrap
+    if loop is not None:
+        php = np.degrees(np.unwrap(np.angle(Lp)))
+        php -= 360 * np.round((php[0] + 180) / 360)
+        phm = phm + 360 * np.round((np.interp(fm, f, php) - phm) / 360)     # the branch of the prediction's unwrap
+    else:
+        php = np.full(f.size, np.nan)
+        phm = np.degrees(np.unwrap(np.angle(Lm)))
+        phm -= 360 * np.round((phm[0] + 180) / 360)
     a.semilogx(f, php, lw=1)
     a.semilogx(fm[u], phm[u], "o", ms=4)
     a.axhline(-180, color="k", lw=0.6)
@@ -398,9 +465,10 @@ def plot_measurement(doc: dict, loop, path) -> Path:
     m, pr = doc["measured"], doc["predicted"]
     a.set(xlabel="frequency [Hz]", ylabel="[dB]", ylim=(-60, 15),
           title=f"measured: fc {m['crossover_hz']:.0f} Hz, GM {m['gain_margin_db']:.2f} dB, PM "
-                f"{m['phase_margin_deg']:.1f}°, |S|max {m['sensitivity_peak_db']:.2f} dB\npredicted: fc "
-                f"{pr['crossover_hz']:.0f} Hz, GM {pr['gain_margin_db']:.2f} dB, PM {pr['phase_margin_deg']:.1f}°, "
-                f"|S|max {pr['sensitivity_peak_db']:.2f} dB")
+                f"{m['phase_margin_deg']:.1f}°, |S|max {m['sensitivity_peak_db']:.2f} dB\n"
+                + ("no prediction" if pr is None else
+                   f"predicted: fc {pr['crossover_hz']:.0f} Hz, GM {pr['gain_margin_db']:.2f} dB, PM "
+                   f"{pr['phase_margin_deg']:.1f}°, |S|max {pr['sensitivity_peak_db']:.2f} dB"))
     a.legend(loc="lower right", fontsize=8)
     a.grid(True, which="both", alpha=0.3)
     fig.tight_layout()

@@ -234,7 +234,7 @@ def noise_corner_hz(scn) -> float:
     return float(f[below[0]]) if below.size else 0.5 * scn.rate_hz
 
 
-def plan(scn, loop: Loop, kind: str = "multisine", rms: float | None = None, periods: int = PERIODS) -> dict:
+def plan(scn, loop: Loop | None, kind: str = "multisine", rms: float | None = None, periods: int = PERIODS) -> dict:
     """The excitation for measuring ``loop`` in ``scn`` (the plant's rate, spindle, noise) and what
     it predicts: ``{"excitation", "n_steps", "pes": {...}, "level": how it was chosen}``.
 
@@ -252,8 +252,13 @@ def plan(scn, loop: Loop, kind: str = "multisine", rms: float | None = None, per
     tilt, corner = (0.0, 0.0) if math.isnan(fc) else (2.0, fc * N / rate)
     lo = max(1, int(round(LOWEST_HZ * N / rate)))
     exc = Excitation(kind, 1e-3, N, N, lo, (N - 1) // 2, LINES, N / spr, tilt, corner)
-    base = predict_pes(loop, spec, scn.disturbance)["three_sigma_pct_track"]
-    per_ma = 300 * excitation_pes_m(loop, exc, rate) / spec.track_pitch_m     # 3 sigma %, 1 mA rms
+    if loop is None:            # no design to predict from: the level given, nothing predicted
+        if rms is None:
+            raise ValueError("plan: a level (rms) is needed without a loop")
+        base = per_ma = math.nan
+    else:
+        base = predict_pes(loop, spec, scn.disturbance)["three_sigma_pct_track"]
+        per_ma = 300 * excitation_pes_m(loop, exc, rate) / spec.track_pitch_m     # 3 sigma %, 1 mA rms
     lim = 100 * PES_LIMIT
     share = math.sqrt(max(lim * lim - base * base, 0.25 * lim * lim))
     how = "given"
@@ -272,10 +277,11 @@ def plan(scn, loop: Loop, kind: str = "multisine", rms: float | None = None, per
 
 
 # ----------------------------------------------------------------------------- the analysis
-def analyse(exc: Excitation, *, d, u_c, y_m, target, loop: Loop, scn, mode: str, src=None, tau=None) -> dict:
+def analyse(exc: Excitation, *, d, u_c, y_m, target, loop: Loop | None, scn, mode: str, src=None, tau=None) -> dict:
     """The measurement (module doc) of one run from the plant's records: ``d`` (excitation), ``u_c``
     (the command in force), ``y_m``, ``target``; in real time ``src``, ``tau`` (what each period
-    applied, and when: the delays the prediction is for). A JSON-ready document."""
+    applied, and when: the delays the prediction is for). ``loop``: the designed loop the
+    prediction is made from (None: the measurement alone). A JSON-ready document."""
     rate, pitch = scn.rate_hz, scn.plant.track_pitch_m
     est = estimate(exc, d, u_c, rate)
     win = slice(est.first, est.first + est.periods * exc.period)
@@ -295,19 +301,25 @@ def analyse(exc: Excitation, *, d, u_c, y_m, target, loop: Loop, scn, mode: str,
                  "fixed": True}
         centres = weights = None
         mean = scn.delay_fraction
-    Lp = predicted_L(loop, est.f_hz, centres, weights)
-    Sp, Tp = 1.0 / (1.0 + Lp), Lp / (1.0 + Lp)
     used = est.used
     measured = margins_of(est.f_hz[used], est.L[used], est.S[used])
-    predicted = margins_of(est.f_hz[used], Lp[used], Sp[used])
-    dm = loop_with_delay(loop, mean).margins()
-    design = {"crossover_hz": dm.crossover_hz, "gain_margin_db": dm.gain_margin_db,
-              "phase_margin_deg": dm.phase_margin_deg, "sensitivity_peak_db": dm.sensitivity_peak_db,
-              "closed_loop_stable": dm.closed_loop_stable, "delay_periods": mean}
     spread = jackknife(est, used) if used.sum() >= 2 else {k: math.nan for k in FIGURES}
-    agree = agreement(measured, predicted, mode)
-    for k in FIGURES:
-        agree[k]["measurement_std"] = spread[k]
+    if loop is not None:
+        Lp = predicted_L(loop, est.f_hz, centres, weights)
+        Sp, Tp = 1.0 / (1.0 + Lp), Lp / (1.0 + Lp)
+        predicted = margins_of(est.f_hz[used], Lp[used], Sp[used])
+        dm = loop_with_delay(loop, mean).margins()
+        design = {"crossover_hz": dm.crossover_hz, "gain_margin_db": dm.gain_margin_db,
+                  "phase_margin_deg": dm.phase_margin_deg, "sensitivity_peak_db": dm.sensitivity_peak_db,
+                  "closed_loop_stable": dm.closed_loop_stable, "delay_periods": mean}
+        agree = agreement(measured, predicted, mode)
+    else:                       # a controller with no design to predict it (an external one without --predict)
+        Lp = Sp = Tp = np.full(est.f_hz.size, np.nan + 0j)
+        predicted = design = agree = None
+    spread_doc = {k: spread[k] for k in FIGURES}
+    if agree is not None:
+        for k in FIGURES:
+            agree[k]["measurement_std"] = spread[k]
 
     def db(x):
         return float(20 * np.log10(np.abs(x)))
@@ -315,14 +327,14 @@ def analyse(exc: Excitation, *, d, u_c, y_m, target, loop: Loop, scn, mode: str,
     def deg(x):
         return float(np.degrees(np.angle(x)))
     points = [{"freq_hz": float(f), "used": bool(u), "coherence": float(cc), "coherence_u_p": float(cp),
-               "L_mag_db": db(L), "L_phase_deg": deg(L), "S_mag_db": db(S), "T_mag_db": db(T),
-               "predicted_L_mag_db": db(lp), "predicted_L_phase_deg": deg(lp), "predicted_S_mag_db": db(sp),
-               "predicted_T_mag_db": db(tp)}
+               "L_mag_db": db(L), "L_phase_deg": deg(L), "S_mag_db": db(S), "T_mag_db": db(T)}
+              | ({"predicted_L_mag_db": db(lp), "predicted_L_phase_deg": deg(lp), "predicted_S_mag_db": db(sp),
+                  "predicted_T_mag_db": db(tp)} if loop is not None else {})
               for f, u, cc, cp, L, S, T, lp, sp, tp in zip(est.f_hz, used, est.coherence_c, est.coherence_p, est.L,
                                                            est.S, est.T, Lp, Sp, Tp)]
     return {"mode": mode, "excitation": {"spec": exc.spec(), "description": exc.describe(), "kind": exc.kind,
                                          "rms_a": exc.rms, "lines": int(exc.lines.size), "period_samples": exc.period,
                                          "periods_averaged": est.periods, "first_sample": est.first},
             "pes": pes_doc, "delay": delay, "measured": measured, "predicted": predicted, "design": design,
-            "agreement": agree, "lines_used": int(used.sum()), "points": points,
+            "agreement": agree, "measurement_std": spread_doc, "lines_used": int(used.sum()), "points": points,
             "_estimate": est, "_predicted_L": Lp, "_delays": (centres, weights)}
