@@ -316,17 +316,48 @@ def cmd_demo(args) -> int:
     from .cli_design import checked_setup
     from .cli_run import DEMO_CONTROLLER, DEMO_SCENARIO
 
-    telemetry = telemetry_options(args)    # a telemetry usage error before any work
-    check_specs(args)
+    if args.no_record and args.record:
+        raise UserError("--no-record and --out FILE.rrd: choose one")
     out = output_dir(args.out_dir, "--out-dir")
+    if not args.no_record and not args.record:      # the demo records by default, into its own directory
+        args.record, args.overwrite = str(out / "demo.rrd"), True
     with writing("--out-dir", args.out_dir):
         out.mkdir(parents=True, exist_ok=True)
-    scn = load_scenario(DEMO_SCENARIO, duration_s=args.duration)
+    telemetry = telemetry_options(args)    # a telemetry usage error before any work
+    check_specs(args)
+    info = sys.stderr if args.json else sys.stdout
+    delay = None
+    if args.mode == "realtime" and args.calibrate:
+        delay = _demo_calibration(args, info)
+    scn = load_scenario(DEMO_SCENARIO, duration_s=args.duration, delay_fraction=delay)
     st = checked_setup(DEMO_CONTROLLER, scn, args)
     # with --json the run's document is the only thing on stdout; the report goes to stderr
-    with contextlib.redirect_stdout(sys.stderr if args.json else sys.stdout):
+    with contextlib.redirect_stdout(info):
         _demo_preamble(args, scn, st, out)
-    return run_demo(args, telemetry)
+    status = run_demo(args, telemetry, delay_fraction=delay)
+    if telemetry is not None and telemetry.record and Path(telemetry.record).is_file():
+        print(f"recording {telemetry.record}: open it with\n"
+              f"            rerun {telemetry.record}\n"
+              f"            hdd-hil review {telemetry.record}", file=info)
+    return status
+
+
+def _demo_calibration(args, info) -> float:
+    """The demo's short calibration run: this rig's command delay, the fraction of the period its
+    loop is designed for (said in the output)."""
+    from .cli_measure import calibrate, calibration_text
+    from .launcher import RunFailed
+
+    print("== this rig's timing: a 0.5 s real-time calibration run ==", file=info, flush=True)
+    try:
+        doc = calibrate(bus=args.bus or "auto", rt=args.rt, wait=args.wait, spin_us=args.spin_us,
+                        sleep_share=args.sleep_share)
+    except RunFailed as exc:
+        raise UserError(f"demo: {exc.reason} (--no-calibrate designs for the scenario's 0.2 T)") from None
+    print(f"  rig       {calibration_text(doc)}", file=info)
+    print(f"  design    the loop designed for {doc['delay_fraction']:g} T, the delay this rig measured "
+          "(--no-calibrate: the scenario's 0.2 T)\n", file=info, flush=True)
+    return doc["delay_fraction"]
 
 
 def _demo_preamble(args, scn, st, out) -> None:
@@ -478,6 +509,12 @@ def build_parser() -> argparse.ArgumentParser:
     from bridge.rtnode import add_timing_args
     add_timing_args(p)
     p.add_argument("--json", action="store_true", help="print the run's JSON summary")
+    p.add_argument("--no-record", action="store_true",
+                   help="record nothing (default: the run is recorded to DIR/demo.rrd of --out-dir, replaced "
+                        "each time; --out FILE.rrd records elsewhere)")
+    p.add_argument("--no-calibrate", dest="calibrate", action="store_false",
+                   help="design the loop for the scenario's delay 0.2 T (default in real time: for the delay a "
+                        "0.5 s calibration run measures on this rig first)")
     cli_run = __import__("hdd_hil.cli_run", fromlist=["register"])
     cli_run.add_telemetry_arguments(p)         # demo --out FILE.rrd [--serve], as run
     p.set_defaults(func=cmd_demo)

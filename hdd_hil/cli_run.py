@@ -267,12 +267,13 @@ DEMO_SCENARIO = "demo"
 DEMO_CONTROLLER = "idcarc"
 
 
-def cmd_demo(args, telemetry=None) -> int:
+def cmd_demo(args, telemetry=None, delay_fraction: float | None = None) -> int:
     """The README's main job: a realtime two-process run of the 2600-track seek followed by
     track following with runout (scenario ``demo``), IDCARC, the default rate, bus ``auto``;
     prints the summary table and writes ``<out_dir>/demo_run.png``.  ``telemetry``: the
     :func:`telemetry_options` of ``--out FILE.rrd`` etc. (None: no telemetry); ``--mode`` and
-    ``--duration`` as ``run``'s."""
+    ``--duration`` as ``run``'s; ``delay_fraction``: the delay the loop is designed for (the rig's,
+    measured; None: the scenario's)."""
     from .launcher import RunRequest
     from rt_controller.scenario import load_scenario
 
@@ -286,7 +287,8 @@ def cmd_demo(args, telemetry=None) -> int:
                      bus=getattr(args, "bus", None) or "auto", rt=getattr(args, "rt", "auto"),
                      wait=getattr(args, "wait", "sleep"), spin_us=getattr(args, "spin_us", None),
                      sleep_share=getattr(args, "sleep_share", None),
-                     telemetry=telemetry, controller_args=["--gains", gains] if gains else [])
+                     telemetry=telemetry, controller_args=["--gains", gains] if gains else [],
+                     delay_fraction=delay_fraction)
     period_us = 1e6 / load_scenario(DEMO_SCENARIO).rate_hz
     floor = machine_floor(period_us) if mode == "realtime" else None   # the machine's own, just before
     status, result = _run_and_print(req, as_json)
