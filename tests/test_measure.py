@@ -230,3 +230,78 @@ def test_bad_measure_options_are_one_line(capsys):
     assert main(["measure", "--controller", "idcarc", "--plot", "/nonexistent/dir/x.png"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 4 and all("Traceback" not in e for e in err)
+
+
+# ----------------------------------------------------------------------------- designed for the rig's delay
+def _run_cli(argv):
+    import contextlib
+    import io
+
+    from hdd_hil.cli import main
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(argv)
+    return rc, buf.getvalue()
+
+
+def test_design_for_a_delay_in_us():
+    rc, out = _run_cli(["design", "--controller", "idcarc", "--delay-us", "21", "--json"])
+    doc = json.loads(out)
+    assert rc == 0 and doc["delay_fraction"] == 0.42          # 21 us x 19926.5 Hz, to 0.01 T
+    assert doc["delay"]["measured"] == {"delay_us": 21.0, "source": "--delay-us"}
+    assert _run_cli(["design", "--controller", "idcarc", "--delay-us", "60"])[0] == 2     # beyond a period
+
+
+def test_design_for_the_delay_a_recorded_run_measured(tmp_path):
+    """--timing-from a plant records file: the mean of its switch delays, to 0.01 T."""
+    from bridge import rtnode
+    from rt_controller import timing as tm
+
+    n = 400
+    src = np.arange(n)
+    src[50] = -1                                    # one period held: no switch
+    tau = np.where(np.arange(n) % 2 == 0, 0.40, 0.46)
+    cols = {"applied_seq": src, "tau": tau}
+    sch = tm.from_plant_records(cols, n)
+    want = tm.switch_delays(sch).mean()
+    assert want == pytest.approx(0.43, abs=1e-3)
+    path = tmp_path / "plant.npz"
+    rtnode.save_records(path, cols, {"n_run": n, "rate_hz": 19926.5})
+    rc, out = _run_cli(["design", "--controller", "idcarc", "--timing-from", str(path), "--json"])
+    doc = json.loads(out)
+    assert rc == 0 and doc["delay_fraction"] == 0.43
+    assert doc["delay"]["measured"]["switches"] == n - 1
+    assert doc["delay"]["measured"]["held_share"] == pytest.approx(1 / n)
+
+
+def test_a_scenario_designed_for_the_rig_delay(tmp_path, monkeypatch):
+    from hdd_core import rigtiming
+    from rt_controller.scenario import load_scenario
+
+    monkeypatch.setenv("HDD_HIL_CACHE", str(tmp_path))
+    scn_file = tmp_path / "rig.toml"
+    text = (Path_of("measure")).read_text().replace("delay_fraction = 0.2 ", 'delay_fraction = "rig" ')
+    scn_file.write_text(text)
+    with pytest.raises(UserError, match="hdd-hil calibrate"):
+        load_scenario(str(scn_file))
+    rigtiming.save({"delay_us": 21.0, "measured": "2026-12-18T16:00:00", "source": "test"})
+    scn = load_scenario(str(scn_file))
+    assert scn.delay_fraction == 0.42 and scn.delay_source.startswith("rig: 21.0 us")
+    assert load_scenario(str(scn_file), rate_hz=10_000.0).delay_fraction == 0.21      # a time, at the rate
+
+
+def Path_of(name):
+    from rt_controller.scenario import resolve_scenario_path
+    return resolve_scenario_path(name)
+
+
+def test_demo_records_by_default_and_names_the_commands(tmp_path):
+    out_dir = tmp_path / "out"
+    rc, out = _run_cli(["demo", "--mode", "lockstep", "--duration", "0.05", "--out-dir", str(out_dir)])
+    assert rc == 0, out
+    rrd = out_dir / "demo.rrd"
+    assert rrd.stat().st_size > 10_000
+    assert f"rerun {rrd}" in out and f"hdd-hil review {rrd}" in out
+    rc, out = _run_cli(["demo", "--mode", "lockstep", "--duration", "0.05", "--out-dir", str(out_dir), "--no-record"])
+    assert rc == 0 and "rerun " not in out
