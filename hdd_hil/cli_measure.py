@@ -254,7 +254,11 @@ def measure(*, controller: str, mode: str = "realtime", plant: str | None = None
         if not np.array_equal(cols["d"], exc.signal(n_run)):      # the bookkeeping: what the plant added
             raise UserError("the plant's recorded excitation differs from the one asked for (a plant of another "
                             "version?)")
-    doc = lm.analyse(exc, loop=st.design.loop if st is not None else None, scn=scn, mode=mode, **cols)
+    try:
+        doc = lm.analyse(exc, loop=st.design.loop if st is not None else None, scn=scn, mode=mode, **cols)
+    except ValueError as exc_:
+        from .launcher import RunFailed
+        raise RunFailed(f"nothing to measure: {exc_}" + (f" ({rig})" if rig else ""), None) from None
     doc.update(controller=(f"external ({dut_cmd or 'already on the bus'})" if external else st.controller),
                prediction_from=None if st is None else st.controller, plant=scn.plant.name, rate_hz=scn.rate_hz,
                designed_for=None if st is None else
@@ -299,7 +303,9 @@ def format_measurement(doc: dict) -> str:
              + ("no design to predict it from (--predict LAW)" if dsg is None else
                 f"the prediction: the {doc['prediction_from'].upper()} loop designed for {dsg['delay_fraction']:g} T "
                 f"({dsg['delay_us']:.1f} µs)"),
-             f"excite    {ex['description']}; {ex['periods_averaged']} periods averaged; peak "
+             f"excite    {ex['description']}; {ex['periods_averaged']} periods averaged"
+             + (f" ({ex['periods_rejected']} rejected: a stall of the rig, 5 periods or more without a command, or "
+                "the head off track in them or the period before)" if ex.get("periods_rejected") else "") + "; peak "
              f"{1e3 * doc['plan']['peak_a']:.1f} mA; level: {doc['plan']['level']}",
              f"PES       during the measurement 3σ {pes['three_sigma_pct']:.2f} % of the track pitch "
              + ("" if not math.isfinite(pp['three_sigma_pct']) else

@@ -85,6 +85,8 @@ class Estimate:
     first: int                   # the first sample analysed
     Uc: np.ndarray | None = None     # (periods, lines): the command's spectrum per period
     D: np.ndarray | None = None      # d's (the same every period)
+    total: int = 0                   # the analysable periods (``periods`` of them averaged)
+    kept: np.ndarray | None = None   # (total,) which were averaged
 
     @property
     def used(self) -> np.ndarray:
@@ -108,18 +110,22 @@ def analysed_periods(exc: Excitation, n: int) -> tuple[int, int]:
     return first, max(0, (int(n) - first) // exc.period)
 
 
-def estimate(exc: Excitation, d: np.ndarray, u_c: np.ndarray, rate_hz: float) -> Estimate:
-    """The loop from d and u_c (module doc); ``ValueError`` with fewer than two periods."""
+def estimate(exc: Excitation, d: np.ndarray, u_c: np.ndarray, rate_hz: float, keep=None) -> Estimate:
+    """The loop from d and u_c (module doc); ``keep``: which of the analysable periods are
+    averaged (None: all; :func:`rejected_periods`). ``ValueError`` with fewer than two."""
     d, u_c = np.asarray(d, float), np.asarray(u_c, float)
     n = min(len(d), len(u_c))
-    first, P = analysed_periods(exc, n)
+    first, total = analysed_periods(exc, n)
+    keep = np.ones(total, bool) if keep is None else np.asarray(keep, bool)[:total]
+    P = int(keep.sum())
     if P < 2:
-        raise ValueError(f"{n} samples hold {P} analysable period(s) of the excitation; at least 2 are needed")
+        raise ValueError(f"{n} samples hold {P} analysable period(s) of the excitation ({total - P} rejected); "
+                         "at least 2 are needed")
     N, m = exc.period, exc.lines
-    sl = slice(first, first + P * N)
+    sl = slice(first, first + total * N)
 
     def lines(x):
-        return np.fft.rfft(x[sl].reshape(P, N), axis=1)[:, m]
+        return np.fft.rfft(x[sl].reshape(total, N)[keep], axis=1)[:, m]
     D, Uc = lines(d), lines(u_c)
     Up = Uc + D
     D0 = D.mean(axis=0)
@@ -128,7 +134,36 @@ def estimate(exc: Excitation, d: np.ndarray, u_c: np.ndarray, rate_hz: float) ->
     def coherence(X, mean):
         return np.abs(mean) ** 2 / np.maximum(np.mean(np.abs(X) ** 2, axis=0), 1e-300)
     return Estimate(f_hz=m * rate_hz / N, L=-uc / up, S=up / D0, T=-uc / D0, coherence_p=coherence(Up, up),
-                    coherence_c=coherence(Uc, uc), periods=P, first=first, Uc=Uc, D=D)
+                    coherence_c=coherence(Uc, uc), periods=P, first=first, Uc=Uc, D=D, total=total, kept=keep)
+
+
+#: this many periods in a row without a command applied is a stall of the rig (the loop open for
+#: 0.25 ms at 19.9 kHz); single late or held periods are the real-time loop's own and stay in
+STALL_PERIODS = 5
+
+
+def held_runs(held: np.ndarray, length: int) -> np.ndarray:
+    """The samples in runs of at least ``length`` consecutive True of ``held``."""
+    h = np.asarray(held, bool)
+    out = np.zeros(h.size, bool)
+    if not h.any():
+        return out
+    edges = np.diff(np.concatenate(([0], h.astype(np.int8), [0])))
+    for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+        if b - a >= length:
+            out[a:b] = True
+    return out
+
+
+def rejected_periods(exc: Excitation, n: int, bad: np.ndarray) -> np.ndarray:
+    """Which analysable periods to average: a period with a bad sample (``bad``: a stall of the
+    rig, :data:`STALL_PERIODS`, or |PES| beyond the off-track level) is rejected with
+    the period after it (the loop's recovery), as an analyser rejects an overloaded record."""
+    first, total = analysed_periods(exc, n)
+    b = np.asarray(bad, bool)[first:first + total * exc.period].reshape(total, exc.period).any(axis=1)
+    rej = b.copy()
+    rej[1:] |= b[:-1]
+    return ~rej
 
 
 def delay_histogram(delays: np.ndarray, width: float = DELAY_BIN) -> tuple[np.ndarray, np.ndarray]:
@@ -283,17 +318,25 @@ def analyse(exc: Excitation, *, d, u_c, y_m, target, loop: Loop | None, scn, mod
     applied, and when: the delays the prediction is for). ``loop``: the designed loop the
     prediction is made from (None: the measurement alone). A JSON-ready document."""
     rate, pitch = scn.rate_hz, scn.plant.track_pitch_m
-    est = estimate(exc, d, u_c, rate)
-    win = slice(est.first, est.first + est.periods * exc.period)
+    n = min(len(d), len(u_c), len(y_m))
+    err = np.abs(np.asarray(target)[:n] - np.asarray(y_m)[:n])
+    bad = ~(err <= VERDICT.offtrack * pitch)
+    if src is not None:         # a stall: the plant's input held (or the safe state) STALL_PERIODS in a row
+        bad |= held_runs(np.asarray(src)[:n] < 0, STALL_PERIODS)
+    keep = rejected_periods(exc, n, bad)
+    est = estimate(exc, d[:n], u_c[:n], rate, keep)
+    win = slice(est.first, est.first + est.total * exc.period)
     pes = (np.asarray(target) - np.asarray(y_m))[win]
     pes_doc = {"three_sigma_pct": float(300 * np.std(pes) / pitch), "max_pct": float(100 * np.max(np.abs(pes)) / pitch),
                "beyond_write_inhibit_share": float(np.mean(np.abs(pes) > VERDICT.write_fault * pitch)),
                "offtrack_samples": int(np.count_nonzero(np.abs(pes) > VERDICT.offtrack * pitch)),
                "samples": int(pes.size)}
     pes_doc["held"] = pes_doc["offtrack_samples"] == 0
-    if mode == "realtime":
-        delays = tm.switch_delays(tm.Schedule(np.asarray(src)[win], np.asarray(tau, float)[win]), first=win.start)
-        delay = tm.delay_summary(delays, 1.0 / rate, est.periods * exc.period)
+    if mode == "realtime":       # the switch delays of the periods averaged
+        idx = (est.first + np.flatnonzero(np.repeat(est.kept, exc.period)))
+        sch = tm.Schedule(np.asarray(src)[idx], np.asarray(tau, float)[idx])
+        delays = (idx[sch.src >= 0] - sch.src[sch.src >= 0]) + np.nan_to_num(sch.tau[sch.src >= 0], nan=0.0)
+        delay = tm.delay_summary(delays, 1.0 / rate, idx.size)
         centres, weights = delay_histogram(delays)
         mean = delay["delay_periods"]
     else:
@@ -334,7 +377,8 @@ def analyse(exc: Excitation, *, d, u_c, y_m, target, loop: Loop | None, scn, mod
                                                            est.S, est.T, Lp, Sp, Tp)]
     return {"mode": mode, "excitation": {"spec": exc.spec(), "description": exc.describe(), "kind": exc.kind,
                                          "rms_a": exc.rms, "lines": int(exc.lines.size), "period_samples": exc.period,
-                                         "periods_averaged": est.periods, "first_sample": est.first},
+                                         "periods_averaged": est.periods, "periods_rejected": est.total - est.periods,
+                                         "first_sample": est.first},
             "pes": pes_doc, "delay": delay, "measured": measured, "predicted": predicted, "design": design,
             "agreement": agree, "measurement_std": spread_doc, "lines_used": int(used.sum()), "points": points,
             "_estimate": est, "_predicted_L": Lp, "_delays": (centres, weights)}

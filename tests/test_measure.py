@@ -133,6 +133,23 @@ def test_noisy_loop_averages_to_the_response_and_its_margins():
     assert 0 < sd["phase_margin_deg"] < 2.0
 
 
+def test_a_bad_period_is_rejected_with_the_next_and_the_rest_still_exact():
+    rate = 10_000.0
+    exc = _exc()
+    n = exc.start + 8 * exc.period
+    d, u_c = _first_order_loop(exc, n)
+    bad = np.zeros(n, bool)
+    bad[exc.start + 3 * exc.period + 17] = True          # in analysed period 2 (the first period is the transient)
+    keep = lm.rejected_periods(exc, n, bad)
+    assert keep.tolist() == [True, True, False, False, True, True, True]
+    u_c2 = u_c.copy()
+    u_c2[exc.start + 3 * exc.period:exc.start + 5 * exc.period] += 0.3       # garbage where rejected
+    est = lm.estimate(exc, d, u_c2, rate, keep)
+    assert est.periods == 5 and est.total == 7
+    L, _S, _T = _analytic(est.f_hz, rate)
+    assert np.allclose(est.L, L, rtol=1e-9, atol=0)
+
+
 def test_estimate_needs_two_periods():
     exc = _exc()
     d, u_c = _first_order_loop(exc, exc.start + 2 * exc.period + 10)
