@@ -326,11 +326,14 @@ def cmd_demo(args) -> int:
     telemetry = telemetry_options(args)    # a telemetry usage error before any work
     check_specs(args)
     info = sys.stderr if args.json else sys.stdout
-    delay = None
+    scn = load_scenario(DEMO_SCENARIO, duration_s=args.duration)
+    st = checked_setup(DEMO_CONTROLLER, scn, args)          # the gains and the margins: before any work
     if args.mode == "realtime" and args.calibrate:
         delay = _demo_calibration(args, info)
-    scn = load_scenario(DEMO_SCENARIO, duration_s=args.duration, delay_fraction=delay)
-    st = checked_setup(DEMO_CONTROLLER, scn, args)
+        scn = load_scenario(DEMO_SCENARIO, duration_s=args.duration, delay_fraction=delay)
+        st = checked_setup(DEMO_CONTROLLER, scn, args)
+    else:
+        delay = None
     # with --json the run's document is the only thing on stdout; the report goes to stderr
     with contextlib.redirect_stdout(info):
         _demo_preamble(args, scn, st, out)

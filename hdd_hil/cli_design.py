@@ -32,11 +32,14 @@ def add_design_arguments(p, crossover: bool = False) -> None:
 def add_delay_arguments(p, fraction: bool = False) -> None:
     """The delay a loop is designed for: ``--delay-us D`` or ``--timing-from FILE`` (a real-time
     run's: the mean of its switch delays), and for ``design`` also ``--delay-fraction X``."""
+    from hdd_core.limits import Range, option
+
     g = p.add_mutually_exclusive_group()
     if fraction:
-        g.add_argument("--delay-fraction", type=float, default=None, metavar="X",
+        g.add_argument("--delay-fraction", type=option(Range(0.0, 1.0, "", "a fraction of the period", hi_open=True)),
+                       default=None, metavar="X",
                        help="command delay as a fraction of the period (default 0.2, as every scenario)")
-    g.add_argument("--delay-us", type=float, default=None, metavar="D",
+    g.add_argument("--delay-us", type=option(Range(0.0, 1e5, "us", "a command delay")), default=None, metavar="D",
                    help="design for a command delay of D us after the tick (e.g. the rig's round trip)")
     g.add_argument("--timing-from", metavar="FILE",
                    help="design for the command delay a real-time run measured: its .rrd recording, the plant's "

@@ -26,17 +26,6 @@ MODES = ("realtime", "lockstep", "offline")
 SCENARIO = "measure"
 
 
-def _positive_int(text: str) -> int:
-    import argparse
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if not 2 <= v <= 10_000:
-        raise argparse.ArgumentTypeError(f"{text}: expected 2 .. 10000")
-    return v
-
-
 def _seconds(text: str) -> float:
     import argparse
     try:
@@ -53,7 +42,7 @@ LOCKSTEP_TIMEOUT_S = 20.0
 
 
 def register(sub) -> None:
-    from hdd_core.limits import bounded_rate, parse_seed, positive_float
+    from hdd_core.limits import Range, bounded_rate, option, parse_seed
     from bridge.rtnode import add_timing_args
 
     from .cli_design import add_delay_arguments, add_design_arguments
@@ -77,10 +66,10 @@ def register(sub) -> None:
                         "(= offline bit for bit); offline: one process")
     p.add_argument("--excite", choices=("multisine", "sweep"), default="multisine",
                    help="the excitation: a multisine (default) or a periodic logarithmic sweep, on the same lines")
-    p.add_argument("--amplitude", type=positive_float, metavar="A",
+    p.add_argument("--amplitude", type=option(Range(0.0, 10.0, "A", "an rms current", lo_open=True)), metavar="A",
                    help="its rms current in A (default: the level at which the predicted 3σ PES during the "
                         "measurement is 15 %% of the track pitch, the write-inhibit level)")
-    p.add_argument("--periods", type=_positive_int, metavar="N",
+    p.add_argument("--periods", type=option(Range(2, 10_000, "", "periods of the excitation", integer=True)), metavar="N",
                    help="periods of the excitation averaged (default 40: about 4 s at 19.9 kHz)")
     p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the plant's)")
     p.add_argument("--seed", type=parse_seed, help="plant noise seed (default: the scenario's)")
@@ -102,7 +91,8 @@ def register(sub) -> None:
                                    "delay_fraction = \"rig\" (docs/measure.md).")
     p.add_argument("--controller", default="idcarc", help="the controller of the run (default idcarc)")
     p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the plant's)")
-    p.add_argument("--duration", type=positive_float, default=0.5, metavar="S", help="run length (default 0.5 s)")
+    p.add_argument("--duration", type=option(Range(0.05, 60.0, "s", "a calibration run")), default=0.5, metavar="S",
+                   help="run length (default 0.5 s)")
     p.add_argument("--bus", default="auto", help="bus, as for run (default auto)")
     add_timing_args(p)
     p.add_argument("--json", action="store_true", help="print the JSON document")
@@ -127,6 +117,10 @@ def calibrate(*, controller: str = "idcarc", rate_hz: float | None = None, durat
 
     if not 0.05 <= duration_s <= 60:
         raise UserError(f"--duration {duration_s:g}: a calibration runs 0.05 .. 60 s")
+    from rt_controller.gains import controller_setup
+    from rt_controller.scenario import load_scenario
+
+    controller_setup(controller, load_scenario("timing", rate_hz=rate_hz))   # a bad controller: before the run
     req = RunRequest(controller=controller, scenario="timing", mode="realtime", rate_hz=rate_hz, duration_s=duration_s,
                      bus=bus, rt=rt, wait=wait, spin_us=spin_us, sleep_share=sleep_share)
     try:
@@ -158,6 +152,9 @@ def cmd_calibrate(args) -> int:
 
     from .launcher import RunFailed
 
+    from .cli_run import check_specs
+
+    check_specs(args)
     info = sys.stderr if args.json else sys.stdout
     try:
         doc = calibrate(controller=args.controller, rate_hz=args.rate, duration_s=args.duration, bus=args.bus,
@@ -378,7 +375,10 @@ def cmd_measure(args) -> int:
 
     from hdd_core.files import plot_option, write_plot
 
-    plot_option(args)               # the plot's path before any work
+    from .cli_run import check_specs
+
+    plot_option(args)               # the plot's path and the bus spec before any work
+    check_specs(args)
     info = sys.stderr if args.json else sys.stdout
     rate = load_scenario(SCENARIO, plant=args.plant, rate_hz=args.rate).rate_hz
     delay, measured = delay_from_args(args, rate, None)

@@ -246,6 +246,7 @@ BASE = {
     "tolerance": ["--controller", "arc", "--scenario", "set1"], "compare": [], "robust": ["--controller", "arc"],
     "run": ["--controller", "arc", "--scenario", "set1"], "busload": ["--rate", "20000", "--wire", "can:1000000"],
     "record": [], "demo": [], "replay": None, "review": None,
+    "measure": ["--controller", "arc", "--mode", "offline"], "calibrate": [],
 }
 TOLERANCE_KIND = ["--drop", "0"]          # the one required choice of tolerance (unless fuzzed)
 R = Range
@@ -283,12 +284,17 @@ OPTIONS = {
     "--wait": ("text", ["", "busy", "SLEEP"]), "--sleep-share": (NUM, R(0.0, 0.9)), "--spin-us": (NUM, R(0.0, 1e6)),
     "--dut-cmd": ("text", ["", "'unclosed", "/nonexistent/dut"]),
     "--recording-id": ("skip", None), "--ready-file": ("skip", None),
+    "--delay-us": (NUM, R(0.0, 1e5)), "--amplitude": (NUM, R(0.0, 10.0, lo_open=True)),
+    "--periods": (NUM, R(2, 10_000, integer=True)), "--excite": ("text", ["", "chirp", "MULTISINE"]),
+    "--predict": ("text", ["", "pid", "x" * 5000]),
 }
 #: the same option name, another meaning in one command
 PER_COMMAND = {("busload", "--rate"): (NUM, R(1.0, 1e6)), ("record", "--duration"): (NUM, R(0.0, 3600.0)),
                ("record", "--timeout"): (NUM, R(0.0, 3600.0)), ("record", "--web-port"): (NUM, R(0, 65535, integer=True)),
                ("record", "--rig"): ("text", ["", "a/b", "x" * 17, "*"]),
-               ("record", "--zenoh-mode"): ("text", ["", "broker", "Peer"])}
+               ("record", "--zenoh-mode"): ("text", ["", "broker", "Peer"]),
+               ("measure", "--timeout"): (NUM, R(0.0, 600.0, lo_open=True)),
+               ("calibrate", "--duration"): (NUM, R(0.05, 60.0))}
 #: options of run and demo whose mistakes are judged only with telemetry on
 NEEDS = {"--zenoh-auth": ["--telemetry"], "--zenoh-config": ["--telemetry"], "--zenoh-connect": ["--telemetry"],
          "--zenoh-listen": ["--out", "{dir}/l.rrd"], "--rig": ["--telemetry"]}
@@ -421,6 +427,7 @@ WRITERS = [
      ["rt_controller.scenario.load_scenario"]),
     (["run", "--controller", "arc", "--scenario", "set1", "--bus-log", "{adir}/x.log/y.log"],
      ["rt_controller.scenario.load_scenario"]),
+    (["measure", "--controller", "arc", "--plot", "{nodir}/m.png"], ["hdd_hil.cli_measure.measure"]),
     (["record", "--out", "{nodir}/r.rrd"], ["telemetry.zenoh_session.open_session"]),
     (["record", "--out", "{dir}/ok.rrd", "--report", "{adir}"], ["telemetry.zenoh_session.open_session"]),
 ]
