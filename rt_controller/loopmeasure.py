@@ -222,11 +222,14 @@ def agreement(measured: dict, predicted: dict, mode: str) -> dict:
 
 
 def excitation_pes_m(loop: Loop, exc: Excitation, rate_hz: float) -> float:
-    """The 1-sigma position error d alone causes in the designed loop [m]: y = G_d S d, each line
-    of amplitude a_i contributing a_i^2 / 2 |G_d S|^2 (the lines' amplitudes from one period)."""
-    m = exc.lines
+    """The 1-sigma position error d alone causes in the designed loop [m]: y = G_d S d, each DFT
+    bin of one period of amplitude a_i contributing a_i^2 / 2 |G_d S|^2 (a multisine's energy is on
+    its lines, a sweep's on every bin of its band)."""
     x = exc.one_period()
-    a = 2.0 * np.abs(np.fft.rfft(x)[m]) / exc.period
+    X = np.fft.rfft(x)
+    m = np.arange(1, X.size)             # every bin: a sweep has energy between the lines too
+    m = m[np.abs(X[m]) > 1e-9 * np.abs(X).max()]
+    a = 2.0 * np.abs(X[m]) / exc.period
     f = m * rate_hz / exc.period
     GS = loop.plant.response_u(loop.z(f)) * loop.S(f)
     return float(math.sqrt(np.sum(0.5 * a * a * np.abs(GS) ** 2)))
