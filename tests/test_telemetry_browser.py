@@ -106,3 +106,66 @@ def test_live_web_viewer_shows_pes(tmp_path):
                 pp.wait(timeout=10)
         rep = rp.stop()
     assert rep is not None and rep["received_samples"] > 0
+
+
+#: the demo's PES view spans the seek (2.6 mm): its track following is a line at the bottom,
+#: about 200 PES-coloured pixels in the shot (the synthetic run's PES view draws thousands)
+DEMO_PES_PIXELS = 100
+
+
+def test_the_demo_in_the_web_viewer(tmp_path):
+    """The README's picture: the demo (lockstep, its seek and track following) published to a
+    recorder serving the web viewer on 127.0.0.1, the page shot after the run; kept as
+    out/telemetry/demo_view.png (docs/results/demo_view.png is a copy of it)."""
+    from playwright.sync_api import sync_playwright
+
+    from telemetry.recorder import RecorderProcess
+    from telemetry.viewer import free_port
+
+    port = free_port()
+    rp = RecorderProcess(tmp_path / "demo.rrd", serve=True, timeout_s=120, zenoh_args=["--zenoh-port", str(port)],
+                         extra_args=["--linger", "600"], stderr=subprocess.DEVNULL)
+    try:
+        url = rp.wait_ready(60)["web_url"]
+        assert url.startswith("http://127.0.0.1:")
+        r = subprocess.run([sys.executable, "-m", "hdd_hil", "demo", "--mode", "lockstep", "--duration", "0.2",
+                            "--no-record", "--telemetry", "--zenoh-port", str(port), "--out-dir", str(tmp_path)],
+                           capture_output=True, text=True, timeout=300, cwd=REPO)
+        assert r.returncode == 0, r.stderr[-2000:]
+        blocked = []
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+            page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
+
+            def route(rq):
+                u = rq.request.url
+                if u.startswith(("http://127.0.0.1", "ws://127.0.0.1", "blob:", "data:")):
+                    rq.continue_()
+                else:
+                    blocked.append(u)
+                    rq.abort()
+            page.route("**/*", route)
+            page.goto(url)
+            shot = tmp_path / "demo_view.png"
+            t0, drawn = time.monotonic(), 0
+            while time.monotonic() - t0 < 150:
+                time.sleep(5)
+                try:
+                    page.screenshot(path=str(shot), timeout=20_000)
+                except Exception:
+                    continue
+                drawn = _pes_pixels(shot)
+                if drawn > DEMO_PES_PIXELS:
+                    time.sleep(5)               # let the other views finish drawing
+                    page.screenshot(path=str(shot), timeout=20_000)
+                    break
+            browser.close()
+        keep = REPO / "out" / "telemetry"
+        keep.mkdir(parents=True, exist_ok=True)
+        if shot.exists():
+            shutil.copy(shot, keep / "demo_view.png")
+        assert drawn > DEMO_PES_PIXELS, f"the demo's PES not drawn after {time.monotonic() - t0:.0f} s, see {shot}"
+        assert blocked == [], f"the web viewer tried to reach beyond 127.0.0.1: {blocked}"
+    finally:
+        rep = rp.stop()
+    assert rep is not None and rep["received_samples"] > 0
