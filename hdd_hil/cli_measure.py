@@ -44,6 +44,7 @@ LOCKSTEP_TIMEOUT_S = 20.0
 def register(sub) -> None:
     from hdd_core.limits import Range, bounded_rate, option, parse_seed
     from bridge.rtnode import add_timing_args
+    from .cli_design import CONTROLLER_HELP
 
     from .cli_design import add_delay_arguments, add_design_arguments
 
@@ -53,7 +54,7 @@ def register(sub) -> None:
                                    "records up to Nyquist, with the measured crossover, GM, PM and |S|max beside the "
                                    "design layer's prediction for the delay the run measured.")
     p.add_argument("--controller", required=True,
-                   help="the controller, as run takes it: arc, dcarc, idcarc or msc, or external: a controller process "
+                   help="the controller, as run takes it: " + CONTROLLER_HELP + ", or external: a controller process "
                         "of its own on the servo bus (--dut-cmd, docs/dut.md)")
     p.add_argument("--dut-cmd", metavar="'CMD ARGS'",
                    help="with --controller external: start the controller under test with this command (as run)")
@@ -89,7 +90,7 @@ def register(sub) -> None:
                        description="A short real-time run (the timing scenario) that measures when the commands "
                                    "reach the plant on this machine and keeps the mean delay for the scenarios that say "
                                    "delay_fraction = \"rig\" (docs/measure.md).")
-    p.add_argument("--controller", default="idcarc", help="the controller of the run (default idcarc)")
+    p.add_argument("--controller", default="idcarc", help="the controller of the run (default idcarc): " + CONTROLLER_HELP)
     p.add_argument("--rate", type=bounded_rate, metavar="HZ", help="servo rate (default: the plant's)")
     p.add_argument("--duration", type=option(Range(0.05, 60.0, "s", "a calibration run")), default=0.5, metavar="S",
                    help="run length (default 0.5 s)")
@@ -117,7 +118,7 @@ def calibrate(*, controller: str = "idcarc", rate_hz: float | None = None, durat
 
     if not 0.05 <= duration_s <= 60:
         raise UserError(f"--duration {duration_s:g}: a calibration runs 0.05 .. 60 s")
-    from rt_controller.gains import controller_setup
+    from rt_controller.laws import setup as controller_setup
     from hdd_scenario.scenario import load_scenario
 
     controller_setup(controller, load_scenario("timing", rate_hz=rate_hz))   # a bad controller: before the run
@@ -213,6 +214,9 @@ def measure(*, controller: str, mode: str = "realtime", plant: str | None = None
     elif amplitude is None:
         raise UserError("--controller external without --predict LAW: no design to choose the excitation's level "
                         "from; give --amplitude A (or --predict, e.g. msc for examples/c_dut)")
+    if st is not None and st.design.loop is None and amplitude is None:     # a user's law without linear()
+        raise UserError(f"--controller {law}: the law has no linear(), so no design to choose the excitation's "
+                        "level from; give --amplitude A")
     pl = lm.plan(scn0, st.design.loop if st is not None else None, kind, amplitude, periods or lm.PERIODS)
     exc = pl["excitation"]
     if pl["peak_a"] > scn0.plant.current_limit:

@@ -298,3 +298,23 @@ def test_a_law_that_raises_in_real_time_ends_the_run_with_the_plant_safe(tmp_pat
     assert doc["outcome"]["status"] == "failed"
     assert "the controller reported FAULT" in (doc["details"]["plant"]["reason"] or doc["outcome"]["reason"])
     assert doc["frames"]["cmd_received"] <= 2001          # nothing after the failing sample
+
+
+def test_pid_notchs_measured_loop_agrees_with_its_linear_part(capsys) -> None:
+    """hdd-hil measure (issue 22) excites the loop the law closes and estimates L from the plant's
+    records: the margins measured agree with those of linear() within measure's tolerances."""
+    rc = main(["measure", "--controller", PID, "--mode", "offline", "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert rc == 0 and doc["agreement"]["within_tolerance"], doc["agreement"]
+    assert doc["measured"]["gain_margin_db"] >= 6.0 and doc["measured"]["phase_margin_deg"] >= 30.0
+
+
+def test_a_law_without_linear_part_is_measured_at_a_given_level(tmp_path, capsys) -> None:
+    f = _law_file(tmp_path, GOOD)
+    rc = main(["measure", "--controller", f"{f}:Hold", "--mode", "offline", "--json"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "has no linear()" in err and "--amplitude" in err
+    rc = main(["measure", "--controller", f"{f}:Hold", "--mode", "offline", "--amplitude", "0.02", "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["predicted"] is None and doc["agreement"] is None          # nothing to predict it from
+    assert 100.0 < doc["measured"]["crossover_hz"] < 5000.0 and np.isfinite(doc["measured"]["gain_margin_db"])
