@@ -28,7 +28,7 @@ from hdd_core.limits import Range
 from hdd_hil.cli import build_parser
 from rt_controller import gains as gains_mod
 from rt_controller import robust as robust_mod
-from rt_controller import scenario as scenario_mod
+from hdd_scenario import scenario as scenario_mod
 from rt_controller.gains import GAINS_DIR
 from rt_controller.robust import PERTURB_DIR
 from hdd_scenario.scenario import SCENARIO_DIR
