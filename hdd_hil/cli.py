@@ -336,7 +336,7 @@ def cmd_demo(args) -> int:
         delay = None
     # with --json the run's document is the only thing on stdout; the report goes to stderr
     with contextlib.redirect_stdout(info):
-        _demo_preamble(args, scn, st, out)
+        _demo_preamble(args, scn, st, out, calibrated=delay is not None)
     status = run_demo(args, telemetry, delay_fraction=delay)
     if telemetry is not None and telemetry.record and Path(telemetry.record).is_file():
         print(f"recording {telemetry.record}: open it with\n"
@@ -363,8 +363,10 @@ def _demo_calibration(args, info) -> float:
     return doc["delay_fraction"]
 
 
-def _demo_preamble(args, scn, st, out) -> None:
-    """The plant report, the loop and the offline run of ``demo``."""
+def _demo_preamble(args, scn, st, out, calibrated: bool = False) -> None:
+    """The plant report, the loop and the offline run of ``demo`` (``calibrated``: the loop is
+    designed for the delay the rig measured; then the cost of that delay is said beside it:
+    the same law designed for the scenario's own delay, offline)."""
     from rt_controller.simulate import run_closed_loop, summarize
 
     from .cli_design import margins_line
@@ -384,7 +386,31 @@ def _demo_preamble(args, scn, st, out) -> None:
         print(f"  PES       {pes_text(doc['pes'])}")
         stt = doc["settle_time_s"]
         print("  settle    " + (f"{stt * 1e3:.2f} ms from the seek's start" if math.isfinite(stt) else "not settled"))
+    if calibrated and doc["stable"]:
+        _demo_delay_cost(args, scn, doc)
     print(f"\n== {args.mode} two-process run over the servo bus ==")
+
+
+def _demo_delay_cost(args, scn, doc) -> None:
+    """What the rig's delay costs the loop: the same law designed for the scenario's own delay
+    (0.2 T, what a rig with a C-speed round trip gives), offline, beside the calibrated one."""
+    from rt_controller.scenario import load_scenario
+    from rt_controller.simulate import run_closed_loop, summarize
+
+    from .cli_design import checked_setup
+    from .cli_run import DEMO_CONTROLLER, DEMO_SCENARIO
+
+    base = load_scenario(DEMO_SCENARIO, duration_s=args.duration)
+    if abs(base.delay_fraction - scn.delay_fraction) < 1e-9:
+        return
+    ref = summarize(base, run_closed_loop(base, DEMO_CONTROLLER, setup=checked_setup(DEMO_CONTROLLER, base, args)))
+    if not ref["stable"]:
+        return
+    a, b = doc["pes"]["three_sigma_pct_track"], ref["pes"]["three_sigma_pct_track"]
+    print(f"  the delay's cost: designed for {scn.delay_fraction:g} T the loop's 3σ PES is {a:.2f} %; the same law "
+          f"designed for {base.delay_fraction:g} T (a rig with a C pair's round trip, --no-calibrate) gives {b:.2f} %"
+          + (": this rig's round trip, not the law, puts the loop above the 10 % guideline (README, \"The rig's "
+             "timing\")" if a > 10.0 >= b else ""))
 
 
 def version_text() -> str:
