@@ -401,16 +401,17 @@ def _demo_preamble(args, scn, st, out, calibrated: bool = False) -> None:
 def _demo_delay_cost(args, scn, doc) -> None:
     """What the rig's delay costs the loop: the same law designed for the scenario's own delay
     (0.2 T, what a rig with a C-speed round trip gives), offline, beside the calibrated one."""
-    from rt_controller.scenario import load_scenario
+    from hdd_scenario.scenario import load_scenario
     from rt_controller.simulate import run_closed_loop, summarize
 
     from .cli_design import checked_setup
     from .cli_run import DEMO_CONTROLLER, DEMO_SCENARIO
 
+    controller = getattr(args, "controller", None) or DEMO_CONTROLLER
     base = load_scenario(DEMO_SCENARIO, duration_s=args.duration)
     if abs(base.delay_fraction - scn.delay_fraction) < 1e-9:
         return
-    ref = summarize(base, run_closed_loop(base, DEMO_CONTROLLER, setup=checked_setup(DEMO_CONTROLLER, base, args)))
+    ref = summarize(base, run_closed_loop(base, controller, setup=checked_setup(controller, base, args)))
     if not ref["stable"]:
         return
     a, b = doc["pes"]["three_sigma_pct_track"], ref["pes"]["three_sigma_pct_track"]

@@ -194,3 +194,22 @@ def test_the_plant_process_loads_no_controller_module():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
+
+
+def test_every_project_import_names_a_module_that_exists():
+    """``from rt_controller.scenario import ...`` after the scenario moved would read as an import of
+    the package rt_controller above (and fail only when that line runs): every absolute import of a
+    project module names one that exists."""
+    files = module_files()
+    known = set(files)
+    missing = []
+    for m, f in files.items():
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                targets = [node.module]
+            else:
+                continue
+            missing += [f"{m}: {t}" for t in targets if t.split(".")[0] in PACKAGES and t not in known]
+    assert not missing
