@@ -318,11 +318,24 @@ def _gaps(rd: RigData) -> list:
 
 
 def _truncated(rd: RigData, meta: dict) -> list:
-    """A recording cut short (no recorder report: the recorder writes it last): per stream
-    the samples missing at its end, against its end marker's count, else the run's length
-    (``duration_s`` x ``rate_hz`` of the metadata); [] when nothing is missing."""
+    """A recording cut short: per stream the samples missing at its end, against what the
+    recorder's report says it wrote (``last_sample``), else the stream's end marker's count,
+    else the run's length (``duration_s`` x ``rate_hz`` of the metadata); [] when nothing is
+    missing. The report is written last, but the file's layout need not follow the time it was
+    written in: a file cut short can keep its report and lose samples it lists."""
     if rd.recorder is not None:
-        return []                        # the recorder's own gaps say what is missing
+        out = []
+        for st in rd.recorder.get("streams", []):
+            if st.get("rig") != rd.rig or st.get("last_sample") is None:
+                continue
+            sd = rd.streams.get((st["node"], st["group"]))
+            have = int(sd.k[-1]) + 1 if sd is not None and len(sd.k) else 0
+            want = int(st["last_sample"]) + 1
+            if have < want:
+                out.append({"stream": f"{st['node']}/{st['group']}", "from_sample": have, "to_sample": want,
+                            "missing_samples": want - have, "missing_blocks": None, "at_end": True,
+                            "source": "truncated"})
+        return out
     n_run = None
     if meta.get("duration_s") and meta.get("rate_hz"):
         n_run = int(round(float(meta["duration_s"]) * float(meta["rate_hz"])))
@@ -450,7 +463,8 @@ def analyze(rd: RigData, recording: str = "") -> dict:
         doc["gaps"] += cut
         known = [g for g in cut if g["missing_samples"] is not None]
         doc["verdict"] = "incomplete"
-        doc["reason"] = ("truncated: the recording ends before the run did (no recorder report)"
+        doc["reason"] = ("truncated: the recording ends before the run did"
+                         + (" (no recorder report)" if rd.recorder is None else " (its recorder's report lists more)")
                          + (": " + ", ".join(f"{g['stream']} ends at sample {g['from_sample']} of {g['to_sample']}"
                                              for g in known) if known else ""))
     doc["timing"] = timing_stats(rd)

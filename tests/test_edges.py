@@ -265,7 +265,9 @@ def test_review_under_a_4_gb_address_space_limit(recording) -> None:
 def test_a_recording_cut_short_is_incomplete_not_failed(recording, tmp_path) -> None:
     half = tmp_path / "half.rrd"
     raw = recording.read_bytes()
-    half.write_bytes(raw[: len(raw) * 2 // 3])
+    # half of it: the samples fill the first ~70 % of a short run's file (the derived data and
+    # the recorder's report follow), so a cut at two thirds sometimes lost no sample at all
+    half.write_bytes(raw[: len(raw) // 2])
     rc, out, err, _ = cli(["review", half, "--json"], limit_s=120)
     doc = json.loads(out)
     assert rc == 3 and doc["verdict"] == "incomplete" and doc["truncated"], (rc, doc.get("reason"), err)
