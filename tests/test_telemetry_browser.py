@@ -45,6 +45,24 @@ def _pes_pixels(png: Path) -> int:
     return int((np.abs(region - np.array(PES_RGB)).sum(axis=2) < 40).sum())
 
 
+
+def loopback_page(p, url: str, blocked: list):
+    """Headless Chromium on ``url`` at 1400 x 900 that may reach only this host (every other
+    request aborted and kept in ``blocked``): ``(browser, page)``."""
+    browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+    page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
+
+    def route(rq):
+        u = rq.request.url
+        if u.startswith(("http://127.0.0.1", "ws://127.0.0.1", "blob:", "data:")):
+            rq.continue_()
+        else:
+            blocked.append(u)
+            rq.abort()
+    page.route("**/*", route)
+    page.goto(url)
+    return browser, page
+
 def test_live_web_viewer_shows_pes(tmp_path):
     from playwright.sync_api import sync_playwright
 
@@ -67,18 +85,7 @@ def test_live_web_viewer_shows_pes(tmp_path):
                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for n in ("plant", "controller")]
         blocked = []
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-            page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
-
-            def route(r):
-                u = r.request.url
-                if u.startswith(("http://127.0.0.1", "ws://127.0.0.1", "blob:", "data:")):
-                    r.continue_()
-                else:
-                    blocked.append(u)
-                    r.abort()
-            page.route("**/*", route)
-            page.goto(url)
+            browser, page = loopback_page(p, url, blocked)
             shot = tmp_path / "live_view.png"
             t0, drawn, live = time.monotonic(), 0, False
             while time.monotonic() - t0 < 150:
@@ -134,18 +141,7 @@ def test_the_demo_in_the_web_viewer(tmp_path):
         assert r.returncode == 0, r.stderr[-2000:]
         blocked = []
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-            page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
-
-            def route(rq):
-                u = rq.request.url
-                if u.startswith(("http://127.0.0.1", "ws://127.0.0.1", "blob:", "data:")):
-                    rq.continue_()
-                else:
-                    blocked.append(u)
-                    rq.abort()
-            page.route("**/*", route)
-            page.goto(url)
+            browser, page = loopback_page(p, url, blocked)
             shot = tmp_path / "demo_view.png"
             t0, drawn = time.monotonic(), 0
             while time.monotonic() - t0 < 150:
