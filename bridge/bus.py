@@ -170,6 +170,25 @@ _CANFD_FRAME = struct.Struct("=IB3x64s")
 _CAN_MTU, _CANFD_MTU = 16, 72
 
 
+def _stamp_reader(offset):
+    """``stamp(anc) -> ns``: a received frame's time on CLOCK_MONOTONIC from the ancillary data
+    of its ``recvmsg`` (the kernel's SO_TIMESTAMPNS, CLOCK_REALTIME, less ``offset.value``); the
+    time it was read when the kernel gave none (or the mapping is not yet known)."""
+    from hdd_core.rt import clock_ns as clock
+
+    unpack_ts = _TIMESPEC.unpack_from
+    SOL, TS = socket.SOL_SOCKET, _SO_TIMESTAMPNS
+
+    def stamp(anc) -> int:
+        for level, kind, value in anc:
+            if level == SOL and kind == TS:
+                sec, nsec = unpack_ts(value)
+                t = sec * 1_000_000_000 + nsec - offset.value
+                return t if t >= 0 else clock()
+        return clock()
+    return stamp
+
+
 def _socketcan_fast_io(bus, sock, offset) -> FastIO:
     """python-can's socketcan bus, read and written on its raw CAN socket: one ``recvmsg`` with
     the kernel's SO_TIMESTAMPNS (python-can switches it on) per frame, one ``send`` per frame."""
@@ -179,11 +198,9 @@ def _socketcan_fast_io(bus, sock, offset) -> FastIO:
     p.register(sock.fileno(), _select.POLLIN)
     poll = p.poll
     recvmsg, send_sock = sock.recvmsg, sock.send
-    unpack_ts = _TIMESPEC.unpack_from
     unpack16, unpack72 = _CAN_FRAME.unpack_from, _CANFD_FRAME.unpack_from
     pack16 = _CAN_FRAME.pack
-    SOL, TS = socket.SOL_SOCKET, _SO_TIMESTAMPNS
-    from hdd_core.rt import clock_ns as clock
+    stamp = _stamp_reader(offset)
 
     def recv():
         if not poll(0):
@@ -194,13 +211,7 @@ def _socketcan_fast_io(bus, sock, offset) -> FastIO:
             return None
         except OSError as exc:
             raise can.CanOperationError(f"socketcan receive failed: {exc}") from exc
-        t = -1
-        for level, kind, value in anc:
-            if level == SOL and kind == TS:
-                sec, nsec = unpack_ts(value)
-                t = sec * 1_000_000_000 + nsec - offset.value
-        if t < 0:
-            t = clock()
+        t = stamp(anc)
         if len(frame) == _CAN_MTU:
             cid, n, data = unpack16(frame)
             return cid, data[:n], t
@@ -822,16 +833,13 @@ class HostLocalMulticastBus(can.BusABC):
         """The timestamped fast path (module doc): ``poll(0)``, then one ``recvmsg`` of the raw
         datagram with its SO_TIMESTAMPNS, mapped through ``offset``; a msgpack datagram (a stock
         python-can sender's) is read too.  Own frames are skipped as :meth:`recv_raw` does."""
-        from hdd_core.rt import clock_ns as clock
-
         poll = self._poll.poll
         recvmsg = self._rx.recvmsg
         unpack = _RAW_HDR.unpack_from
         hsize = _RAW_HDR.size
         port, keep_own, own = self._port, self._keep_own, self._own
         from_msgpack = self._from_msgpack
-        unpack_ts = _TIMESPEC.unpack_from
-        SOL, TS = socket.SOL_SOCKET, _SO_TIMESTAMPNS
+        stamp = _stamp_reader(offset)
         msgpack_out = self._msgpack
         kernel_ts = self._kernel_ts
 
@@ -843,13 +851,7 @@ class HostLocalMulticastBus(can.BusABC):
                     return None
                 except OSError as exc:
                     raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
-                t = -1
-                for level, kind, value in anc:
-                    if level == SOL and kind == TS:
-                        sec, nsec = unpack_ts(value)
-                        t = sec * 1_000_000_000 + nsec - offset.value
-                if t < 0:
-                    t = clock()
+                t = stamp(anc)
                 if data[:1] == b"\xc1" and hsize <= len(data):
                     _, sender, fid = unpack(data)
                     if msgpack_out:

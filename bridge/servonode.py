@@ -24,6 +24,7 @@ their heartbeat payload.  :class:`Records` is the shared form of their per-sampl
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 
 import numpy as np
 
@@ -65,7 +66,7 @@ class Records:
         return {name: getattr(self, name) for name in self.INT_COLUMNS + self.FLOAT_COLUMNS + self.FLAG_COLUMNS}
 
 
-class ServoNode:
+class ServoNode(ABC):
     """The run template of a node process (module doc).  Subclasses set :attr:`NODE`,
     :attr:`NODE_ID`, :attr:`CONSUMES`, build ``self.rec``, ``self.counts`` and ``self.meta``
     and call ``super().__init__(opts)`` first."""
@@ -173,11 +174,15 @@ class ServoNode:
                                       safe_state).data
 
     # ------------------------------------------------------------------ what a node fills in
-    def _loop(self, first):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def _loop(self, first) -> str | None:
+        """The node's servo loop from ``first`` (what ``rtnode.wait_for_start`` returned: the
+        first frame after START, if any) to its end: the reason it ended early, or None when it
+        ran its course (recv, step and send inline)."""
 
-    def _warm_up(self) -> None:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def _warm_up(self) -> None:
+        """Run the loop's paths once before the start on scratch objects (first calls are slow)."""
 
     def _before_start(self) -> None:
         pass

@@ -101,6 +101,16 @@ def wake_stalls(rx_kernel: np.ndarray, rx: np.ndarray, threshold_ns: int) -> tup
     return int(starts.size), float(sum(int(wait[a:b].max()) for a, b in zip(starts, ends))) / 1000
 
 
+def frame_step(ctrl):
+    """``step(y_m, k) -> (u, mode, clamps)``: what a command frame carries, in one call. A compiled
+    or user law answers ``step_mc`` (each property read from Python costs ~0.2 us); the readable
+    class (no compiler: NUMBA_DISABLE_JIT) is read after its step."""
+    step_mc = getattr(ctrl, "step_mc", None)
+    if step_mc is not None:
+        return step_mc
+    return lambda y, k: (ctrl.step(y, k), ctrl.mode, ctrl.clamps)
+
+
 class ControllerNode(ServoNode):
     NODE = NODE
     NODE_ID = NODE_CONTROLLER
@@ -169,12 +179,13 @@ class ControllerNode(ServoNode):
         are slow: adaptive specialization, lazy imports, first-touch page faults)."""
         scn = self.scn
         scratch = make_controller(self.opts.controller, scn, scn.trajectory(), setup=self.setup)
+        scratch_step = frame_step(scratch)
         at = scn.trajectory().at
         cdc = codec.ServoCodec(self.codec.data_id)
         for k in range(min(256, self.n)):
             y = at(k * scn.dt)[0]
             try:
-                u, _, _ = (scratch.step_mc(y, k) if hasattr(scratch, "step_mc") else (scratch.step(y, k), 0, 0))
+                u, _, _ = scratch_step(y, k)
             except LawFailed:               # a user's law that fails: the run will say where
                 break
             cdc.encode_current_command(k, u, scratch.mode, 0)
@@ -196,9 +207,7 @@ class ControllerNode(ServoNode):
                                                    rec.theta3)
         A_rej = rec.rejected
         ctrl = self.ctrl
-        # (u, mode, clamps) in one call: a compiled law returns what the frame carries (each
-        # property read from Python costs ~0.2 us); the readable class is read after its step
-        step_mc = getattr(ctrl, "step_mc", None) or (lambda y, k: (ctrl.step(y, k), ctrl.mode, ctrl.clamps))
+        step_mc = frame_step(ctrl)
         # the fast path: (flagged id, data, kernel receive time); through the modelled wire with --wire
         io, self._wired = rtnode.fast_io(self.bus, self.opts, clock_ns, self.meta)
         recv, send, wait = io.recv, io.send, io.wait

@@ -293,9 +293,23 @@ class PlantEmulator(ServoNode):
         s, self._s0 = self._s0, None
         if s is None:                   # a loop run without run() (tests): reset here
             s = self.plant.reset(self.seed)
-        rec.y[0], rec.y_m_raw[0], rec.rro[0], rec.nrro[0], rec.f_d[0] = s[0], s[1], s[2], s[3], s[4]
+        self._sample_recorder()(0, s)
         diverged = not (abs(quantize_position(s[1]) - rec.y_d[0]) <= DIVERGE_M)
         return s[1], diverged
+
+    def _sample_recorder(self):
+        """``put(k, s)``: sample k of the plant (its step's ``(y, y_m, rro, nrro, f_d)``) into
+        the records, as both loops and the first sample record it."""
+        rec = self.rec
+        A_y, A_ym, A_rro, A_nrro, A_fd = rec.y, rec.y_m_raw, rec.rro, rec.nrro, rec.f_d
+
+        def put(k: int, s) -> None:
+            A_y[k] = s[0]
+            A_ym[k] = s[1]
+            A_rro[k] = s[2]
+            A_nrro[k] = s[3]
+            A_fd[k] = s[4]
+        return put
 
     def _open_io(self):
         """The loop's fast path (:func:`bridge.rtnode.fast_io`), kept for the drain after it."""
@@ -331,7 +345,7 @@ class PlantEmulator(ServoNode):
         A_grid, A_tick, A_sent, A_arr, A_read = rec.grid_ns, rec.tick_ns, rec.sent_ns, rec.arrival_ns, rec.read_ns
         A_arrp, A_app, A_tau, A_miss = rec.arrival_period, rec.applied_seq, rec.tau, rec.miss
         A_done, A_pub, A_u = rec.done_ns, rec.pub_ns, rec.u
-        A_y, A_ym, A_rro, A_nrro, A_fd, A_yd = rec.y, rec.y_m_raw, rec.rro, rec.nrro, rec.f_d, rec.y_d
+        A_yd, put_sample = rec.y_d, self._sample_recorder()
         A_safe, A_rej, A_slip = rec.safe, rec.rejected, rec.slip_ns
         # the fast path: (flagged id, data, kernel receive time); through the modelled wire with --wire
         io = self._open_io()
@@ -381,11 +395,7 @@ class PlantEmulator(ServoNode):
             if safe:
                 A_safe[k] = 1
             if k1 < n:
-                A_y[k1] = s[0]
-                A_ym[k1] = s[1]
-                A_rro[k1] = s[2]
-                A_nrro[k1] = s[3]
-                A_fd[k1] = s[4]
+                put_sample(k1, s)
             if k1 >= hb[0]:
                 hb[0] += hb_every
                 send(HB, self.beat(STATE_RUNNING, misses, safe))
@@ -607,7 +617,7 @@ class PlantEmulator(ServoNode):
         rec = self.rec
         A_grid, A_tick, A_sent, A_arr, A_arrp = rec.grid_ns, rec.tick_ns, rec.sent_ns, rec.arrival_ns, rec.arrival_period
         A_app, A_done, A_pub, A_u, A_rej = rec.applied_seq, rec.done_ns, rec.pub_ns, rec.u, rec.rejected
-        A_y, A_ym, A_rro, A_nrro, A_fd, A_yd = rec.y, rec.y_m_raw, rec.rro, rec.nrro, rec.f_d, rec.y_d
+        A_yd, put_sample = rec.y_d, self._sample_recorder()
         # the fast path: (flagged id, data, receive time); through the modelled wire with --wire
         io = self._open_io()
         recv, send_raw = io.recv, io.send
@@ -718,11 +728,7 @@ class PlantEmulator(ServoNode):
                 k1 = k + 1
                 ym = s[1]
                 if k1 < n:
-                    A_y[k1] = s[0]
-                    A_ym[k1] = ym
-                    A_rro[k1] = s[2]
-                    A_nrro[k1] = s[3]
-                    A_fd[k1] = s[4]
+                    put_sample(k1, s)
                     payload = enc(k1, ym, 0)
                 if t_d >= hb_next:
                     hb_next += hb_every_ns

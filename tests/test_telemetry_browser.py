@@ -46,11 +46,12 @@ def _pes_pixels(png: Path) -> int:
 
 
 
-def loopback_page(p, url: str, blocked: list):
+def loopback_page(p, url: str, blocked: list, on_console=None, viewport=(1400, 900)):
     """Headless Chromium on ``url`` at 1400 x 900 that may reach only this host (every other
-    request aborted and kept in ``blocked``): ``(browser, page)``."""
+    request aborted and kept in ``blocked``; ``on_console``: called with each console message):
+    ``(browser, page)``."""
     browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-    page = browser.new_context(viewport={"width": 1400, "height": 900}).new_page()
+    page = browser.new_context(viewport={"width": viewport[0], "height": viewport[1]}).new_page()
 
     def route(rq):
         u = rq.request.url
@@ -60,8 +61,34 @@ def loopback_page(p, url: str, blocked: list):
             blocked.append(u)
             rq.abort()
     page.route("**/*", route)
+    if on_console is not None:
+        page.on("console", on_console)
     page.goto(url)
     return browser, page
+
+
+def shoot_until_drawn(page, shot, pixels: int, every_s: float, budget_s: float = 150.0) -> int:
+    """Screenshot ``page`` into ``shot`` every ``every_s`` until its PES view has more than
+    ``pixels`` PES-coloured pixels or ``budget_s`` passed: the last count."""
+    t0, drawn = time.monotonic(), 0
+    while time.monotonic() - t0 < budget_s:
+        time.sleep(every_s)
+        try:
+            page.screenshot(path=str(shot), timeout=20_000)
+        except Exception:            # the software rasteriser can lag behind: try again
+            continue
+        drawn = _pes_pixels(shot)
+        if drawn > pixels:
+            break
+    return drawn
+
+
+def keep_shot(shot) -> None:
+    """A copy of the screenshot in out/telemetry/ (for a person to look at after the run)."""
+    keep = REPO / "out" / "telemetry"
+    keep.mkdir(parents=True, exist_ok=True)
+    if shot.exists():
+        shutil.copy(shot, keep / shot.name)
 
 def test_live_web_viewer_shows_pes(tmp_path):
     from playwright.sync_api import sync_playwright
@@ -87,22 +114,11 @@ def test_live_web_viewer_shows_pes(tmp_path):
         with sync_playwright() as p:
             browser, page = loopback_page(p, url, blocked)
             shot = tmp_path / "live_view.png"
-            t0, drawn, live = time.monotonic(), 0, False
-            while time.monotonic() - t0 < 150:
-                time.sleep(3)
-                try:
-                    page.screenshot(path=str(shot), timeout=20_000)
-                except Exception:            # the software rasteriser can lag behind: try again
-                    continue
-                drawn = _pes_pixels(shot)
-                if drawn > 300:
-                    live = any(pp.poll() is None for pp in pubs)
-                    break
+            t0 = time.monotonic()
+            drawn = shoot_until_drawn(page, shot, 300, every_s=3)
+            live = drawn > 300 and any(pp.poll() is None for pp in pubs)
             browser.close()
-        keep = REPO / "out" / "telemetry"
-        keep.mkdir(parents=True, exist_ok=True)
-        if shot.exists():
-            shutil.copy(shot, keep / "live_view.png")
+        keep_shot(shot)
         assert drawn > 300, f"PES not drawn after {time.monotonic() - t0:.0f} s ({drawn} PES pixels), see {shot}"
         assert live, "the PES view was drawn only after the run had ended"
         assert blocked == [], f"the web viewer tried to reach beyond 127.0.0.1: {blocked}"
@@ -143,23 +159,13 @@ def test_the_demo_in_the_web_viewer(tmp_path):
         with sync_playwright() as p:
             browser, page = loopback_page(p, url, blocked)
             shot = tmp_path / "demo_view.png"
-            t0, drawn = time.monotonic(), 0
-            while time.monotonic() - t0 < 150:
-                time.sleep(5)
-                try:
-                    page.screenshot(path=str(shot), timeout=20_000)
-                except Exception:
-                    continue
-                drawn = _pes_pixels(shot)
-                if drawn > DEMO_PES_PIXELS:
-                    time.sleep(5)               # let the other views finish drawing
-                    page.screenshot(path=str(shot), timeout=20_000)
-                    break
+            t0 = time.monotonic()
+            drawn = shoot_until_drawn(page, shot, DEMO_PES_PIXELS, every_s=5)
+            if drawn > DEMO_PES_PIXELS:
+                time.sleep(5)               # let the other views finish drawing
+                page.screenshot(path=str(shot), timeout=20_000)
             browser.close()
-        keep = REPO / "out" / "telemetry"
-        keep.mkdir(parents=True, exist_ok=True)
-        if shot.exists():
-            shutil.copy(shot, keep / "demo_view.png")
+        keep_shot(shot)
         assert drawn > DEMO_PES_PIXELS, f"the demo's PES not drawn after {time.monotonic() - t0:.0f} s, see {shot}"
         assert blocked == [], f"the web viewer tried to reach beyond 127.0.0.1: {blocked}"
     finally:

@@ -23,8 +23,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-CHROMIUM = "/usr/bin/chromium"
-
 
 def _recording(path: Path) -> None:
     from telemetry.viewer import analytics_off_in_process
@@ -43,22 +41,12 @@ def _recording(path: Path) -> None:
 def _visit(url: str, seconds: float) -> tuple[list[str], int]:
     from playwright.sync_api import sync_playwright
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from test_telemetry_browser import CHROMIUM_ARGS
+    from test_telemetry_browser import loopback_page
     outside, refused = [], [0]
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        page = browser.new_context().new_page()
-
-        def route(r):
-            u = r.request.url
-            if u.startswith(("http://127.0.0.1", "ws://127.0.0.1", "blob:", "data:")):
-                r.continue_()
-            else:
-                outside.append(u)
-                r.abort()
-        page.route("**/*", route)
-        page.on("console", lambda m: refused.__setitem__(0, refused[0] + ("Content Security Policy" in m.text)))
-        page.goto(url)
+        browser, _page = loopback_page(
+            p, url, outside,
+            on_console=lambda m: refused.__setitem__(0, refused[0] + ("Content Security Policy" in m.text)))
         time.sleep(seconds)
         browser.close()
     return outside, refused[0]
