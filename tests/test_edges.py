@@ -302,10 +302,18 @@ def test_review_options(recording, opts, says) -> None:
 def test_another_user_of_a_read_only_checkout_runs_a_plant(tmp_path) -> None:
     """nobody, no home: numba can write neither the checkout's __pycache__ nor ~/.cache; the
     kernels' cache goes to $TMPDIR/hdd-hil-numba-<uid> (it died in `cannot cache function`)."""
+    import stat
     import tempfile
 
     from conftest import SYSTEM_TMP
 
+    # the checkout itself must be reachable by another user (a clone inside `mktemp -d`, mode
+    # 700, is not: then nobody cannot even start its python, whatever the project does)
+    exe = Path(HDD_HIL[0])
+    closed = [d for d in [exe.parent, *exe.parent.parents] if not d.stat().st_mode & stat.S_IXOTH]
+    if closed:
+        pytest.skip(f"the checkout is not reachable by another user: {closed[-1]} is mode "
+                    f"{closed[-1].stat().st_mode & 0o777:o} (clone it where other users can read)")
     tmp = Path(tempfile.mkdtemp(prefix="hdd-hil-nobody-", dir=SYSTEM_TMP))   # pytest's own are root's alone
     try:
         tmp.chmod(0o777)

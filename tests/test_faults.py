@@ -289,14 +289,21 @@ def test_forged_plausible_commands_without_the_data_id_are_rejected() -> None:
 
 def test_forged_commands_with_the_data_id_do_reach_the_plant() -> None:
     """The control: the same forgery with the run's data ID is applied (E2E is a safety
-    mechanism against mix-ups, not a secret; docs/servo-bus.md), so the tests above can fail."""
+    mechanism against mix-ups, not a secret; docs/servo-bus.md), so the tests above can fail.
+    The controller's own commands are held back 2 ms (--inject-delay) so that the forger, who
+    answers at once, is first: without it a controller under SCHED_FIFO answered every sample
+    before the forger and the run was the offline one (a race the control must not depend on)."""
     seen: list[int] = []
     res = run_with(Injector(_forging(0x3A5C, 5e-3, seen)),
                    RunRequest(controller="idcarc", scenario="set1", mode="lockstep", duration_s=0.05,
-                              data_id=0x3A5C))
+                              data_id=0x3A5C, inject_delay="fixed:2000"))
+    assert len(seen) > 100
     scn = load_scenario("set1", duration_s=0.05)
     ref = run_closed_loop(scn, "idcarc")
     assert not np.array_equal(res.record.u, ref.u)
+    held = run(RunRequest(controller="idcarc", scenario="set1", mode="lockstep", duration_s=0.05,
+                          data_id=0x3A5C, inject_delay="fixed:2000"))
+    assert np.array_equal(held.record.u, ref.u)         # the hold alone changes nothing: the forgery does
 
 
 # ------------------------------------------------------------------ RunControl STOP from someone else
