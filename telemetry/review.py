@@ -347,6 +347,11 @@ def _truncated(rd: RigData, meta: dict) -> list:
             out.append({"stream": f"{node}/{group}", "from_sample": have, "to_sample": int(expected),
                         "missing_samples": int(expected) - have, "missing_blocks": None, "at_end": True,
                         "source": "truncated"})
+    # a node with no stream at all: cut before its first block (an external controller records none)
+    nodes = {"plant"} if str(meta.get("controller") or "").lower() == "external" else {"plant", "controller"}
+    for node in sorted(nodes - {nd for nd, _ in rd.streams}):
+        out.append({"stream": f"{node}/*", "from_sample": 0, "to_sample": n_run, "missing_samples": n_run,
+                    "missing_blocks": None, "at_end": True, "source": "truncated"})
     if not out and any("samples" not in sd.doc for sd in rd.streams.values()) and n_run is None:
         out.append({"stream": "?", "from_sample": None, "to_sample": None, "missing_samples": None,
                     "missing_blocks": None, "at_end": True, "source": "truncated"})
